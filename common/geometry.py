@@ -1,0 +1,216 @@
+"""Plane geometry in the site's world frame: polylines, arc length, homographies, pinhole cameras.
+
+All coordinates are metres in the site frame (x east, y north, z up) unless a name says pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "PinholeCamera",
+    "apply_homography",
+    "as_points",
+    "cumulative_arc_length",
+    "fit_homography",
+    "point_at_arc",
+    "polyline_length",
+    "resample_polyline",
+    "tangent_at_arc",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def as_points(points: ArrayLike, name: str = "points") -> FloatArray:
+    """Return ``points`` as a finite ``(N, 2) float64`` array or raise ``ValueError``."""
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (N, 2), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+def cumulative_arc_length(points: ArrayLike) -> FloatArray:
+    """Arc length from the first point to each point.
+
+    Args:
+        points: ``(N, 2)`` polyline vertices, metres.
+
+    Returns:
+        ``(N,) float64`` metres, starting at 0.
+    """
+    pts = as_points(points)
+    if len(pts) == 0:
+        return np.zeros(0)
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def polyline_length(points: ArrayLike) -> float:
+    """Total length of a polyline in metres."""
+    arc = cumulative_arc_length(points)
+    return float(arc[-1]) if len(arc) else 0.0
+
+
+def point_at_arc(points: ArrayLike, arc: FloatArray, s: ArrayLike) -> FloatArray:
+    """Positions at arc lengths ``s``; past either end, extrapolated along the end tangent.
+
+    Args:
+        points: ``(N, 2)`` vertices, N >= 2.
+        arc: ``(N,)`` cumulative arc length of ``points`` (strictly increasing).
+        s: arc lengths, any shape ``S``.
+
+    Returns:
+        ``S + (2,)`` positions, metres.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    s_arr = np.asarray(s, dtype=np.float64)
+    flat = s_arr.reshape(-1)
+    x = np.interp(flat, arc, pts[:, 0])
+    y = np.interp(flat, arc, pts[:, 1])
+    out = np.stack([x, y], axis=-1)
+    # np.interp clamps; continue straight past the ends (the paper's "or extrapolate").
+    before = flat < arc[0]
+    after = flat > arc[-1]
+    if before.any():
+        d = pts[1] - pts[0]
+        d = d / max(float(np.hypot(*d)), 1e-12)
+        out[before] = pts[0] + (flat[before] - arc[0])[:, None] * d
+    if after.any():
+        d = pts[-1] - pts[-2]
+        d = d / max(float(np.hypot(*d)), 1e-12)
+        out[after] = pts[-1] + (flat[after] - arc[-1])[:, None] * d
+    return out.reshape(s_arr.shape + (2,))
+
+
+def tangent_at_arc(points: ArrayLike, arc: FloatArray, s: ArrayLike) -> FloatArray:
+    """Unit tangent (direction of travel) at arc lengths ``s``; shape ``S + (2,)``."""
+    pts = np.asarray(points, dtype=np.float64)
+    s_arr = np.asarray(s, dtype=np.float64).reshape(-1)
+    seg = np.clip(np.searchsorted(arc, s_arr, side="right") - 1, 0, len(pts) - 2)
+    d = pts[seg + 1] - pts[seg]
+    d /= np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+    return d.reshape(np.shape(s) + (2,))
+
+
+def resample_polyline(points: ArrayLike, spacing: float) -> FloatArray:
+    """Resample a polyline evenly by arc length, keeping both endpoints.
+
+    The step is ``length / ceil(length / spacing)``: never larger than ``spacing`` and equal
+    along the whole path.
+
+    Args:
+        points: ``(N, 2)`` vertices, N >= 2, metres.
+        spacing: wanted distance between samples along the path, metres (> 0).
+
+    Returns:
+        ``(M, 2) float64``, M >= 2.
+    """
+    if not spacing > 0:
+        raise ValueError(f"spacing must be > 0, got {spacing!r}")
+    pts = as_points(points)
+    if len(pts) < 2:
+        raise ValueError(f"points must hold at least 2 vertices, got {len(pts)}")
+    arc = cumulative_arc_length(pts)
+    keep = np.concatenate([[True], np.diff(arc) > 0])
+    pts, arc = pts[keep], arc[keep]
+    if len(pts) < 2:
+        raise ValueError("points must not all coincide")
+    n_seg = max(1, int(np.ceil(arc[-1] / spacing - 1e-9)))
+    s = np.linspace(0.0, arc[-1], n_seg + 1)
+    out = point_at_arc(pts, arc, s)
+    out[0], out[-1] = pts[0], pts[-1]
+    return out
+
+
+def apply_homography(h: ArrayLike, points: ArrayLike) -> FloatArray:
+    """Map ``(N, 2)`` points through a ``3x3`` homography; returns ``(N, 2) float64``."""
+    hm = np.asarray(h, dtype=np.float64)
+    if hm.shape != (3, 3):
+        raise ValueError(f"homography must be 3x3, got {hm.shape}")
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    ph = pts @ hm[:, :2].T + hm[:, 2]
+    w = ph[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return ph[:, :2] / w
+
+
+def fit_homography(src: ArrayLike, dst: ArrayLike) -> FloatArray:
+    """Least-squares homography (DLT) mapping ``src`` to ``dst``; both ``(N, 2)``, N >= 4."""
+    a = as_points(src, "src")
+    b = as_points(dst, "dst")
+    if len(a) != len(b) or len(a) < 4:
+        raise ValueError(f"need >= 4 point pairs of equal count, got {len(a)} and {len(b)}")
+    rows = []
+    for (x, y), (u, v) in zip(a, b, strict=True):
+        rows.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
+        rows.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
+    _, _, vt = np.linalg.svd(np.asarray(rows))
+    hm = vt[-1].reshape(3, 3)
+    return np.asarray(hm / hm[2, 2], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A pinhole camera looking at the ground plane z = 0.
+
+    Attributes:
+        fx, fy, cx, cy: intrinsics in pixels.
+        position: camera centre ``(x, y, z)`` in metres, z above the ground.
+        yaw_deg: heading of the optical axis, degrees counter-clockwise from +x (east).
+        pitch_deg: tilt below the horizon, degrees (90 looks straight down).
+        roll_deg: rotation about the optical axis, degrees.
+        width, height: image size in pixels.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    position: tuple[float, float, float]
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float = 0.0
+    width: int = 1280
+    height: int = 720
+
+    def rotation(self) -> FloatArray:
+        """World-to-camera rotation ``(3, 3)``; camera axes x right, y down, z forward."""
+        yaw, pitch, roll = np.radians([self.yaw_deg, self.pitch_deg, self.roll_deg])
+        fwd = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+        right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+        down = np.cross(fwd, right)
+        r = np.stack([right, down, fwd])
+        c, s = np.cos(roll), np.sin(roll)
+        roll_m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return np.asarray(roll_m @ r, dtype=np.float64)
+
+    def intrinsics(self) -> FloatArray:
+        """Camera matrix ``K`` (3, 3)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def project(self, points3: ArrayLike) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Project world points ``(N, 3)`` to pixels ``(N, 2)``; also a mask of points in front."""
+        p = np.asarray(points3, dtype=np.float64).reshape(-1, 3)
+        cam = (p - np.asarray(self.position)) @ self.rotation().T
+        front = cam[:, 2] > 1e-6
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (cam @ self.intrinsics().T)[:, :2] / cam[:, 2:3]
+        return uv, front
+
+    def world_to_image(self) -> FloatArray:
+        """Homography from ground-plane metres ``(x, y)`` to pixels."""
+        r = self.rotation()
+        t = -r @ np.asarray(self.position, dtype=np.float64)
+        hm = self.intrinsics() @ np.column_stack([r[:, 0], r[:, 1], t])
+        return np.asarray(hm / hm[2, 2], dtype=np.float64)
+
+    def image_to_world(self) -> FloatArray:
+        """Homography from pixels to ground-plane metres ``(x, y)``."""
+        hm = np.linalg.inv(self.world_to_image())
+        return np.asarray(hm / hm[2, 2], dtype=np.float64)

@@ -1,0 +1,344 @@
+"""Path maps: routes built from observed traversals (Alg. 1) and K-D tree association (Alg. 2).
+
+A *path* is one route through the site (e.g. "south approach, turn left"), stored as points
+evenly spaced by arc length in the direction of travel. A :class:`PathMap` holds all paths of a
+site, one K-D tree per path, and answers batch association queries.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial import cKDTree
+
+from common.geometry import (
+    as_points,
+    cumulative_arc_length,
+    point_at_arc,
+    resample_polyline,
+    tangent_at_arc,
+)
+
+__all__ = [
+    "PATHS_FORMAT",
+    "PATHS_VERSION",
+    "Association",
+    "PathMap",
+    "PathMapError",
+    "RoutePath",
+    "build_path",
+]
+
+PATHS_FORMAT = "vtwin-paths"
+PATHS_VERSION = 1
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+class PathMapError(ValueError):
+    """A paths file or path definition is malformed; the message names the file and problem."""
+
+
+@dataclass(frozen=True)
+class RoutePath:
+    """One route: ``points`` ``(N, 2) float64`` metres, in driving order, N >= 2."""
+
+    id: str
+    points: FloatArray
+    arc: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        pts = as_points(self.points, f"path {self.id!r} points")
+        if len(pts) < 2:
+            raise ValueError(f"path {self.id!r} needs >= 2 points, got {len(pts)}")
+        arc = cumulative_arc_length(pts)
+        if np.any(np.diff(arc) <= 0):
+            raise ValueError(f"path {self.id!r} has repeated consecutive points")
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "arc", arc)
+
+    @property
+    def length(self) -> float:
+        """Length in metres."""
+        return float(self.arc[-1])
+
+    def at(self, s: ArrayLike) -> FloatArray:
+        """Positions at arc lengths ``s`` (extrapolated straight past the ends)."""
+        return point_at_arc(self.points, self.arc, s)
+
+    def tangent(self, s: ArrayLike) -> FloatArray:
+        """Unit driving direction at arc lengths ``s``."""
+        return tangent_at_arc(self.points, self.arc, s)
+
+
+@dataclass(frozen=True)
+class Association:
+    """Every (detection, path) pair within ``D_path``, struct of arrays, each ``(K,)``.
+
+    Attributes:
+        det: index of the query point.
+        path: index of the path in the :class:`PathMap`.
+        index: index of the nearest point on that path.
+        dist: distance to it, metres.
+        arc: arc length of that point along the path, metres.
+    """
+
+    det: IntArray
+    path: IntArray
+    index: IntArray
+    dist: FloatArray
+    arc: FloatArray
+
+    def __post_init__(self) -> None:
+        n = len(self.det)
+        for name in ("path", "index", "dist", "arc"):
+            got = len(getattr(self, name))
+            if got != n:
+                raise ValueError(f"Association.{name} has {got} rows, expected {n}")
+
+    def __len__(self) -> int:
+        return len(self.det)
+
+
+class PathMap:
+    """All paths of a site, with one cached K-D tree per path (built once, reused every tick)."""
+
+    def __init__(self, paths: Sequence[RoutePath], spacing: float = 0.25) -> None:
+        ids = [p.id for p in paths]
+        if len(set(ids)) != len(ids):
+            dup = sorted({i for i in ids if ids.count(i) > 1})
+            raise ValueError(f"duplicate path ids: {dup}")
+        self.paths: tuple[RoutePath, ...] = tuple(paths)
+        self.spacing = float(spacing)
+        self.index_of: dict[str, int] = {p.id: k for k, p in enumerate(self.paths)}
+        self._trees: list[cKDTree] = [cKDTree(p.points) for p in self.paths]
+        pts = [p.points for p in self.paths]
+        self.bounds = (
+            np.vstack(pts).min(axis=0) if pts else np.zeros(2),
+            np.vstack(pts).max(axis=0) if pts else np.zeros(2),
+        )
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    @property
+    def ids(self) -> list[str]:
+        """Path ids, in map order."""
+        return [p.id for p in self.paths]
+
+    def associate(self, centroids: ArrayLike, d_path: float) -> Association:
+        """Alg. 2 for a batch: every path whose nearest point is within ``d_path`` of a centroid.
+
+        Args:
+            centroids: ``(M, 2)`` metres.
+            d_path: association radius, metres (> 0).
+
+        Returns:
+            An :class:`Association` sorted by (det, path).
+        """
+        if not d_path > 0:
+            raise ValueError(f"d_path must be > 0, got {d_path!r}")
+        c = np.asarray(centroids, dtype=np.float64).reshape(-1, 2)
+        dets, paths, idxs, dists, arcs = [], [], [], [], []
+        for k, tree in enumerate(self._trees):
+            d, i = tree.query(c, k=1, distance_upper_bound=d_path)
+            ok = np.isfinite(d)
+            if ok.any():
+                sel = np.flatnonzero(ok)
+                dets.append(sel)
+                paths.append(np.full(len(sel), k))
+                idxs.append(i[ok])
+                dists.append(d[ok])
+                arcs.append(self.paths[k].arc[i[ok]])
+        if not dets:
+            e = np.zeros(0, dtype=np.int64)
+            return Association(e, e.copy(), e.copy(), np.zeros(0), np.zeros(0))
+        det = np.concatenate(dets).astype(np.int64)
+        path = np.concatenate(paths).astype(np.int64)
+        order = np.lexsort((path, det))
+        return Association(
+            det=det[order],
+            path=path[order],
+            index=np.concatenate(idxs).astype(np.int64)[order],
+            dist=np.concatenate(dists)[order],
+            arc=np.concatenate(arcs)[order],
+        )
+
+    # ---- persistence -------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """The versioned JSON document for this map."""
+        return {
+            "format": PATHS_FORMAT,
+            "version": PATHS_VERSION,
+            "spacing": self.spacing,
+            "paths": [{"id": p.id, "points": np.round(p.points, 4).tolist()} for p in self.paths],
+        }
+
+    def save(self, file: str | FilePath) -> None:
+        """Write all paths to one JSON file."""
+        FilePath(file).write_text(json.dumps(self.to_dict(), separators=(",", ":")))
+
+    @classmethod
+    def from_dict(cls, doc: Any, where: str = "<paths>") -> PathMap:
+        """Parse a document made by :meth:`to_dict`; errors name ``where`` and the problem."""
+        if not isinstance(doc, Mapping):
+            raise PathMapError(f"{where}: top level must be an object, got {type(doc).__name__}")
+        unknown = set(doc) - {"format", "version", "spacing", "paths"}
+        if unknown:
+            raise PathMapError(f"{where}: unknown keys {sorted(unknown)}")
+        if doc.get("format") != PATHS_FORMAT:
+            raise PathMapError(
+                f"{where}: 'format' must be {PATHS_FORMAT!r}, got {doc.get('format')!r}"
+            )
+        if doc.get("version") != PATHS_VERSION:
+            raise PathMapError(
+                f"{where}: unsupported 'version' {doc.get('version')!r} "
+                f"(this build reads {PATHS_VERSION})"
+            )
+        spacing = doc.get("spacing", 0.25)
+        if not isinstance(spacing, int | float) or isinstance(spacing, bool) or not spacing > 0:
+            raise PathMapError(f"{where}: 'spacing' must be a positive number, got {spacing!r}")
+        raw = doc.get("paths")
+        if not isinstance(raw, list):
+            raise PathMapError(f"{where}: 'paths' must be a list")
+        paths = []
+        for k, item in enumerate(raw):
+            if not isinstance(item, Mapping) or set(item) != {"id", "points"}:
+                raise PathMapError(f"{where}: paths[{k}] must be an object with 'id' and 'points'")
+            pid = item["id"]
+            if not isinstance(pid, str) or not pid:
+                raise PathMapError(f"{where}: paths[{k}].id must be a non-empty string")
+            try:
+                paths.append(RoutePath(pid, np.asarray(item["points"], dtype=np.float64)))
+            except (ValueError, TypeError) as exc:
+                raise PathMapError(f"{where}: paths[{k}] ({pid!r}): {exc}") from None
+        try:
+            return cls(paths, spacing=float(spacing))
+        except ValueError as exc:
+            raise PathMapError(f"{where}: {exc}") from None
+
+    @classmethod
+    def load(cls, file: str | FilePath) -> PathMap:
+        """Read a paths file; a missing or malformed file raises :class:`PathMapError`."""
+        try:
+            text = FilePath(file).read_text()
+        except OSError as exc:
+            raise PathMapError(f"{file}: cannot read paths file: {exc.strerror}") from None
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise PathMapError(f"{file}: not valid JSON: {exc}") from None
+        return cls.from_dict(doc, str(file))
+
+
+def _project_to_reference(ref: FloatArray, pts: FloatArray) -> FloatArray:
+    """Arc coordinate of each point on a densely sampled reference polyline."""
+    arc = cumulative_arc_length(ref)
+    _, i = cKDTree(ref).query(pts)
+    return np.asarray(arc[i], dtype=np.float64)
+
+
+def build_path(
+    path_id: str,
+    traversals: Sequence[ArrayLike],
+    spacing: float = 0.25,
+    smooth_m: float = 1.0,
+    extend_m: float = 15.0,
+) -> RoutePath:
+    """Alg. 1: fuse several traversals of one route into an evenly resampled path.
+
+    Each traversal is the time-ordered sequence of ground-plane centroids of a vehicle driving
+    the route once; runs may differ in speed, sampling rate, lateral offset, coverage and noise.
+    The points of all runs are ordered along the route by projection onto a reference curve
+    (the longest run, smoothed and extended along its end tangents so runs that were seen
+    further out still count), fused by averaging per arc-length bin, smoothed with a Gaussian of
+    ``smooth_m`` metres along the route, and resampled every ``spacing`` metres. Two passes: the
+    second projects onto the fused curve of the first.
+
+    Args:
+        path_id: stable name of the route.
+        traversals: each ``(M_i, 2)`` metres, in driving order, M_i >= 2.
+        spacing: output spacing along the route, metres.
+        smooth_m: smoothing scale along the route, metres (0 turns smoothing off).
+        extend_m: how far past the reference run's ends other runs may extend the path.
+
+    Returns:
+        The fused :class:`RoutePath`.
+    """
+    if not spacing > 0:
+        raise ValueError(f"spacing must be > 0, got {spacing!r}")
+    if smooth_m < 0:
+        raise ValueError(f"smooth_m must be >= 0, got {smooth_m!r}")
+    runs = [as_points(t, f"traversal {k} of {path_id!r}") for k, t in enumerate(traversals)]
+    runs = [r for r in runs if len(r) >= 2]
+    if not runs:
+        raise ValueError(f"path {path_id!r}: no traversal with >= 2 points")
+    lengths = [cumulative_arc_length(r)[-1] for r in runs]
+    ref = _smooth_run(runs[int(np.argmax(lengths))], spacing, smooth_m)
+    for _ in range(2):
+        ref = _fuse(ref, runs, spacing, smooth_m, extend_m)
+    return RoutePath(path_id, resample_polyline(ref, spacing))
+
+
+def _smooth_run(run: FloatArray, spacing: float, smooth_m: float) -> FloatArray:
+    return _smooth_curve(resample_polyline(run, spacing), smooth_m / spacing)
+
+
+def _smooth_curve(curve: FloatArray, sigma: float) -> FloatArray:
+    """Gaussian smoothing along a curve that keeps its endpoints and straight ends straight.
+
+    Padding by point reflection through each endpoint (2*p0 - p_k) instead of repeating it:
+    repeating would pull the ends inward by about half a sigma.
+    """
+    if sigma <= 0 or len(curve) < 4:
+        return curve
+    w = min(int(4 * sigma + 0.5), len(curve) - 1)
+    head = 2 * curve[0] - curve[1 : w + 1][::-1]
+    tail = 2 * curve[-1] - curve[-w - 1 : -1][::-1]
+    padded = np.vstack([head, curve, tail])
+    out = gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[w : w + len(curve)]
+    return np.asarray(out, dtype=np.float64)
+
+
+def _fuse(
+    ref: FloatArray, runs: Sequence[FloatArray], spacing: float, smooth_m: float, extend_m: float
+) -> FloatArray:
+    arc = cumulative_arc_length(ref)
+    margin = extend_m
+    ext = point_at_arc(ref, arc, np.arange(-margin, arc[-1] + margin + spacing / 2, spacing / 2))
+    ext_arc = cumulative_arc_length(ext) - margin
+    projected = []
+    for run in runs:
+        s = ext_arc[cKDTree(ext).query(run)[1]]
+        # A run is time-ordered: its arc coordinate never goes back (guards against loops).
+        s = np.maximum.accumulate(s)
+        first = np.concatenate([[True], np.diff(s) > 0])
+        if first.sum() >= 2:
+            projected.append((s[first], run[first]))
+    if not projected:
+        return ref
+    # Each run is interpolated onto one arc-length grid over its own coverage, then the runs
+    # are averaged point by point, so a run sampled densely counts no more than a sparse one.
+    lo = min(float(s[0]) for s, _ in projected)
+    hi = max(float(s[-1]) for s, _ in projected)
+    grid = np.arange(lo, hi + spacing / 2, spacing)
+    total = np.zeros((len(grid), 2))
+    count = np.zeros(len(grid))
+    for s, pts in projected:
+        inside = (grid >= s[0]) & (grid <= s[-1])
+        for d in range(2):
+            total[inside, d] += np.interp(grid[inside], s, pts[:, d])
+        count[inside] += 1
+    filled = count > 0
+    curve = total[filled] / count[filled, None]
+    curve = _smooth_curve(curve, smooth_m / spacing)
+    keep = np.concatenate([[True], np.any(np.diff(curve, axis=0) != 0, axis=1)])
+    return np.asarray(curve[keep], dtype=np.float64)

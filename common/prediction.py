@@ -1,0 +1,283 @@
+"""Future positions in path-index space (Alg. 4), vectorised over all tracks and paths.
+
+Every tick, each live track's position is associated with the paths within ``d_path``
+(Alg. 2) and the arc length along each of them is recorded in an :class:`AssociationHistory`.
+:class:`Predictor` then, for all tracks at once:
+
+1. downsamples the history to ``history_l`` samples taken every ``history_k`` ticks, newest
+   first (the paper's ``Downsample(H; L, K)``);
+2. keeps the paths associated in every retained sample (the consistent set); when that is empty
+   (the vehicle just entered a path absent from its older history) it falls back to the newest
+   sample's paths instead of predicting nothing;
+3. estimates speed along each path in m/s, as the least-squares slope of arc length over capture
+   time (the paper averages index steps; index speed per frame fluctuates on turns and with
+   frame timing);
+4. places ``n_future`` points at fixed time steps ``horizon_s * n / n_future`` ahead.
+
+Intended differences from :func:`common.reference.predict_reference`: m/s and seconds instead of
+index steps per history step; a hypothesis on which the vehicle moves backwards faster than
+``reverse_tol`` m/s is dropped (it is the opposite lane of a two-way road; vehicles here do not
+reverse), and small negative speeds are clamped to 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from common.paths import Association, PathMap
+
+__all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class PredictionConfig:
+    """Association and prediction settings (paper symbols in brackets).
+
+    Attributes:
+        d_path: association radius [D_path], metres.
+        history_l: retained history samples [L].
+        history_k: ticks between retained samples [K].
+        horizon_s: prediction horizon [T], seconds.
+        n_future: future points per hypothesis [N].
+        reverse_tol: a hypothesis whose speed is below ``-reverse_tol`` m/s is dropped.
+    """
+
+    d_path: float = 2.5
+    history_l: int = 5
+    history_k: int = 2
+    horizon_s: float = 3.0
+    n_future: int = 30
+    reverse_tol: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.d_path > 0:
+            raise ValueError(f"d_path must be > 0, got {self.d_path!r}")
+        if self.history_l < 1 or self.history_k < 1:
+            raise ValueError(
+                f"history_l and history_k must be >= 1, got {self.history_l!r}, {self.history_k!r}"
+            )
+        if not self.horizon_s > 0:
+            raise ValueError(f"horizon_s must be > 0, got {self.horizon_s!r}")
+        if self.n_future < 2:
+            raise ValueError(f"n_future must be >= 2, got {self.n_future!r}")
+        if self.reverse_tol < 0:
+            raise ValueError(f"reverse_tol must be >= 0, got {self.reverse_tol!r}")
+
+    @property
+    def span(self) -> int:
+        """History ticks the downsampled window covers."""
+        return (self.history_l - 1) * self.history_k + 1
+
+    def future_times(self) -> FloatArray:
+        """``(n_future,)`` seconds ahead of now."""
+        return self.horizon_s * np.arange(1, self.n_future + 1) / self.n_future
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """Path hypotheses of all vehicles at one tick, struct of arrays over H hypotheses.
+
+    Attributes:
+        owner: ``(H,) int64`` track id, grouped (all hypotheses of a track are adjacent).
+        path: ``(H,) int64`` index into ``path_ids``.
+        index: ``(H,) int64`` nearest path point now.
+        s: ``(H,) float64`` arc length along the path now, metres.
+        speed: ``(H,) float64`` m/s along the path.
+        future: ``(H, N, 2) float64`` predicted positions, metres.
+        times: ``(N,) float64`` seconds ahead for each future point.
+        path_ids: names of the paths.
+    """
+
+    owner: IntArray
+    path: IntArray
+    index: IntArray
+    s: FloatArray
+    speed: FloatArray
+    future: FloatArray
+    times: FloatArray
+    path_ids: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        h, n = len(self.owner), len(self.times)
+        for name, shape in (
+            ("path", (h,)),
+            ("index", (h,)),
+            ("s", (h,)),
+            ("speed", (h,)),
+            ("future", (h, n, 2)),
+        ):
+            got = np.shape(getattr(self, name))
+            if got != shape:
+                raise ValueError(f"Predictions.{name} has shape {got}, expected {shape}")
+        if h:
+            change = np.flatnonzero(np.diff(self.owner) != 0) + 1
+            starts = np.concatenate([[0], change])
+            if len(np.unique(self.owner)) != len(starts):
+                raise ValueError("Predictions.owner must list each track's hypotheses together")
+
+    def __len__(self) -> int:
+        return len(self.owner)
+
+    @classmethod
+    def empty(cls, times: FloatArray, path_ids: Sequence[str]) -> Predictions:
+        """No hypotheses."""
+        z = np.zeros(0, dtype=np.int64)
+        return cls(
+            z,
+            z.copy(),
+            z.copy(),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros((0, len(times), 2)),
+            times,
+            tuple(path_ids),
+        )
+
+    def by_track(self) -> dict[int, list[int]]:
+        """Hypothesis rows of each track id."""
+        out: dict[int, list[int]] = {}
+        for row, tid in enumerate(self.owner.tolist()):
+            out.setdefault(int(tid), []).append(row)
+        return out
+
+
+class AssociationHistory:
+    """Ring buffer of per-track arc lengths along every path, one slot per tick.
+
+    ``s[row, slot, path]`` is the arc length of the track's association with that path at that
+    tick, NaN where not associated; ``index`` holds the path point index (-1 where none).
+    """
+
+    def __init__(self, n_paths: int, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        self.n_paths = n_paths
+        self.capacity = capacity
+        self.t = np.full(capacity, np.nan)
+        self.s = np.full((0, capacity, n_paths), np.nan)
+        self.index = np.full((0, capacity, n_paths), -1, dtype=np.int64)
+        self.ids = np.zeros(0, dtype=np.int64)
+        self.head = -1  # slot of the newest tick
+        self.ticks = 0
+
+    def record(self, t: float, track_ids: ArrayLike, assoc: Association) -> None:
+        """Store one tick: ``assoc.det`` indexes ``track_ids``; tracks not listed are dropped."""
+        ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+        pos = {int(v): k for k, v in enumerate(self.ids)}
+        rows = np.array([pos.get(int(v), -1) for v in ids], dtype=np.int64)
+        s = np.full((len(ids), self.capacity, self.n_paths), np.nan)
+        index = np.full((len(ids), self.capacity, self.n_paths), -1, dtype=np.int64)
+        old = rows >= 0
+        s[old] = self.s[rows[old]]
+        index[old] = self.index[rows[old]]
+        self.head = (self.head + 1) % self.capacity
+        self.ticks += 1
+        self.t[self.head] = t
+        s[:, self.head, :] = np.nan
+        index[:, self.head, :] = -1
+        s[assoc.det, self.head, assoc.path] = assoc.arc
+        index[assoc.det, self.head, assoc.path] = assoc.index
+        self.s, self.index, self.ids = s, index, ids
+
+    def retained_slots(self, l_samples: int, k_stride: int) -> IntArray:
+        """Slots of the downsampled history, newest first (fewer while the buffer fills)."""
+        n = min(l_samples, (min(self.ticks, self.capacity) - 1) // k_stride + 1)
+        return np.asarray((self.head - k_stride * np.arange(n)) % self.capacity, dtype=np.int64)
+
+
+class Predictor:
+    """Association (Alg. 2) + history + prediction (Alg. 4) for all tracks of a site."""
+
+    def __init__(self, path_map: PathMap, config: PredictionConfig | None = None) -> None:
+        self.path_map = path_map
+        self.config = config or PredictionConfig()
+        self.history = AssociationHistory(len(path_map), self.config.span)
+        self._times = self.config.future_times()
+
+    def predict(
+        self, t: float, track_ids: ArrayLike, xy: ArrayLike, velocity: ArrayLike | None = None
+    ) -> Predictions:
+        """Associate the tracks' current positions, record them, and predict their futures.
+
+        Args:
+            t: tick time, seconds.
+            track_ids: ``(V,)`` ids of the live tracks to predict.
+            xy: ``(V, 2)`` their positions, metres.
+            velocity: ``(V, 2)`` m/s, used where the history is too short for a slope.
+
+        Returns:
+            :class:`Predictions` for every track that has at least one hypothesis.
+        """
+        cfg = self.config
+        ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+        pos = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        vel = (
+            np.zeros_like(pos)
+            if velocity is None
+            else np.asarray(velocity, dtype=np.float64).reshape(-1, 2)
+        )
+        assoc = self.path_map.associate(pos, cfg.d_path)
+        hist = self.history
+        hist.record(t, ids, assoc)
+        if not len(ids) or not len(self.path_map):
+            return Predictions.empty(self._times, self.path_map.ids)
+
+        slots = hist.retained_slots(cfg.history_l, cfg.history_k)
+        s_ret = hist.s[:, slots, :]  # (V, L, P)
+        seen = ~np.isnan(s_ret)
+        newest = seen[:, 0, :]
+        # A track younger than the window has NaN rows at the start: only its own samples count.
+        alive = np.any(seen, axis=2)  # (V, L) samples where the track had any association
+        alive[:, 0] = True
+        consistent = np.all(seen | ~alive[:, :, None], axis=1) & newest
+        empty = ~consistent.any(axis=1)
+        mask = np.where(empty[:, None], newest, consistent)  # (V, P)
+
+        # Least-squares slope of arc length over time, per (track, path).
+        tt = (hist.t[slots] - t)[None, :, None]
+        w = seen.astype(np.float64)
+        sw = w.sum(axis=1)
+        s0 = np.where(seen, s_ret, 0.0)
+        tm = (w * tt).sum(axis=1) / np.maximum(sw, 1)
+        sm = (w * s0).sum(axis=1) / np.maximum(sw, 1)
+        dt_ = np.where(seen, tt - tm[:, None, :], 0.0)
+        num = (dt_ * (s0 - sm[:, None, :])).sum(axis=1)
+        den = (dt_**2).sum(axis=1)
+        slope = np.where(den > 1e-9, num / np.where(den > 1e-9, den, 1.0), np.nan)
+
+        rows, paths = np.nonzero(mask)
+        s_now = s_ret[rows, 0, paths]
+        speed = slope[rows, paths]
+        short = np.isnan(speed)
+        if short.any():
+            # Too little history: project the tracker's velocity on the path direction.
+            for p in np.unique(paths[short]):
+                sel = short & (paths == p)
+                tan = self.path_map.paths[p].tangent(s_now[sel])
+                speed[sel] = np.einsum("ij,ij->i", vel[rows[sel]], tan)
+        ok = speed >= -cfg.reverse_tol
+        rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
+
+        future = np.empty((len(rows), len(self._times), 2))
+        s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
+        for p in np.unique(paths):
+            sel = paths == p
+            future[sel] = self.path_map.paths[p].at(s_fut[sel])
+        index = hist.index[rows, hist.head, paths]
+        return Predictions(
+            owner=ids[rows],
+            path=paths.astype(np.int64),
+            index=index,
+            s=s_now,
+            speed=speed,
+            future=future,
+            times=self._times,
+            path_ids=tuple(self.path_map.ids),
+        )

@@ -1,0 +1,229 @@
+"""The paper's Algorithms 2-5 as literally written, for equivalence tests and benchmarks.
+
+Kept deliberately close to the pseudocode: per-centroid loops, uniform probability, greedy
+nearest-centroid tracking with ID recycling, index-space velocity per history step, a K-D tree
+built for every second trajectory inside the pair loop. The only changes are units (metres, not
+pixels) and that the meeting point is not rounded (rounding snapped it to a pixel). Nothing in
+the pipeline uses this module; :mod:`common.paths`, :mod:`common.tracking`,
+:mod:`common.prediction` and :mod:`common.collision` are the shipped versions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from itertools import combinations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import KDTree
+
+from common.collision import CollisionRisk
+
+__all__ = [
+    "ReferenceTracker",
+    "associate_linear",
+    "associate_reference",
+    "build_reference_trees",
+    "collision_reference",
+    "downsample_reference",
+    "predict_reference",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def build_reference_trees(paths: Mapping[str, ArrayLike]) -> list[tuple[str, KDTree, FloatArray]]:
+    """Alg. 2, lines 1-5: a K-D tree for every non-empty path."""
+    out = []
+    for p, pts in paths.items():
+        r = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        if len(r) > 0:
+            out.append((p, KDTree(r), r))
+    return out
+
+
+def associate_reference(
+    trees: Sequence[tuple[str, KDTree, FloatArray]], c: ArrayLike, d_path: float
+) -> list[tuple[str, int]]:
+    """Alg. 2, lines 6-11: ``(p, i_p)`` for every path whose nearest point is within ``d_path``."""
+    out = []
+    for p, tree, _ in trees:
+        d_p, i_p = tree.query(np.asarray(c, dtype=np.float64))
+        if d_p <= d_path:
+            out.append((p, int(i_p)))
+    return out
+
+
+def associate_linear(
+    trees: Sequence[tuple[str, KDTree, FloatArray]], c: ArrayLike, d_path: float
+) -> list[tuple[str, int]]:
+    """Alg. 2 by exhaustive search (the O(N) baseline the paper compares the K-D tree with)."""
+    q = np.asarray(c, dtype=np.float64)
+    out = []
+    for p, _, r in trees:
+        d = np.hypot(r[:, 0] - q[0], r[:, 1] - q[1])
+        i_p = int(np.argmin(d))
+        if d[i_p] <= d_path:
+            out.append((p, i_p))
+    return out
+
+
+class ReferenceTracker:
+    """Alg. 3: greedy nearest-centroid ID assignment with recycled IDs."""
+
+    def __init__(self, d_trk: float) -> None:
+        self.d_trk = d_trk
+        self.active: dict[int, FloatArray] = {}
+        self.tracks: dict[int, list[FloatArray]] = {}
+        self.unused: list[int] = []
+        self._next = 1
+
+    def step(self, centroids: ArrayLike) -> dict[int, FloatArray]:
+        """One frame; returns the active tracks ``{id: last centroid}``."""
+        matched: set[int] = set()
+        for c in np.asarray(centroids, dtype=np.float64).reshape(-1, 2):
+            best, d_best = None, np.inf
+            for v, cv in self.active.items():
+                d = float(np.hypot(*(c - cv)))
+                if d < d_best:
+                    best, d_best = v, d
+            if best is not None and d_best <= self.d_trk:
+                self.active[best] = c
+                self.tracks[best].append(c)
+                matched.add(best)
+            else:
+                if self.unused:
+                    self.unused.sort()
+                    v_new = self.unused.pop(0)
+                else:
+                    v_new = self._next
+                    self._next += 1
+                self.tracks[v_new] = [c]
+                self.active[v_new] = c
+                matched.add(v_new)
+        for v in [v for v in self.active if v not in matched]:
+            del self.active[v]
+            self.unused.append(v)
+        return dict(self.active)
+
+
+def downsample_reference(
+    history: Sequence[Mapping[str, int]], l_samples: int, k_stride: int
+) -> list[Mapping[str, int]]:
+    """``Downsample(H; L, K)``: ``L`` samples every ``K`` steps, newest first (``A^(1)``)."""
+    newest_first = list(history)[::-1]
+    return newest_first[::k_stride][:l_samples]
+
+
+def _index_to_point(r: FloatArray, i_hat: float) -> FloatArray:
+    n_p = len(r)
+    if 0 <= i_hat <= n_p - 1:
+        point = r[int(round(i_hat))]
+    elif n_p < 2:
+        point = r[0]
+    elif i_hat > n_p - 1:
+        point = r[-1] + (i_hat - (n_p - 1)) * (r[-1] - r[-2])
+    else:
+        point = r[0] + i_hat * (r[1] - r[0])
+    return np.asarray(point, dtype=np.float64)
+
+
+def predict_reference(
+    history: Sequence[Mapping[str, int]],
+    paths: Mapping[str, ArrayLike],
+    l_samples: int,
+    k_stride: int,
+    n_future: int,
+) -> dict[str, FloatArray]:
+    """Alg. 4: future points per consistent path, in path-index space.
+
+    Args:
+        history: per frame, oldest first, ``{path id: associated index}`` (Alg. 2's output).
+        paths: ``{path id: (N_p, 2) points}``.
+        l_samples, k_stride: the downsampling parameters ``L`` and ``K``.
+        n_future: the number of future points ``N``.
+
+    Returns:
+        ``{path id: (n_future, 2)}`` for each path in the consistent set.
+    """
+    h = downsample_reference(history, l_samples, k_stride)
+    if not h:
+        return {}
+    consistent = set(h[0])
+    for a_k in h:
+        consistent &= set(a_k)
+    out: dict[str, FloatArray] = {}
+    for p in sorted(consistent):
+        idx = [a_k[p] for a_k in h]
+        deltas = [idx[k - 1] - idx[k] for k in range(1, len(idx))]
+        v_p = float(np.mean(deltas)) if deltas else 0.0
+        i_last = idx[0]
+        r = np.asarray(paths[p], dtype=np.float64)
+        out[p] = np.array([_index_to_point(r, i_last + n * v_p) for n in range(1, n_future + 1)])
+    return out
+
+
+def collision_reference(
+    futures: Mapping[int, Mapping[str, ArrayLike]], d: float, dt: float, horizon_s: float
+) -> list[CollisionRisk]:
+    """Alg. 5 exactly as written: uniform ``N_col / N_comb`` over path combinations.
+
+    Args:
+        futures: ``{vehicle: {path: (M, 2) predicted points}}``.
+        d: spatial threshold, metres.
+        dt: temporal tolerance, seconds.
+        horizon_s: the horizon ``T`` the ``M`` points are spread over.
+
+    Returns:
+        The collision summary ``S`` as :class:`CollisionRisk`, ids sorted.
+    """
+    y = {
+        v: {p: np.asarray(r, dtype=np.float64).reshape(-1, 2) for p, r in hyp.items()}
+        for v, hyp in futures.items()
+    }
+    y = {v: {p: r for p, r in hyp.items() if len(r) > 0} for v, hyp in y.items()}
+    vehicles = [v for v in sorted(y) if y[v]]
+    summary = []
+    for v1, v2 in combinations(vehicles, 2):
+        p1s, p2s = list(y[v1]), list(y[v2])
+        n_comb = len(p1s) * len(p2s)
+        n_col = 0
+        ex: tuple[str, str, float, FloatArray] | None = None
+        for p1 in p1s:
+            r1 = y[v1][p1]
+            m1 = len(r1)
+            if m1 < 2:
+                continue
+            g1 = [((k / (m1 - 1)) * horizon_s, r1[k]) for k in range(m1)]
+            for p2 in p2s:
+                r2 = y[v2][p2]
+                m2 = len(r2)
+                if m2 < 2:
+                    continue
+                g2 = [((k / (m2 - 1)) * horizon_s, r2[k]) for k in range(m2)]
+                k2 = KDTree(r2)
+                c = 0
+                for t1, x1 in g1:
+                    for ell in k2.query_ball_point(x1, d):
+                        t2, x2 = g2[ell]
+                        if abs(t1 - t2) <= dt:
+                            c = 1
+                            if ex is None:
+                                ex = (p1, p2, (t1 + t2) / 2, (x1 + x2) / 2)
+                            break
+                    if c == 1:
+                        break
+                n_col += c
+        if n_col > 0 and ex is not None:
+            summary.append(
+                CollisionRisk(
+                    ids=(v1, v2),
+                    p=n_col / n_comb,
+                    n_comb=n_comb,
+                    n_col=n_col,
+                    paths=(ex[0], ex[1]),
+                    at=(float(ex[3][0]), float(ex[3][1])),
+                    in_s=float(ex[2]),
+                )
+            )
+    return summary

@@ -1,0 +1,374 @@
+"""Site configuration: cameras and their calibration, zones, the paths file, thresholds.
+
+A site file is YAML. Every key is checked: an unknown key, a wrong type or an out-of-range value
+raises :class:`SiteConfigError` naming the file and the key path (``cameras[2].pose.pitch_deg``).
+Every field has a default, a description and bounds, declared once on the dataclasses below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar, Union, get_args, get_origin, get_type_hints
+
+import numpy as np
+import yaml
+from numpy.typing import ArrayLike, NDArray
+
+from common.collision import CollisionConfig
+from common.geometry import PinholeCamera
+from common.prediction import PredictionConfig
+from common.tracking import TrackerConfig
+
+__all__ = [
+    "CameraConfig",
+    "CameraPose",
+    "Intrinsics",
+    "SiteConfig",
+    "SiteConfigError",
+    "Thresholds",
+    "ZoneConfig",
+]
+
+FloatArray = NDArray[np.float64]
+C = TypeVar("C")
+
+
+class SiteConfigError(ValueError):
+    """A site file that cannot be used; the message names the file and the key."""
+
+
+def _f(
+    default: Any,
+    description: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+) -> Any:
+    meta = {"description": description, "lo": lo, "hi": hi, "lo_open": lo_open}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Algorithm thresholds, metres and seconds (paper symbols in brackets)."""
+
+    d_path: float = _f(2.5, "path association radius [D_path], m", 0, 50, lo_open=True)
+    d_trk: float = _f(3.0, "tracking gate [D_trk], m", 0, 50, lo_open=True)
+    d: float = _f(2.0, "collision distance [D], m", 0, 50, lo_open=True)
+    dt: float = _f(0.3, "collision time tolerance [dt], s", 0, 10)
+    horizon_s: float = _f(3.0, "prediction horizon [T], s", 0, 30, lo_open=True)
+    n_future: int = _f(30, "future points per hypothesis [N]", 2, 1000)
+    history_l: int = _f(5, "retained history samples [L]", 1, 100)
+    history_k: int = _f(2, "ticks between retained samples [K]", 1, 100)
+    alarm_p: float = _f(0.5, "probability at which a risk is an alarm", 0, 1)
+    max_missed_s: float = _f(0.5, "how long a track coasts without detections, s", 0, 10)
+    min_hits: int = _f(3, "detections before a track is confirmed", 1, 50)
+
+    def tracker(self) -> TrackerConfig:
+        """Settings for :class:`common.tracking.Tracker`."""
+        return TrackerConfig(
+            d_trk=self.d_trk, max_missed_s=self.max_missed_s, min_hits=self.min_hits
+        )
+
+    def prediction(self) -> PredictionConfig:
+        """Settings for :class:`common.prediction.Predictor`."""
+        return PredictionConfig(
+            d_path=self.d_path,
+            history_l=self.history_l,
+            history_k=self.history_k,
+            horizon_s=self.horizon_s,
+            n_future=self.n_future,
+        )
+
+    def collision(self) -> CollisionConfig:
+        """Settings for :func:`common.collision.assess_collisions`."""
+        return CollisionConfig(d=self.d, dt=self.dt)
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels."""
+
+    fx: float = _f(1000.0, "focal length x, px", 0, 1e6, lo_open=True)
+    fy: float = _f(1000.0, "focal length y, px", 0, 1e6, lo_open=True)
+    cx: float = _f(640.0, "principal point x, px", -1e5, 1e5)
+    cy: float = _f(360.0, "principal point y, px", -1e5, 1e5)
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Camera centre and orientation in the site frame."""
+
+    position: list[float] = _f([0.0, 0.0, 10.0], "camera centre [x, y, z], m")
+    yaw_deg: float = _f(0.0, "optical axis heading, degrees CCW from +x", -360, 360)
+    pitch_deg: float = _f(45.0, "tilt below the horizon, degrees", 0, 90, lo_open=True)
+    roll_deg: float = _f(0.0, "roll about the optical axis, degrees", -180, 180)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """One camera: either ``homography`` (image px -> ground m) or ``intrinsics`` + ``pose``."""
+
+    id: str = _f("", "camera id, unique in the site")
+    source: str = _f("", "video file, RTSP URL or device index")
+    image_size: list[int] = _f([1280, 720], "[width, height] in pixels")
+    homography: list[list[float]] | None = _f(None, "3x3 image->ground homography")
+    intrinsics: Intrinsics | None = _f(None, "pinhole intrinsics")
+    pose: CameraPose | None = _f(None, "camera pose")
+
+    def model(self) -> PinholeCamera | None:
+        """The pinhole model, when intrinsics and pose are given."""
+        if self.intrinsics is None or self.pose is None:
+            return None
+        i, p = self.intrinsics, self.pose
+        return PinholeCamera(
+            fx=i.fx,
+            fy=i.fy,
+            cx=i.cx,
+            cy=i.cy,
+            position=(p.position[0], p.position[1], p.position[2]),
+            yaw_deg=p.yaw_deg,
+            pitch_deg=p.pitch_deg,
+            roll_deg=p.roll_deg,
+            width=self.image_size[0],
+            height=self.image_size[1],
+        )
+
+    def image_to_world(self) -> FloatArray:
+        """3x3 homography from pixels to ground-plane metres."""
+        if self.homography is not None:
+            return np.asarray(self.homography, dtype=np.float64)
+        model = self.model()
+        assert model is not None  # guaranteed by the site validators
+        return model.image_to_world()
+
+
+@dataclass(frozen=True)
+class ZoneConfig:
+    """A named ground-plane region; collisions are published per zone."""
+
+    id: str = _f("", "zone id, unique in the site")
+    polygon: list[list[float]] = _f([], "[[x, y], ...] metres, >= 3 vertices")
+
+    def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
+        """Point-in-polygon (even-odd rule) for ``(M, 2)`` points."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        poly = np.asarray(self.polygon, dtype=np.float64)
+        x, y = pts[:, 0:1], pts[:, 1:2]
+        x1, y1 = poly[:, 0], poly[:, 1]
+        x2, y2 = np.roll(x1, -1), np.roll(y1, -1)
+        crosses = (y1 > y) != (y2 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xi = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+        inside = np.sum(crosses & (x < xi), axis=1) % 2 == 1
+        return np.asarray(inside, dtype=bool)
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    """A whole site."""
+
+    site: str = _f("default", "site name, used in the Zenoh key space")
+    paths: str = _f("paths.json", "paths file, relative to the site file")
+    cameras: list[CameraConfig] = _f([], "cameras")
+    zones: list[ZoneConfig] = _f([], "zones")
+    thresholds: Thresholds = field(
+        default_factory=Thresholds, metadata={"description": "algorithm thresholds"}
+    )
+    base_dir: Path = field(default=Path("."), compare=False, metadata={"internal": True})
+
+    @property
+    def paths_file(self) -> Path:
+        """The paths file, resolved against the site file's folder."""
+        return self.base_dir / self.paths
+
+    def camera(self, cam_id: str) -> CameraConfig:
+        """The camera with this id, or ``KeyError``."""
+        for cam in self.cameras:
+            if cam.id == cam_id:
+                return cam
+        raise KeyError(cam_id)
+
+    def zone_of(self, xy: ArrayLike, default: str = "site") -> str:
+        """Id of the first zone containing the point, else ``default``."""
+        for z in self.zones:
+            if z.contains(xy)[0]:
+                return z.id
+        return default
+
+    @classmethod
+    def from_dict(cls, doc: Any, where: str = "<site>", base_dir: Path | None = None) -> SiteConfig:
+        """Parse and validate; errors name ``where`` and the key."""
+        site = _parse(cls, doc, where, "")
+        for check in _SITE_CHECKS:
+            check(site, where)
+        return dataclasses.replace(site, base_dir=base_dir or Path("."))
+
+    @classmethod
+    def load(cls, file: str | Path) -> SiteConfig:
+        """Read a site YAML file."""
+        path = Path(file)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise SiteConfigError(f"{path}: cannot read site file: {exc.strerror}") from None
+        try:
+            doc = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise SiteConfigError(f"{path}: not valid YAML: {exc}") from None
+        return cls.from_dict(doc, str(path), path.parent)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for YAML, omitting unset calibration."""
+        out: dict[str, Any] = _unparse(self)
+        return out
+
+    def save(self, file: str | Path) -> None:
+        """Write the site as YAML."""
+        Path(file).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+
+# ---- generic strict parser over the dataclasses above ------------------------------------------
+
+
+def _err(where: str, key: str, problem: str) -> SiteConfigError:
+    return SiteConfigError(f"{where}: {key or '<top level>'}: {problem}")
+
+
+def _parse(cls: type[C], doc: Any, where: str, key: str) -> C:
+    if doc is None:
+        doc = {}
+    if not isinstance(doc, Mapping):
+        raise _err(where, key, f"must be a mapping, got {type(doc).__name__}")
+    hints = get_type_hints(cls)
+    all_fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+    fields = {f.name: f for f in all_fields if not f.metadata.get("internal")}
+    unknown = [k for k in doc if k not in fields]
+    if unknown:
+        raise _err(
+            where,
+            f"{key}.{unknown[0]}" if key else str(unknown[0]),
+            f"unknown key (known: {', '.join(fields)})",
+        )
+    values = {}
+    for name, value in doc.items():
+        sub = f"{key}.{name}" if key else name
+        values[name] = _value(hints[name], value, where, sub, fields[name].metadata)
+    return cls(**values)
+
+
+def _value(tp: Any, v: Any, where: str, key: str, meta: Mapping[str, Any]) -> Any:
+    origin = get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if v is None:
+            return None
+        return _value(args[0], v, where, key, meta)
+    if dataclasses.is_dataclass(tp):
+        return _parse(tp, v, where, key)  # type: ignore[arg-type]
+    if origin is list:
+        if not isinstance(v, list):
+            raise _err(where, key, f"must be a list, got {type(v).__name__}")
+        (inner,) = get_args(tp)
+        return [_value(inner, x, where, f"{key}[{k}]", {}) for k, x in enumerate(v)]
+    if tp is str:
+        if not isinstance(v, str | int) or isinstance(v, bool):
+            raise _err(where, key, f"must be a string, got {type(v).__name__}")
+        return str(v)
+    if tp in (int, float):
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or (tp is int and not isinstance(v, int))
+        ):
+            raise _err(
+                where, key, f"must be {'an integer' if tp is int else 'a number'}, got {v!r}"
+            )
+        if not np.isfinite(v):
+            raise _err(where, key, f"must be finite, got {v!r}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if lo is not None and (v < lo or (meta.get("lo_open") and v == lo)):
+            raise _err(
+                where, key, f"must be {'>' if meta.get('lo_open') else '>='} {lo}, got {v!r}"
+            )
+        if hi is not None and v > hi:
+            raise _err(where, key, f"must be <= {hi}, got {v!r}")
+        return tp(v)
+    raise TypeError(f"unsupported config type {tp!r}")  # pragma: no cover
+
+
+def _unparse(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        out = {}
+        for f in dataclasses.fields(obj):
+            if f.metadata.get("internal"):
+                continue
+            v = getattr(obj, f.name)
+            if v is not None:
+                out[f.name] = _unparse(v)
+        return out
+    if isinstance(obj, list | tuple):
+        return [_unparse(x) for x in obj]
+    return obj
+
+
+# ---- cross-field checks, one small named validator each -----------------------------------------
+
+
+def _unique_camera_ids(site: SiteConfig, where: str) -> None:
+    ids = [c.id for c in site.cameras]
+    for k, cid in enumerate(ids):
+        if not cid:
+            raise _err(where, f"cameras[{k}].id", "must be set")
+        if cid in ids[:k]:
+            raise _err(where, f"cameras[{k}].id", f"duplicate camera id {cid!r}")
+
+
+def _camera_calibration(site: SiteConfig, where: str) -> None:
+    for k, cam in enumerate(site.cameras):
+        has_h = cam.homography is not None
+        has_model = cam.intrinsics is not None and cam.pose is not None
+        if has_h == has_model:
+            raise _err(
+                where, f"cameras[{k}]", "give either 'homography' or both 'intrinsics' and 'pose'"
+            )
+        if has_h:
+            h = np.asarray(cam.homography, dtype=np.float64) if _is_3x3(cam.homography) else None
+            if h is None:
+                raise _err(where, f"cameras[{k}].homography", "must be a 3x3 list of numbers")
+            if abs(np.linalg.det(h)) < 1e-12:
+                raise _err(where, f"cameras[{k}].homography", "is singular")
+        if cam.pose is not None and len(cam.pose.position) != 3:
+            raise _err(where, f"cameras[{k}].pose.position", "must be [x, y, z]")
+        if len(cam.image_size) != 2 or min(cam.image_size) < 1:
+            raise _err(where, f"cameras[{k}].image_size", "must be [width, height], both >= 1")
+
+
+def _is_3x3(h: Any) -> bool:
+    return (
+        isinstance(h, list) and len(h) == 3 and all(isinstance(r, list) and len(r) == 3 for r in h)
+    )
+
+
+def _zones_valid(site: SiteConfig, where: str) -> None:
+    seen: set[str] = set()
+    for k, z in enumerate(site.zones):
+        if not z.id or z.id in seen:
+            raise _err(where, f"zones[{k}].id", f"must be set and unique, got {z.id!r}")
+        seen.add(z.id)
+        if len(z.polygon) < 3 or any(len(p) != 2 for p in z.polygon):
+            raise _err(where, f"zones[{k}].polygon", "must hold >= 3 [x, y] vertices")
+
+
+def _site_name(site: SiteConfig, where: str) -> None:
+    if not site.site or any(c in site.site for c in "/*$?# "):
+        raise _err(where, "site", f"must be a non-empty key-safe name, got {site.site!r}")
+
+
+_SITE_CHECKS = (_site_name, _unique_camera_ids, _camera_calibration, _zones_valid)

@@ -1,0 +1,266 @@
+"""Multi-object tracking of ground-plane centroids (the improved Alg. 3 we ship by default).
+
+Differences from the paper's greedy tracker (kept as written in :mod:`common.reference`):
+
+* global assignment (Hungarian, :func:`scipy.optimize.linear_sum_assignment`) with a gate of
+  ``d_trk`` metres, so two detections never claim the same track;
+* a constant-velocity Kalman filter per track (batched over all tracks), so a track coasts
+  through missed frames for up to ``max_missed_s`` without changing its ID;
+* IDs are never reused (a recycled ID would splice two vehicles' histories together);
+* a track is confirmed only after ``min_hits`` hits, and a tentative track that misses a frame
+  is dropped, so one false detection spawns nothing;
+* per-track history is bounded (``history_len``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import linear_sum_assignment
+
+__all__ = ["Track", "Tracker", "TrackerConfig", "TrackSnapshot"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+_H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker settings.
+
+    Attributes:
+        d_trk: association gate, metres between predicted position and detection.
+        max_missed_s: how long a confirmed track coasts without detections, seconds.
+        min_hits: hits before a track is confirmed (reported).
+        history_len: positions kept per track.
+        accel_sigma: process noise, m/s^2 (how hard vehicles may accelerate or turn).
+        meas_sigma: measurement noise, metres.
+        init_speed_sigma: spread of a new track's unknown velocity, m/s.
+    """
+
+    d_trk: float = 3.0
+    max_missed_s: float = 0.5
+    min_hits: int = 3
+    history_len: int = 64
+    accel_sigma: float = 3.0
+    meas_sigma: float = 0.3
+    init_speed_sigma: float = 8.0
+
+    def __post_init__(self) -> None:
+        for name in ("d_trk", "accel_sigma", "meas_sigma", "init_speed_sigma"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        if self.max_missed_s < 0:
+            raise ValueError(f"max_missed_s must be >= 0, got {self.max_missed_s!r}")
+        if self.min_hits < 1:
+            raise ValueError(f"min_hits must be >= 1, got {self.min_hits!r}")
+        if self.history_len < 2:
+            raise ValueError(f"history_len must be >= 2, got {self.history_len!r}")
+
+
+@dataclass(frozen=True)
+class Track:
+    """One vehicle's track as reported to the rest of the pipeline."""
+
+    id: int
+    xy: tuple[float, float]
+    velocity: tuple[float, float]
+    t_last: float
+    hits: int
+    confirmed: bool
+    history: tuple[tuple[float, float, float], ...] = field(default_factory=tuple)
+
+    @property
+    def speed(self) -> float:
+        """m/s."""
+        return float(np.hypot(*self.velocity))
+
+    @property
+    def heading(self) -> float:
+        """Direction of motion, radians counter-clockwise from +x."""
+        return float(np.arctan2(self.velocity[1], self.velocity[0]))
+
+
+@dataclass(frozen=True)
+class TrackSnapshot:
+    """All live tracks after an update, struct of arrays.
+
+    Attributes:
+        ids: ``(T,) int64``.
+        xy: ``(T, 2) float64`` filtered positions, metres.
+        velocity: ``(T, 2) float64`` m/s.
+        confirmed: ``(T,) bool``.
+        det: ``(T,) int64`` index of the detection that updated the track this frame, -1 if none.
+    """
+
+    ids: IntArray
+    xy: FloatArray
+    velocity: FloatArray
+    confirmed: NDArray[np.bool_]
+    det: IntArray
+
+    def __post_init__(self) -> None:
+        n = len(self.ids)
+        for name, shape in (
+            ("xy", (n, 2)),
+            ("velocity", (n, 2)),
+            ("confirmed", (n,)),
+            ("det", (n,)),
+        ):
+            got = np.shape(getattr(self, name))
+            if got != shape:
+                raise ValueError(f"TrackSnapshot.{name} has shape {got}, expected {shape}")
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+class Tracker:
+    """Kalman + Hungarian tracker over ground-plane centroids; call :meth:`update` per frame."""
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self._x = np.zeros((0, 4))
+        self._p = np.zeros((0, 4, 4))
+        self._ids = np.zeros(0, dtype=np.int64)
+        self._hits = np.zeros(0, dtype=np.int64)
+        self._t_hit = np.zeros(0)
+        self._history: dict[int, deque[tuple[float, float, float]]] = {}
+        self._next_id = 1
+        self._t: float | None = None
+
+    @property
+    def time(self) -> float | None:
+        """Time of the last update, seconds."""
+        return self._t
+
+    def update(self, t: float, centroids: ArrayLike) -> TrackSnapshot:
+        """Advance all tracks to time ``t`` and fold in this frame's detections.
+
+        Args:
+            t: capture time, seconds; must not go backwards.
+            centroids: ``(M, 2)`` ground-plane detections, metres.
+
+        Returns:
+            The live tracks (confirmed and tentative) after the update.
+        """
+        cfg = self.config
+        z = np.asarray(centroids, dtype=np.float64).reshape(-1, 2)
+        z = z[np.all(np.isfinite(z), axis=1)]
+        if self._t is not None and t < self._t:
+            raise ValueError(f"time went backwards: {t!r} < {self._t!r}")
+        dt = 0.0 if self._t is None else t - self._t
+        self._t = t
+        self._predict(dt)
+
+        n_trk = len(self._ids)
+        det_of = np.full(n_trk, -1, dtype=np.int64)
+        if n_trk and len(z):
+            d = np.hypot(*(self._x[:, None, :2] - z[None, :, :]).transpose(2, 0, 1))
+            big = 1e6
+            rows, cols = linear_sum_assignment(np.where(d <= cfg.d_trk, d, big))
+            ok = d[rows, cols] <= cfg.d_trk
+            rows, cols = rows[ok], cols[ok]
+            det_of[rows] = cols
+            self._correct(rows, z[cols])
+            self._hits[rows] += 1
+            self._t_hit[rows] = t
+        matched = det_of >= 0
+
+        # Tentative tracks die on their first miss; confirmed ones coast up to max_missed_s.
+        confirmed = self._hits >= cfg.min_hits
+        keep = matched | (confirmed & (t - self._t_hit <= cfg.max_missed_s + 1e-9))
+        for tid in self._ids[~keep]:
+            self._history.pop(int(tid), None)
+        self._select(keep)
+        det_of = det_of[keep]
+
+        used = np.zeros(len(z), dtype=bool)
+        used[det_of[det_of >= 0]] = True
+        new = np.flatnonzero(~used)
+        if len(new):
+            self._spawn(t, z[new])
+            det_of = np.concatenate([det_of, new])
+
+        for k, tid in enumerate(self._ids):
+            if det_of[k] >= 0:
+                hist = self._history.setdefault(int(tid), deque(maxlen=cfg.history_len))
+                hist.append((t, float(self._x[k, 0]), float(self._x[k, 1])))
+        return TrackSnapshot(
+            ids=self._ids.copy(),
+            xy=self._x[:, :2].copy(),
+            velocity=self._x[:, 2:].copy(),
+            confirmed=self._hits >= cfg.min_hits,
+            det=det_of,
+        )
+
+    def tracks(self, confirmed_only: bool = True) -> list[Track]:
+        """The live tracks as :class:`Track` objects."""
+        out = []
+        for k, tid in enumerate(self._ids):
+            conf = bool(self._hits[k] >= self.config.min_hits)
+            if confirmed_only and not conf:
+                continue
+            out.append(
+                Track(
+                    id=int(tid),
+                    xy=(float(self._x[k, 0]), float(self._x[k, 1])),
+                    velocity=(float(self._x[k, 2]), float(self._x[k, 3])),
+                    t_last=float(self._t_hit[k]),
+                    hits=int(self._hits[k]),
+                    confirmed=conf,
+                    history=tuple(self._history.get(int(tid), ())),
+                )
+            )
+        return out
+
+    # ---- Kalman filter, batched over tracks ----------------------------------------------------
+
+    def _predict(self, dt: float) -> None:
+        if not len(self._ids) or dt <= 0:
+            return
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q1 = self.config.accel_sigma**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        q = np.zeros((4, 4))
+        q[np.ix_([0, 2], [0, 2])] = q1
+        q[np.ix_([1, 3], [1, 3])] = q1
+        self._x = self._x @ f.T
+        self._p = f @ self._p @ f.T + q
+
+    def _correct(self, rows: IntArray, z: FloatArray) -> None:
+        p = self._p[rows]
+        r = np.eye(2) * self.config.meas_sigma**2
+        s = _H @ p @ _H.T + r
+        k = p @ _H.T @ np.linalg.inv(s)
+        innov = z - self._x[rows, :2]
+        self._x[rows] += np.einsum("nij,nj->ni", k, innov)
+        self._p[rows] = (np.eye(4) - k @ _H) @ p
+
+    def _spawn(self, t: float, z: FloatArray) -> None:
+        n = len(z)
+        cfg = self.config
+        x = np.zeros((n, 4))
+        x[:, :2] = z
+        p = np.zeros((n, 4, 4))
+        p[:, 0, 0] = p[:, 1, 1] = cfg.meas_sigma**2
+        p[:, 2, 2] = p[:, 3, 3] = cfg.init_speed_sigma**2
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._next_id += n
+        self._x = np.vstack([self._x, x])
+        self._p = np.concatenate([self._p, p])
+        self._ids = np.concatenate([self._ids, ids])
+        self._hits = np.concatenate([self._hits, np.ones(n, dtype=np.int64)])
+        self._t_hit = np.concatenate([self._t_hit, np.full(n, t)])
+
+    def _select(self, keep: NDArray[np.bool_]) -> None:
+        self._x = self._x[keep]
+        self._p = self._p[keep]
+        self._ids = self._ids[keep]
+        self._hits = self._hits[keep]
+        self._t_hit = self._t_hit[keep]

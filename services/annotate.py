@@ -1,0 +1,107 @@
+"""Pictures of what the pipeline believes: a top-down map with tracks, futures and risks."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from common.collision import CollisionRisk
+from common.paths import PathMap
+from common.pipeline import TickResult
+
+__all__ = ["TopDownView", "mosaic"]
+
+# BGR colours, one per hypothesis of a track (as in the paper's Fig. 2).
+HYP_COLOURS = [(255, 160, 0), (0, 200, 0), (200, 0, 200), (0, 200, 255), (255, 255, 0)]
+Image = NDArray[np.uint8]
+
+
+class TopDownView:
+    """Draws ticks on a north-up map of the site's paths."""
+
+    def __init__(self, path_map: PathMap, px_per_m: float = 5.0, margin_m: float = 5.0) -> None:
+        lo, hi = path_map.bounds
+        self.lo = lo - margin_m
+        self.hi = hi + margin_m
+        self.scale = px_per_m
+        size = np.ceil((self.hi - self.lo) * px_per_m).astype(int)
+        self.width, self.height = int(size[0]) | 1, int(size[1]) | 1
+        self.path_map = path_map
+        self._base = self._draw_base()
+
+    def to_px(self, xy: NDArray[np.float64]) -> NDArray[np.int32]:
+        """World metres ``(N, 2)`` to pixel coordinates (y flipped so north is up)."""
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        u = (p[:, 0] - self.lo[0]) * self.scale
+        v = (self.hi[1] - p[:, 1]) * self.scale
+        return np.round(np.stack([u, v], axis=1)).astype(np.int32)
+
+    def _draw_base(self) -> Image:
+        img = np.full((self.height, self.width, 3), 40, dtype=np.uint8)
+        for p in self.path_map.paths:
+            cv2.polylines(img, [self.to_px(p.points)], False, (90, 90, 90), 5, cv2.LINE_AA)
+        for p in self.path_map.paths:
+            cv2.polylines(img, [self.to_px(p.points)], False, (140, 140, 140), 1, cv2.LINE_AA)
+        return img
+
+    def draw(self, tick: TickResult, alarm_p: float = 0.5, title: str = "") -> Image:
+        """One frame: tracks with ids, every hypothesis's future, every risk with its p."""
+        img = self._base.copy()
+        pred = tick.predictions
+        rows = pred.by_track()
+        for tid, hyps in rows.items():
+            for n, h in enumerate(hyps):
+                colour = HYP_COLOURS[n % len(HYP_COLOURS)]
+                cv2.polylines(img, [self.to_px(pred.future[h])], False, colour, 2, cv2.LINE_AA)
+            _ = tid
+        snap = tick.tracks
+        for k in range(len(snap)):
+            if not snap.confirmed[k]:
+                continue
+            c = self.to_px(snap.xy[k])[0]
+            v = snap.velocity[k]
+            tip = self.to_px(snap.xy[k] + v * 0.5)[0]
+            cv2.line(img, tuple(c), tuple(tip), (0, 0, 255), 2, cv2.LINE_AA)
+            cv2.circle(img, tuple(c), 6, (255, 255, 255), -1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                str(int(snap.ids[k])),
+                (int(c[0]) + 8, int(c[1]) - 8),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.5,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
+        self._draw_risks(img, tick.risks, alarm_p)
+        label = f"{title}  t={tick.t:5.2f}s" if title else f"t={tick.t:5.2f}s"
+        cv2.putText(
+            img, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (230, 230, 230), 1, cv2.LINE_AA
+        )
+        return img
+
+    def _draw_risks(self, img: Image, risks: Sequence[CollisionRisk], alarm_p: float) -> None:
+        y = 42
+        for r in sorted(risks, key=lambda r: -r.p)[:6]:
+            colour = (0, 0, 255) if r.p >= alarm_p else (0, 200, 255)
+            at = self.to_px(np.array(r.at))[0]
+            cv2.drawMarker(img, tuple(at), colour, cv2.MARKER_TILTED_CROSS, 16, 2)
+            text = f"{r.ids[0]}-{r.ids[1]}: p={r.p:.0%} in {r.in_s:.1f}s"
+            cv2.putText(img, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+            y += 18
+
+
+def mosaic(images: Sequence[Image], cols: int = 3) -> Image:
+    """Tile equally sized images row by row."""
+    if not images:
+        raise ValueError("mosaic needs at least one image")
+    h, w = images[0].shape[:2]
+    rows = -(-len(images) // cols)
+    out = np.zeros((rows * h, cols * w, 3), dtype=np.uint8)
+    for k, im in enumerate(images):
+        r, c = divmod(k, cols)
+        out[r * h : (r + 1) * h, c * w : (c + 1) * w] = im
+    return out

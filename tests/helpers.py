@@ -1,0 +1,49 @@
+"""Builders shared by the tests."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from common.geometry import resample_polyline
+from common.paths import RoutePath
+from common.prediction import Predictions
+
+
+def straight_path(path_id: str, start: ArrayLike, end: ArrayLike, spacing: float = 0.25) -> RoutePath:
+    """A straight route from ``start`` to ``end``."""
+    return RoutePath(path_id, resample_polyline(np.array([start, end], dtype=float), spacing))
+
+
+def predictions(
+    futures: Mapping[int, Mapping[str, ArrayLike]], times: ArrayLike
+) -> Predictions:
+    """Predictions from ``{track id: {path id: (N, 2) future}}``."""
+    t = np.asarray(times, dtype=float)
+    path_ids = sorted({p for hyp in futures.values() for p in hyp})
+    owner, path, fut = [], [], []
+    for vid in sorted(futures):
+        for p, f in futures[vid].items():
+            owner.append(vid)
+            path.append(path_ids.index(p))
+            fut.append(np.asarray(f, dtype=float).reshape(len(t), 2))
+    h = len(owner)
+    return Predictions(
+        owner=np.asarray(owner, dtype=np.int64),
+        path=np.asarray(path, dtype=np.int64),
+        index=np.zeros(h, dtype=np.int64),
+        s=np.zeros(h),
+        speed=np.zeros(h),
+        future=np.asarray(fut).reshape(h, len(t), 2),
+        times=t,
+        path_ids=tuple(path_ids),
+    )
+
+
+def line(start: ArrayLike, velocity: ArrayLike, times: ArrayLike) -> np.ndarray:
+    """Positions ``start + velocity * t`` at ``times``: ``(N, 2)``."""
+    return np.asarray(start, float)[None, :] + np.asarray(times, float)[:, None] * np.asarray(
+        velocity, float
+    )[None, :]
