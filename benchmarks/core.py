@@ -51,7 +51,7 @@ def _wiggly_paths(n_paths: int, n_points: int, rng: np.random.Generator) -> list
 
 
 def kdtree_vs_linear(repeat: int = 5, seed: int = 0) -> dict[str, float]:
-    """10 paths x 2000 points, 100 queries: linear search time / K-D tree time."""
+    """10 paths x 2000 points, 100 queries: linear search time / K-D tree time, two ways."""
     rng = np.random.default_rng(seed)
     paths = _wiggly_paths(10, 2000, rng)
     trees = build_reference_trees({p.id: p.points for p in paths})
@@ -79,13 +79,16 @@ def kdtree_vs_linear(repeat: int = 5, seed: int = 0) -> dict[str, float]:
 
     t_lin, t_kd = _median_s(linear, repeat), _median_s(kdtree, repeat)
     t_lin_b, t_kd_b = _median_s(linear_batch, repeat), _median_s(kdtree_batch, repeat)
+    # Batched: both sides vectorised over all queries, as the pipeline runs it. Per query: one
+    # Python call per centroid and path, as the pseudocode reads; at 2000 points per path the
+    # call overhead, not the search, dominates both sides there.
     return {
-        "kdtree_speedup": t_lin / t_kd,
-        "kdtree_speedup_batched": t_lin_b / t_kd_b,
-        "linear_ms": t_lin * 1e3,
-        "kdtree_ms": t_kd * 1e3,
+        "kdtree_speedup": t_lin_b / t_kd_b,
+        "kdtree_speedup_per_query": t_lin / t_kd,
         "linear_batched_ms": t_lin_b * 1e3,
         "kdtree_batched_ms": t_kd_b * 1e3,
+        "linear_per_query_ms": t_lin * 1e3,
+        "kdtree_per_query_ms": t_kd * 1e3,
     }
 
 

@@ -116,6 +116,7 @@ def resample_polyline(points: ArrayLike, spacing: float) -> FloatArray:
     pts = as_points(points)
     if len(pts) < 2:
         raise ValueError(f"points must hold at least 2 vertices, got {len(pts)}")
+    first, last = pts[0].copy(), pts[-1].copy()
     arc = cumulative_arc_length(pts)
     keep = np.concatenate([[True], np.diff(arc) > 0])
     pts, arc = pts[keep], arc[keep]
@@ -124,7 +125,7 @@ def resample_polyline(points: ArrayLike, spacing: float) -> FloatArray:
     n_seg = max(1, int(np.ceil(arc[-1] / spacing - 1e-9)))
     s = np.linspace(0.0, arc[-1], n_seg + 1)
     out = point_at_arc(pts, arc, s)
-    out[0], out[-1] = pts[0], pts[-1]
+    out[0], out[-1] = first, last
     return out
 
 

@@ -12,14 +12,14 @@ from common.paths import RoutePath
 from common.prediction import Predictions
 
 
-def straight_path(path_id: str, start: ArrayLike, end: ArrayLike, spacing: float = 0.25) -> RoutePath:
+def straight_path(
+    path_id: str, start: ArrayLike, end: ArrayLike, spacing: float = 0.25
+) -> RoutePath:
     """A straight route from ``start`` to ``end``."""
     return RoutePath(path_id, resample_polyline(np.array([start, end], dtype=float), spacing))
 
 
-def predictions(
-    futures: Mapping[int, Mapping[str, ArrayLike]], times: ArrayLike
-) -> Predictions:
+def predictions(futures: Mapping[int, Mapping[str, ArrayLike]], times: ArrayLike) -> Predictions:
     """Predictions from ``{track id: {path id: (N, 2) future}}``."""
     t = np.asarray(times, dtype=float)
     path_ids = sorted({p for hyp in futures.values() for p in hyp})
@@ -44,6 +44,7 @@ def predictions(
 
 def line(start: ArrayLike, velocity: ArrayLike, times: ArrayLike) -> np.ndarray:
     """Positions ``start + velocity * t`` at ``times``: ``(N, 2)``."""
-    return np.asarray(start, float)[None, :] + np.asarray(times, float)[:, None] * np.asarray(
-        velocity, float
-    )[None, :]
+    return (
+        np.asarray(start, float)[None, :]
+        + np.asarray(times, float)[:, None] * np.asarray(velocity, float)[None, :]
+    )

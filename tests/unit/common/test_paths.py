@@ -66,8 +66,12 @@ def test_paths_file_round_trip(tmp_path: Path) -> None:
         np.testing.assert_allclose(a.points, b.points, atol=1e-4)
 
 
-GOOD = {"format": "vtwin-paths", "version": 1, "spacing": 0.25,
-        "paths": [{"id": "a", "points": [[0, 0], [1, 0]]}]}
+GOOD = {
+    "format": "vtwin-paths",
+    "version": 1,
+    "spacing": 0.25,
+    "paths": [{"id": "a", "points": [[0, 0], [1, 0]]}],
+}
 
 
 @pytest.mark.parametrize(
@@ -89,7 +93,9 @@ GOOD = {"format": "vtwin-paths", "version": 1, "spacing": 0.25,
         (json.dumps({**GOOD, "paths": GOOD["paths"] * 2}), "duplicate path ids"),
     ],
 )
-def test_malformed_paths_file_names_file_and_problem(tmp_path: Path, text: str, problem: str) -> None:
+def test_malformed_paths_file_names_file_and_problem(
+    tmp_path: Path, text: str, problem: str
+) -> None:
     file = tmp_path / "bad.json"
     file.write_text(text)
     with pytest.raises(PathMapError) as err:

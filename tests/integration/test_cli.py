@@ -1,0 +1,65 @@
+"""The `vtwin` command as a user runs it: a real process, real files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+pytestmark = pytest.mark.integration
+
+
+def _vtwin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def test_help_lists_the_subcommands() -> None:
+    res = _vtwin("--help")
+    assert res.returncode == 0
+    for sub in ("demo", "bench"):
+        assert sub in res.stdout
+
+
+def test_unknown_subcommand_fails_with_usage() -> None:
+    res = _vtwin("nope")
+    assert res.returncode == 2
+    assert "invalid choice" in res.stderr
+
+
+def test_demo_warns_before_the_true_collision_and_writes_pictures(tmp_path: Path) -> None:
+    res = _vtwin("demo", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    by_id = {s["id"]: s for s in summary["scenarios"]}
+    (crash,) = by_id["collision"]["true_collisions"]
+    assert crash["ids"] == [1, 2]
+    assert crash["warned_before"] is True
+    assert crash["lead_s"] > 0.5
+    assert by_id["safe"]["true_collisions"] == []
+    for sc in summary["scenarios"]:
+        img = cv2.imread(sc["picture"])
+        assert img is not None and img.shape[0] > 100
+        cap = cv2.VideoCapture(sc["video"])
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 200
+        cap.release()
+    assert str(tmp_path) in res.stdout
+
+
+@pytest.mark.slow
+def test_bench_core_prints_the_documented_json() -> None:
+    res = _vtwin("bench", "core", "--json", "--quick")
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert set(out["tick_ms"]) == {"10", "50", "200"}
+    assert all(v > 0 for v in out["tick_ms"].values())
+    assert out["kdtree_speedup"] > 0 and out["reference_speedup_50"] > 0

@@ -1,0 +1,177 @@
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.messages import (
+    MAX_BOXES,
+    CollisionMessage,
+    DetectionsMessage,
+    HypothesisMessage,
+    MessageError,
+    TrackMessage,
+    TracksMessage,
+    decode_collision,
+    decode_detections,
+    decode_tracks,
+    encode,
+)
+
+DET = DetectionsMessage(
+    cam="cam1",
+    seq=3,
+    t=1700000000.25,
+    size=(1280, 720),
+    boxes=np.array([[10, 20, 50, 60, 0.9, 0], [100, 100, 140, 180, 0.6, 2]]),
+)
+TRK = TracksMessage(
+    seq=9,
+    t=1700000000.3,
+    horizon_s=3.0,
+    tracks=(
+        TrackMessage(
+            id=4,
+            xy=(1.5, -2.0),
+            speed=9.5,
+            heading=1.57,
+            cams=("cam1", "cam2"),
+            hyps=(HypothesisMessage("S_left", 120, np.array([[1.5, 0.0], [1.0, 2.0]])),),
+        ),
+    ),
+)
+COL = CollisionMessage(
+    t=1700000000.3,
+    ids=(2, 4),
+    p=0.5,
+    n_comb=2,
+    n_col=1,
+    paths=("N_left", "S_straight"),
+    at=(0.2, -0.3),
+    in_s=1.4,
+    zone="z1",
+)
+
+
+def test_detections_round_trip() -> None:
+    back = decode_detections(encode(DET))
+    assert (back.cam, back.seq, back.t, back.size) == (DET.cam, DET.seq, DET.t, DET.size)
+    np.testing.assert_array_equal(back.boxes, DET.boxes)
+
+
+def test_tracks_round_trip() -> None:
+    back = decode_tracks(encode(TRK))
+    assert back.tracks[0].cams == ("cam1", "cam2")
+    assert back.tracks[0].hyps[0].path == "S_left"
+    np.testing.assert_array_equal(back.tracks[0].hyps[0].future, TRK.tracks[0].hyps[0].future)
+    assert (back.seq, back.t, back.horizon_s) == (TRK.seq, TRK.t, TRK.horizon_s)
+
+
+def test_collision_round_trip() -> None:
+    assert decode_collision(encode(COL)) == COL
+
+
+def _with(msg: Any, **changes: Any) -> bytes:
+    d = msg.to_wire()
+    for k, v in changes.items():
+        if v is ...:
+            del d[k]
+        else:
+            d[k] = v
+    return bytes(msgpack.packb(d))
+
+
+@pytest.mark.parametrize(
+    ("payload", "field"),
+    [
+        (b"\xc1garbage", "payload"),
+        (msgpack.packb([1, 2]), "payload"),
+        (_with(DET, v=2), "v"),
+        (_with(DET, v=...), "v"),
+        (_with(DET, cam=...), "cam"),
+        (_with(DET, cam=""), "cam"),
+        (_with(DET, seq=-1), "seq"),
+        (_with(DET, seq=1.5), "seq"),
+        (_with(DET, t=math.nan), "t"),
+        (_with(DET, t=math.inf), "t"),
+        (_with(DET, size=[1280]), "size"),
+        (_with(DET, size=[0, 720]), "size[0]"),
+        (_with(DET, boxes="x"), "boxes"),
+        (_with(DET, boxes=[[1, 2, 3]]), "boxes[0]"),
+        (_with(DET, boxes=[[1, 2, 3, 4, 0.5, "car"]]), "boxes[0][5]"),
+        (_with(DET, boxes=[[1, 2, 3, math.nan, 0.5, 0]]), "boxes[0][3]"),
+        (_with(DET, boxes=[[5, 2, 3, 4, 0.5, 0]]), "boxes"),
+        (_with(DET, boxes=[[0, 0, 1, 1, 1, 0]] * (MAX_BOXES + 1)), "boxes"),
+    ],
+)
+def test_malformed_detections_name_the_field(payload: bytes, field: str) -> None:
+    with pytest.raises(MessageError) as err:
+        decode_detections(payload)
+    assert err.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("payload", "field"),
+    [
+        (_with(COL, p=1.5), "p"),
+        (_with(COL, p=True), "p"),
+        (_with(COL, n_col=3), "n_col"),
+        (_with(COL, ids=[1]), "ids"),
+        (_with(COL, at=[0.0, "x"]), "at[1]"),
+        (_with(COL, in_s=-1.0), "in_s"),
+        (_with(COL, zone=None), "zone"),
+    ],
+)
+def test_malformed_collisions_name_the_field(payload: bytes, field: str) -> None:
+    with pytest.raises(MessageError) as err:
+        decode_collision(payload)
+    assert err.value.field == field
+
+
+def test_malformed_track_names_the_nested_field() -> None:
+    d = TRK.to_wire()
+    d["tracks"][0]["hyps"][0]["future"][1][0] = math.inf
+    with pytest.raises(MessageError) as err:
+        decode_tracks(msgpack.packb(d))
+    assert err.value.field == "tracks[0].hyps[0].future[1][0]"
+
+
+json_like = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=5)
+    | st.binary(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=5)
+    ),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.binary(max_size=200), json_like.map(lambda x: msgpack.packb(x))))
+def test_decoders_reject_garbage_only_with_message_error(payload: bytes) -> None:
+    """A subscriber must never crash on a payload: anything invalid is a MessageError."""
+    for decode in (decode_detections, decode_tracks, decode_collision):
+        try:
+            decode(payload)
+        except MessageError:
+            pass
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.dictionaries(st.sampled_from(list(COL.to_wire())), json_like, max_size=4))
+def test_collision_with_fields_replaced_by_garbage(changes: dict) -> None:
+    d = {**COL.to_wire(), **changes}
+    try:
+        msg = decode_collision(msgpack.packb(d))
+    except MessageError:
+        return
+    assert 0.0 <= msg.p <= 1.0 and 0 <= msg.n_col <= msg.n_comb

@@ -1,0 +1,133 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.paths import PathMap, RoutePath
+from common.prediction import PredictionConfig, Predictor
+from common.reference import associate_reference, build_reference_trees, predict_reference
+from tests.helpers import straight_path
+from twin.synthetic import crossroads
+
+FPS = 20.0
+CROSS = PathMap(crossroads())
+
+
+def _run(
+    pred: Predictor,
+    route: RoutePath,
+    speed: float,
+    n_ticks: int,
+    s0: float = 0.0,
+    noise: float = 0.0,
+    seed: int = 0,
+):
+    rng = np.random.default_rng(seed)
+    out = None
+    for k in range(n_ticks):
+        t = k / FPS
+        xy = route.at(s0 + speed * t)[None, :] + rng.normal(0, noise, (1, 2))
+        out = pred.predict(t, [7], xy)
+    return out, (n_ticks - 1) / FPS
+
+
+def test_constant_speed_on_a_straight_path_is_extrapolated_in_metres_and_seconds() -> None:
+    route = straight_path("r", [0, 0], [200, 0])
+    pred = Predictor(PathMap([route]), PredictionConfig(horizon_s=3.0, n_future=30))
+    p, t_now = _run(pred, route, 11.0, 20, noise=0.05)
+    assert p.owner.tolist() == [7]
+    assert p.speed[0] == pytest.approx(11.0, abs=0.3)
+    truth = route.at(11.0 * (t_now + p.times))
+    assert np.max(np.hypot(*(p.future[0] - truth).T)) < 1.2  # 3 s ahead, 0.3 m/s error at most
+
+
+def test_hypotheses_shrink_to_the_path_taken_after_the_junction() -> None:
+    """On the shared approach all three routes are candidates; after the turn only the routes
+    that share the west exit lane remain, and the other two turns from the south are gone."""
+    routes = {r.id: r for r in CROSS.paths}
+    pred = Predictor(CROSS, PredictionConfig(d_path=1.0))
+    p, _ = _run(pred, routes["S_left"], 9.0, 40)  # 17.5 m along: on the approach
+    assert {CROSS.ids[i] for i in p.path} == {"S_left", "S_straight", "S_right"}
+    pred = Predictor(CROSS, PredictionConfig(d_path=1.0))
+    p, _ = _run(pred, routes["S_left"], 9.0, 40, s0=60.0)  # past the junction
+    assert {CROSS.ids[i] for i in p.path} == {"S_left", "E_straight", "N_right"}
+
+
+def test_empty_intersection_falls_back_to_the_newest_associations() -> None:
+    """A vehicle that just entered a path absent from its older history still gets a future."""
+    a = straight_path("a", [0, 0], [20, 0])
+    b = straight_path("b", [30, 0], [60, 0])
+    pred = Predictor(PathMap([a, b]), PredictionConfig(d_path=1.0, history_l=4, history_k=2))
+    for k in range(8):
+        xy = [[16.0 + k * 2.0, 0.0]]  # leaves a at 20 m, enters b at 30 m
+        p = pred.predict(k / FPS, [1], xy, velocity=[[40.0, 0.0]])
+    assert [pred.path_map.ids[i] for i in p.path] == ["b"]
+    assert p.speed[0] > 10.0
+
+
+def test_a_path_driven_backwards_is_dropped() -> None:
+    """Documented difference: the opposite lane of a two-way road is not a hypothesis.
+
+    The reference predicts the vehicle reversing along it.
+    """
+    fwd = straight_path("fwd", [0, 0], [100, 0])
+    back = straight_path("back", [100, 1.5], [0, 1.5])
+    pmap = PathMap([fwd, back])
+    pred = Predictor(pmap, PredictionConfig(d_path=2.0))
+    history = []
+    trees = build_reference_trees({"fwd": fwd.points, "back": back.points})
+    for k in range(12):
+        xy = fwd.at(20 + 10.0 * k / FPS)
+        p = pred.predict(k / FPS, [1], xy[None, :])
+        history.append(dict(associate_reference(trees, xy, 2.0)))
+    assert [pmap.ids[i] for i in p.path] == ["fwd"]
+    ref = predict_reference(history, {"fwd": fwd.points, "back": back.points}, 5, 2, 30)
+    assert set(ref) == {"fwd", "back"}
+    assert ref["back"][-1][0] > xy[0]  # the reference extrapolates along "back", i.e. it reverses
+
+
+def test_default_matches_the_reference_where_the_papers_assumptions_hold() -> None:
+    """Constant frame rate, constant speed, evenly spaced path, T/N equal to K frames.
+
+    Then one index step per history step is exactly speed * K / fps, and both place the n-th
+    future point at the same place (up to the reference's rounding to a path point).
+    """
+    route = straight_path("r", [0, 0], [300, 0])
+    l_, k_, n = 5, 2, 30
+    cfg = PredictionConfig(
+        d_path=1.0, history_l=l_, history_k=k_, n_future=n, horizon_s=n * k_ / FPS
+    )
+    pred = Predictor(PathMap([route]), cfg)
+    trees = build_reference_trees({"r": route.points})
+    history = []
+    speed = 10.0
+    for k in range(20):
+        xy = route.at(5.0 + speed * k / FPS)
+        p = pred.predict(k / FPS, [1], xy[None, :])
+        history.append(dict(associate_reference(trees, xy, 1.0)))
+    ref = predict_reference(history, {"r": route.points}, l_, k_, n)
+    assert list(ref) == ["r"]
+    np.testing.assert_allclose(p.future[0], ref["r"], atol=0.25)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"d_path": 0}, "d_path"),
+        ({"n_future": 1}, "n_future"),
+        ({"horizon_s": 0}, "horizon_s"),
+        ({"history_l": 0}, "history_l"),
+    ],
+)
+def test_bad_prediction_config_names_the_argument(kwargs: dict, name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        PredictionConfig(**kwargs)
+
+
+def test_tracks_that_leave_are_forgotten_and_new_ones_start_clean() -> None:
+    route = straight_path("r", [0, 0], [100, 0])
+    pred = Predictor(PathMap([route]))
+    pred.predict(0.0, [1, 2], [[10, 0], [50, 0]])
+    p = pred.predict(0.05, [2, 3], [[50.5, 0], [70, 0]])
+    assert sorted(p.owner.tolist()) == [2, 3]
+    assert pred.history.ids.tolist() == [2, 3]

@@ -1,0 +1,104 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from common.geometry import apply_homography
+from common.site import SiteConfig, SiteConfigError
+
+EXAMPLE = Path(__file__).parents[3] / "deploy" / "example-site" / "site.yaml"
+
+
+def test_example_site_loads_with_defaults_filled_in() -> None:
+    site = SiteConfig.load(EXAMPLE)
+    assert [c.id for c in site.cameras] == ["cam1", "cam2"]
+    assert site.thresholds.d == 2.0
+    assert site.thresholds.min_hits == 3  # default
+    assert site.paths_file == EXAMPLE.parent / "paths.json"
+    assert site.zone_of([0.0, 0.0]) == "junction"
+    assert site.zone_of([50.0, 0.0]) == "site"
+
+
+def test_camera_model_gives_a_ground_homography() -> None:
+    """A pixel from the model's own projection maps back to the same ground point."""
+    cam = SiteConfig.load(EXAMPLE).camera("cam1")
+    model = cam.model()
+    assert model is not None
+    world = np.array([[0.0, 0.0], [3.0, -2.0]])
+    px = apply_homography(model.world_to_image(), world)
+    np.testing.assert_allclose(apply_homography(cam.image_to_world(), px), world, atol=1e-6)
+
+
+def test_site_round_trips_through_yaml(tmp_path: Path) -> None:
+    site = SiteConfig.load(EXAMPLE)
+    site.save(tmp_path / "site.yaml")
+    again = SiteConfig.load(tmp_path / "site.yaml")
+    assert again == site
+
+
+def _doc() -> dict:
+    return yaml.safe_load(EXAMPLE.read_text())
+
+
+def _bad(doc: dict, tmp_path: Path) -> str:
+    file = tmp_path / "bad.yaml"
+    file.write_text(yaml.safe_dump(doc))
+    with pytest.raises(SiteConfigError) as err:
+        SiteConfig.load(file)
+    assert str(file) in str(err.value)
+    return str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "problem"),
+    [
+        (lambda d: d.update(sites="x"), "sites", "unknown key"),
+        (lambda d: d["thresholds"].update(dtt=1), "thresholds.dtt", "unknown key"),
+        (lambda d: d["cameras"][1]["pose"].update(pitch=3), "cameras[1].pose.pitch", "unknown key"),
+        (lambda d: d["thresholds"].update(d=-1), "thresholds.d", "must be > 0"),
+        (lambda d: d["thresholds"].update(alarm_p=1.5), "thresholds.alarm_p", "must be <= 1"),
+        (lambda d: d["thresholds"].update(n_future=2.5), "thresholds.n_future", "integer"),
+        (lambda d: d["thresholds"].update(dt="fast"), "thresholds.dt", "number"),
+        (
+            lambda d: d["cameras"][0].update(homography=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
+            "cameras[0]",
+            "either 'homography' or both",
+        ),
+        (lambda d: d["cameras"][0].pop("pose"), "cameras[0]", "either 'homography' or both"),
+        (lambda d: d["cameras"][1].update(id="cam1"), "cameras[1].id", "duplicate"),
+        (lambda d: d["zones"][0].update(polygon=[[0, 0], [1, 1]]), "zones[0].polygon", ">= 3"),
+        (lambda d: d.update(site="a/b"), "site", "key-safe"),
+        (lambda d: d.update(cameras={}), "cameras", "must be a list"),
+    ],
+)
+def test_bad_site_file_names_the_file_and_key(tmp_path: Path, edit, key: str, problem: str) -> None:
+    doc = _doc()
+    edit(doc)
+    msg = _bad(doc, tmp_path)
+    assert f": {key}:" in msg
+    assert problem in msg
+
+
+def test_singular_homography_is_rejected(tmp_path: Path) -> None:
+    doc = _doc()
+    doc["cameras"][0] = {"id": "cam1", "homography": [[1, 0, 0], [2, 0, 0], [0, 0, 1]]}
+    assert "singular" in _bad(doc, tmp_path)
+
+
+def test_unreadable_and_invalid_yaml_are_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(SiteConfigError, match="cannot read site file"):
+        SiteConfig.load(tmp_path / "missing.yaml")
+    file = tmp_path / "broken.yaml"
+    file.write_text("site: [unclosed")
+    with pytest.raises(SiteConfigError, match="not valid YAML"):
+        SiteConfig.load(file)
+
+
+def test_thresholds_configure_every_stage() -> None:
+    thr = SiteConfig.load(EXAMPLE).thresholds
+    assert thr.prediction().d_path == thr.d_path
+    assert thr.collision().dt == thr.dt
+    assert thr.tracker().min_hits == thr.min_hits

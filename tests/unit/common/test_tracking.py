@@ -1,0 +1,138 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.reference import ReferenceTracker
+from common.tracking import Tracker, TrackerConfig
+
+FPS = 20.0
+
+
+def _drive(
+    tracker: Tracker,
+    starts: np.ndarray,
+    vel: np.ndarray,
+    frames: range,
+    missing: set[int] = frozenset(),
+) -> list[dict[int, np.ndarray]]:
+    """Feed vehicles moving at constant velocity; returns per frame {track id: xy}."""
+    out = []
+    for k in frames:
+        t = k / FPS
+        det = starts + vel * t
+        if k in missing:
+            det = det[:0]
+        snap = tracker.update(t, det)
+        out.append(
+            {int(i): xy for i, xy, c in zip(snap.ids, snap.xy, snap.confirmed, strict=True) if c}
+        )
+    return out
+
+
+def test_track_survives_missed_frames_without_changing_id() -> None:
+    trk = Tracker(TrackerConfig(max_missed_s=0.5))
+    frames = _drive(
+        trk, np.array([[0.0, 0.0]]), np.array([[12.0, 0.0]]), range(40), missing=set(range(10, 18))
+    )  # 0.4 s gap at 12 m/s: 4.8 m of coasting
+    ids = {tid for f in frames for tid in f}
+    assert len(ids) == 1
+    assert all(len(f) == 1 for f in frames[3:])
+
+
+def test_track_lost_for_longer_than_max_missed_gets_a_new_id_never_reused() -> None:
+    trk = Tracker(TrackerConfig(max_missed_s=0.5, min_hits=2))
+    frames = _drive(
+        trk, np.array([[0.0, 0.0]]), np.array([[5.0, 0.0]]), range(60), missing=set(range(10, 30))
+    )  # 1 s gap
+    before = {tid for f in frames[:10] for tid in f}
+    after = {tid for f in frames[35:] for tid in f}
+    assert len(before) == len(after) == 1
+    assert min(after) > max(before)
+
+
+def test_one_false_detection_spawns_no_confirmed_track() -> None:
+    trk = Tracker(TrackerConfig(min_hits=3))
+    for k in range(10):
+        det = [[0.0 + k * 0.5, 0.0]]
+        if k == 4:
+            det.append([30.0, 30.0])
+        snap = trk.update(k / FPS, det)
+    assert len(trk.tracks()) == 1
+    assert snap.confirmed.sum() == 1
+
+
+def test_crossing_vehicles_keep_their_ids() -> None:
+    """Two vehicles pass within 1 m; global assignment + motion model keep them apart."""
+    trk = Tracker()
+    starts = np.array([[-10.0, -0.5], [10.0, 0.5]])
+    vel = np.array([[10.0, 0.0], [-10.0, 0.0]])
+    frames = _drive(trk, starts, vel, range(41))
+    first, last = frames[5], frames[-1]
+    for tid in first:
+        assert tid in last
+        assert np.sign(last[tid][0]) != np.sign(first[tid][0])  # each crossed over
+
+
+def test_reference_tracker_recycles_ids_where_ours_does_not() -> None:
+    """Documented difference: the paper reuses a dropped vehicle's ID for the next newcomer."""
+    ref = ReferenceTracker(d_trk=3.0)
+    ref.step([[0.0, 0.0]])
+    ref.step([])
+    assert list(ref.step([[50.0, 50.0]])) == [1]
+    ours = Tracker(TrackerConfig(min_hits=1, max_missed_s=0.0))
+    ours.update(0.0, [[0.0, 0.0]])
+    ours.update(0.05, [])
+    assert ours.update(0.1, [[50.0, 50.0]]).ids.tolist() == [2]
+
+
+def test_time_going_backwards_is_rejected() -> None:
+    trk = Tracker()
+    trk.update(1.0, [])
+    with pytest.raises(ValueError, match="backwards"):
+        trk.update(0.5, [])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"d_trk": 0}, "d_trk"),
+        ({"min_hits": 0}, "min_hits"),
+        ({"max_missed_s": -1}, "max_missed_s"),
+        ({"history_len": 1}, "history_len"),
+    ],
+)
+def test_bad_tracker_config_names_the_argument(kwargs: dict, name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        TrackerConfig(**kwargs)
+
+
+def test_history_is_bounded() -> None:
+    trk = Tracker(TrackerConfig(history_len=8, min_hits=1))
+    _drive(trk, np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]]), range(50))
+    assert len(trk.tracks()[0].history) == 8
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(
+        st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), max_size=8),
+        min_size=1,
+        max_size=25,
+    )
+)
+def test_no_two_live_tracks_share_an_id_and_ids_are_never_reused(frames: list) -> None:
+    trk = Tracker(TrackerConfig(min_hits=1))
+    seen_dead: set[int] = set()
+    alive_before: set[int] = set()
+    for k, det in enumerate(frames):
+        snap = trk.update(k / FPS, np.asarray(det, dtype=float).reshape(-1, 2))
+        ids = snap.ids.tolist()
+        assert len(ids) == len(set(ids))
+        assert not set(ids) & seen_dead
+        seen_dead |= alive_before - set(ids)
+        alive_before = set(ids)
+        # Every detection is either matched or started a track: nothing is lost.
+        assert sorted(d for d in snap.det.tolist() if d >= 0) == list(range(len(det)))

@@ -1,0 +1,138 @@
+"""The public API of common/ is pinned: a change here is a deliberate API change."""
+
+from __future__ import annotations
+
+import importlib
+
+import pytest
+
+EXPECTED = {
+    "common": [
+        "Association",
+        "AssociationHistory",
+        "CollisionConfig",
+        "CollisionRisk",
+        "PathMap",
+        "PathMapError",
+        "PredictionConfig",
+        "Predictions",
+        "Predictor",
+        "RoutePath",
+        "SiteConfig",
+        "SiteConfigError",
+        "Thresholds",
+        "Track",
+        "TrackSnapshot",
+        "Tracker",
+        "TrackerConfig",
+        "assess_collisions",
+        "build_path",
+    ],
+    "common.collision": [
+        "CollisionConfig",
+        "CollisionRisk",
+        "assess_collisions",
+        "risks_by_pair",
+        "time_band",
+    ],
+    "common.geometry": [
+        "PinholeCamera",
+        "apply_homography",
+        "as_points",
+        "cumulative_arc_length",
+        "fit_homography",
+        "point_at_arc",
+        "polyline_length",
+        "resample_polyline",
+        "tangent_at_arc",
+    ],
+    "common.messages": [
+        "MAX_BOXES",
+        "MAX_FUTURE",
+        "MAX_HYPS",
+        "MAX_TRACKS",
+        "WIRE_VERSION",
+        "CollisionMessage",
+        "DetectionsMessage",
+        "HypothesisMessage",
+        "MessageError",
+        "TrackMessage",
+        "TracksMessage",
+        "decode_collision",
+        "decode_detections",
+        "decode_tracks",
+        "encode",
+    ],
+    "common.paths": [
+        "PATHS_FORMAT",
+        "PATHS_VERSION",
+        "Association",
+        "PathMap",
+        "PathMapError",
+        "RoutePath",
+        "build_path",
+    ],
+    "common.pipeline": ["SitePipeline", "TickResult"],
+    "common.prediction": ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor"],
+    "common.reference": [
+        "ReferenceTracker",
+        "associate_linear",
+        "associate_reference",
+        "build_reference_trees",
+        "collision_reference",
+        "downsample_reference",
+        "predict_reference",
+    ],
+    "common.site": [
+        "CameraConfig",
+        "CameraPose",
+        "Intrinsics",
+        "SiteConfig",
+        "SiteConfigError",
+        "Thresholds",
+        "ZoneConfig",
+    ],
+    "common.tracking": ["Track", "Tracker", "TrackerConfig", "TrackSnapshot"],
+}
+
+
+@pytest.mark.parametrize("module", sorted(EXPECTED))
+def test_public_api_is_pinned(module: str) -> None:
+    mod = importlib.import_module(module)
+    assert sorted(mod.__all__) == sorted(EXPECTED[module])
+    for name in mod.__all__:
+        assert hasattr(mod, name), f"{module}.{name} is exported but missing"
+
+
+ALLOWED_IN_COMMON = {
+    "__future__",
+    "collections",
+    "dataclasses",
+    "itertools",
+    "json",
+    "math",
+    "pathlib",
+    "types",
+    "typing",
+    "numpy",
+    "scipy",
+    "msgpack",
+    "yaml",
+    "common",
+}
+
+
+def test_common_imports_only_pure_libraries() -> None:
+    """common/ stays pure: no Zenoh, OpenCV, onnxruntime, processes or sockets."""
+    import ast
+    from pathlib import Path
+
+    for file in (Path(__file__).parents[2] / "common").glob("*.py"):
+        for node in ast.walk(ast.parse(file.read_text())):
+            if isinstance(node, ast.Import):
+                names = {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = {node.module.split(".")[0]}
+            else:
+                continue
+            assert names <= ALLOWED_IN_COMMON, f"{file.name} imports {names - ALLOWED_IN_COMMON}"
