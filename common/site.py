@@ -113,7 +113,8 @@ class CameraPose:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """One camera: either ``homography`` (image px -> ground m) or ``intrinsics`` + ``pose``."""
+    """One camera: ``homography`` (image px -> ground m), ``intrinsics`` + ``pose``, or all three
+    when they agree (the twin writes all three)."""
 
     id: str = _f("", "camera id, unique in the site")
     source: str = _f("", "video file, RTSP URL or device index")
@@ -334,7 +335,9 @@ def _camera_calibration(site: SiteConfig, where: str) -> None:
     for k, cam in enumerate(site.cameras):
         has_h = cam.homography is not None
         has_model = cam.intrinsics is not None and cam.pose is not None
-        if has_h == has_model:
+        if (cam.intrinsics is None) != (cam.pose is None):
+            raise _err(where, f"cameras[{k}]", "'intrinsics' and 'pose' go together")
+        if not (has_h or has_model):
             raise _err(
                 where, f"cameras[{k}]", "give either 'homography' or both 'intrinsics' and 'pose'"
             )
@@ -344,10 +347,21 @@ def _camera_calibration(site: SiteConfig, where: str) -> None:
                 raise _err(where, f"cameras[{k}].homography", "must be a 3x3 list of numbers")
             if abs(np.linalg.det(h)) < 1e-12:
                 raise _err(where, f"cameras[{k}].homography", "is singular")
+            model = cam.model()
+            if model is not None and not _same_homography(h, model.image_to_world()):
+                raise _err(where, f"cameras[{k}].homography",
+                           "disagrees with the camera's intrinsics and pose")
         if cam.pose is not None and len(cam.pose.position) != 3:
             raise _err(where, f"cameras[{k}].pose.position", "must be [x, y, z]")
         if len(cam.image_size) != 2 or min(cam.image_size) < 1:
             raise _err(where, f"cameras[{k}].image_size", "must be [width, height], both >= 1")
+
+
+def _same_homography(a: FloatArray, b: FloatArray) -> bool:
+    an, bn = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    if np.sum(an * bn) < 0:
+        bn = -bn
+    return bool(np.allclose(an, bn, atol=1e-6))
 
 
 def _is_3x3(h: Any) -> bool:

@@ -64,10 +64,15 @@ def _bad(doc: dict, tmp_path: Path) -> str:
         (lambda d: d["thresholds"].update(dt="fast"), "thresholds.dt", "number"),
         (
             lambda d: d["cameras"][0].update(homography=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
+            "cameras[0].homography",
+            "disagrees with the camera's intrinsics and pose",
+        ),
+        (lambda d: d["cameras"][0].pop("pose"), "cameras[0]", "go together"),
+        (
+            lambda d: [d["cameras"][0].pop(k) for k in ("pose", "intrinsics")],
             "cameras[0]",
             "either 'homography' or both",
         ),
-        (lambda d: d["cameras"][0].pop("pose"), "cameras[0]", "either 'homography' or both"),
         (lambda d: d["cameras"][1].update(id="cam1"), "cameras[1].id", "duplicate"),
         (lambda d: d["zones"][0].update(polygon=[[0, 0], [1, 1]]), "zones[0].polygon", ">= 3"),
         (lambda d: d.update(site="a/b"), "site", "key-safe"),

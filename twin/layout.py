@@ -1,0 +1,224 @@
+"""Where the cameras go and which routes become paths, for our town or any SUMO network.
+
+A *zone* is a junction (or a cluster of junctions, such as a roundabout's ring) with a camera
+over it. A *manoeuvre* is one way through a zone: the edge that enters it, the edges inside it,
+the edge that leaves it. Manoeuvres are the routes that become path maps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.geometry import PinholeCamera
+from common.site import CameraConfig, CameraPose, Intrinsics, SiteConfig, ZoneConfig
+from twin.network import Network
+
+__all__ = [
+    "CameraSpec",
+    "Manoeuvre",
+    "TwinLayout",
+    "Zone",
+    "auto_zones",
+    "default_zones",
+    "manoeuvres",
+    "place_cameras",
+]
+
+
+@dataclass(frozen=True)
+class Zone:
+    """A camera zone: centre (m), radius (m), the junctions inside."""
+
+    id: str
+    center: tuple[float, float]
+    radius: float
+    nodes: tuple[str, ...]
+
+    def contains(self, xy: tuple[float, float]) -> bool:
+        return math.hypot(xy[0] - self.center[0], xy[1] - self.center[1]) <= self.radius
+
+
+@dataclass(frozen=True)
+class Manoeuvre:
+    """One way through a zone; ``id`` is ``zone:in_edge>out_edge``."""
+
+    id: str
+    zone: str
+    edges: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A camera's id, the zone it watches and its pinhole model."""
+
+    id: str
+    zone: str
+    model: PinholeCamera
+
+
+def default_zones(net: Network) -> list[Zone]:
+    """The four zones of our town (see :func:`twin.network.build_default_network`)."""
+    spec = [
+        ("A", (0.0, 0.0), 30.0),  # signalised crossroads
+        ("B", (150.0, 0.0), 30.0),  # priority T-junction
+        ("C", (150.0, 150.0), 34.0),  # roundabout
+        ("D", (0.0, 150.0), 30.0),  # curved merge
+    ]
+    return [_zone(net, zid, c, r) for zid, c, r in spec]
+
+
+def _zone(net: Network, zid: str, center: tuple[float, float], radius: float) -> Zone:
+    nodes = tuple(sorted(j.id for j in net.junctions.values()
+                         if j.type != "dead_end" and math.dist(j.xy, center) <= radius))
+    return Zone(zid, center, radius, nodes)
+
+
+def auto_zones(net: Network, n: int, radius: float = 30.0, min_gap: float = 60.0) -> list[Zone]:
+    """The ``n`` busiest junctions (most connections through them), at least ``min_gap`` apart.
+
+    Junctions within ``radius`` of a chosen one join its zone (a roundabout becomes one zone).
+    """
+    through: dict[str, int] = {}
+    for c in net.connections:
+        node = net.edges[c.from_edge].to_node
+        through[node] = through.get(node, 0) + 1
+    ranked = sorted(
+        (j for j in net.junctions.values() if j.type != "dead_end" and through.get(j.id, 0) > 1),
+        key=lambda j: (-through.get(j.id, 0), j.xy[0], j.xy[1], j.id),
+    )
+    chosen: list[Zone] = []
+    for j in ranked:
+        if len(chosen) >= n:
+            break
+        if all(math.dist(j.xy, z.center) >= min_gap for z in chosen):
+            chosen.append(_zone(net, f"Z{len(chosen) + 1}", j.xy, radius))
+    if len(chosen) < n:
+        raise ValueError(f"{net.file}: only {len(chosen)} junctions qualify for {n} cameras")
+    return chosen
+
+
+def manoeuvres(net: Network, zone: Zone) -> list[Manoeuvre]:
+    """Every way through ``zone``: enter on one edge, follow edges inside, leave on another."""
+    inside = set(zone.nodes)
+    out: list[Manoeuvre] = []
+    entries = sorted(e.id for e in net.edges.values()
+                     if e.to_node in inside and e.from_node not in inside)
+    for entry in entries:
+        stack: list[tuple[str, ...]] = [(entry,)]
+        while stack:
+            route = stack.pop()
+            for nxt in net.successors(route[-1]):
+                edge = net.edges[nxt]
+                if nxt in route:
+                    continue
+                if edge.to_node in inside:
+                    if len(route) < 8:
+                        stack.append((*route, nxt))
+                    continue
+                if edge.to_node == net.edges[entry].from_node:
+                    continue  # a U-turn back where it came from
+                out.append(Manoeuvre(f"{zone.id}:{entry}>{nxt}", zone.id, (*route, nxt)))
+    return sorted(out, key=lambda m: m.id)
+
+
+def place_cameras(
+    zones: list[Zone],
+    net: Network,
+    n_cameras: int | None = None,
+    width: int = 1280,
+    height: int = 720,
+    distance: float = 30.0,
+    height_m: float = 18.0,
+    hfov_deg: float = 70.0,
+) -> list[CameraSpec]:
+    """Oblique cameras behind their zones, looking over them towards the town centre.
+
+    Looking inwards makes each view's far field reach towards its neighbours, so neighbouring
+    views overlap a little. With more cameras than zones, camera ``k`` watches zone
+    ``k % len(zones)`` from a direction turned further round for each extra camera.
+    """
+    lo, hi = net.bounds()
+    mid = (lo + hi) / 2
+    n = len(zones) if n_cameras is None else n_cameras
+    if n < 1:
+        raise ValueError(f"n_cameras must be >= 1, got {n_cameras!r}")
+    rounds = -(-n // len(zones))
+    out = []
+    fx = (width / 2) / math.tan(math.radians(hfov_deg / 2))
+    for k in range(n):
+        z = zones[k % len(zones)]
+        d = mid - np.asarray(z.center)
+        yaw = math.degrees(math.atan2(d[1], d[0])) if np.hypot(*d) > 1.0 else 45.0
+        yaw += 15.0 + (k // len(zones)) * 360.0 / rounds  # off-axis: roads not all end-on
+        back = np.array([math.cos(math.radians(yaw)), math.sin(math.radians(yaw))])
+        pos = np.asarray(z.center) - distance * back
+        pitch = math.degrees(math.atan2(height_m, distance))
+        model = PinholeCamera(
+            fx=fx, fy=fx, cx=width / 2, cy=height / 2,
+            position=(float(pos[0]), float(pos[1]), height_m),
+            yaw_deg=float(yaw % 360.0), pitch_deg=float(pitch), width=width, height=height,
+        )
+        out.append(CameraSpec(f"cam{k + 1}", z.id, model))
+    return out
+
+
+@dataclass(frozen=True)
+class TwinLayout:
+    """Everything the twin knows about a site beyond ``site.yaml``: net, zones, manoeuvres."""
+
+    net_file: str
+    zones: tuple[Zone, ...]
+    cameras: tuple[CameraSpec, ...]
+    manoeuvres: tuple[Manoeuvre, ...]
+
+    def site_config(self, name: str = "twin") -> SiteConfig:
+        """The ``common/site.py`` view: cameras with model and derived homography, zones."""
+        cams = []
+        for c in self.cameras:
+            m = c.model
+            cams.append(CameraConfig(
+                id=c.id, source=f"{c.id}.mp4", image_size=[m.width, m.height],
+                homography=np.round(m.image_to_world(), 10).tolist(),
+                intrinsics=Intrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy),
+                pose=CameraPose(position=list(m.position), yaw_deg=m.yaw_deg,
+                                pitch_deg=m.pitch_deg, roll_deg=m.roll_deg),
+            ))
+        zones = []
+        for z in self.zones:
+            a = np.linspace(0, 2 * np.pi, 17)[:-1]
+            poly = np.stack([z.center[0] + z.radius * np.cos(a),
+                             z.center[1] + z.radius * np.sin(a)], axis=1)
+            zones.append(ZoneConfig(id=z.id, polygon=np.round(poly, 3).tolist()))
+        return SiteConfig(site=name, paths="paths.json", cameras=cams, zones=zones)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "net": self.net_file,
+            "zones": [asdict(z) for z in self.zones],
+            "cameras": [{"id": c.id, "zone": c.zone, "model": asdict(c.model)}
+                        for c in self.cameras],
+            "manoeuvres": [asdict(m) for m in self.manoeuvres],
+        }
+
+    def save(self, file: Path) -> None:
+        file.write_text(json.dumps(self.to_dict(), indent=1))
+
+    @classmethod
+    def load(cls, file: Path) -> TwinLayout:
+        d = json.loads(Path(file).read_text())
+        return cls(
+            net_file=d["net"],
+            zones=tuple(Zone(z["id"], tuple(z["center"]), z["radius"], tuple(z["nodes"]))
+                        for z in d["zones"]),
+            cameras=tuple(CameraSpec(c["id"], c["zone"], PinholeCamera(**{
+                **c["model"], "position": tuple(c["model"]["position"])}))
+                for c in d["cameras"]),
+            manoeuvres=tuple(Manoeuvre(m["id"], m["zone"], tuple(m["edges"]))
+                             for m in d["manoeuvres"]),
+        )

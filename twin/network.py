@@ -1,0 +1,331 @@
+"""SUMO road networks: our default four-zone town, netconvert, and a reader for any .net.xml.
+
+The reader keeps what the twin needs: every lane's shape and width (internal junction lanes
+too), junction shapes, and the connections that say which edge leads to which through which
+internal lane. Coordinates are SUMO's network coordinates in metres, which are our site frame.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "Connection",
+    "Edge",
+    "Junction",
+    "Lane",
+    "Network",
+    "NetworkError",
+    "build_default_network",
+    "sumo_binary",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+class NetworkError(ValueError):
+    """A network file that cannot be used; names the file and the problem."""
+
+
+def sumo_binary(name: str) -> str:
+    """Path of a SUMO tool (``sumo``, ``netconvert``, ``netgenerate``) from the eclipse-sumo wheel."""
+    try:
+        import sumo  # the eclipse-sumo wheel (extra 'twin')
+    except ImportError as exc:
+        raise RuntimeError(
+            "SUMO is not installed: pip install -e '.[twin]' (eclipse-sumo, libsumo)"
+        ) from exc
+    path = Path(sumo.SUMO_HOME) / "bin" / name
+    if not path.exists():
+        raise RuntimeError(f"SUMO tool {name!r} not found at {path}")
+    return str(path)
+
+
+def _shape(text: str | None) -> FloatArray:
+    if not text:
+        return np.zeros((0, 2))
+    pts = [tuple(map(float, p.split(",")[:2])) for p in text.split()]
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One lane: id, index within its edge, width (m), speed limit (m/s), shape ``(N, 2)``."""
+
+    id: str
+    edge: str
+    index: int
+    width: float
+    speed: float
+    length: float
+    shape: FloatArray
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A normal (non-internal) edge between two junctions."""
+
+    id: str
+    from_node: str
+    to_node: str
+    lanes: tuple[Lane, ...]
+
+    @property
+    def shape(self) -> FloatArray:
+        """Shape of the rightmost lane."""
+        return self.lanes[0].shape
+
+
+@dataclass(frozen=True)
+class Junction:
+    """A junction: id, type, centre and outline ``(N, 2)``."""
+
+    id: str
+    type: str
+    xy: tuple[float, float]
+    shape: FloatArray
+    inc_lanes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Connection:
+    """Lane ``from_edge_fromLane`` leads to ``to_edge_toLane`` through internal lane ``via``."""
+
+    from_edge: str
+    to_edge: str
+    from_lane: int
+    to_lane: int
+    via: str | None
+    direction: str
+
+
+@dataclass
+class Network:
+    """What the twin uses of a SUMO network."""
+
+    file: Path
+    edges: dict[str, Edge] = field(default_factory=dict)
+    internal_lanes: dict[str, Lane] = field(default_factory=dict)
+    junctions: dict[str, Junction] = field(default_factory=dict)
+    connections: list[Connection] = field(default_factory=list)
+
+    @classmethod
+    def load(cls, file: str | Path) -> Network:
+        """Read a ``.net.xml``; raises :class:`NetworkError` naming the file."""
+        path = Path(file)
+        try:
+            root = ET.parse(path).getroot()
+        except (OSError, ET.ParseError) as exc:
+            raise NetworkError(f"{path}: cannot read SUMO network: {exc}") from None
+        if root.tag != "net":
+            raise NetworkError(f"{path}: not a SUMO network (root element <{root.tag}>)")
+        net = cls(file=path)
+        for e in root.iter("edge"):
+            internal = e.get("function") == "internal"
+            lanes = []
+            for ln in e.iter("lane"):
+                lane = Lane(
+                    id=ln.get("id", ""),
+                    edge=e.get("id", ""),
+                    index=int(ln.get("index", "0")),
+                    width=float(ln.get("width", "3.2")),
+                    speed=float(ln.get("speed", "13.89")),
+                    length=float(ln.get("length", "0")),
+                    shape=_shape(ln.get("shape")),
+                )
+                if len(lane.shape) >= 2:
+                    lanes.append(lane)
+            if internal:
+                for lane in lanes:
+                    net.internal_lanes[lane.id] = lane
+            elif lanes:
+                eid = e.get("id", "")
+                net.edges[eid] = Edge(eid, e.get("from", ""), e.get("to", ""),
+                                      tuple(sorted(lanes, key=lambda x: x.index)))
+        for j in root.iter("junction"):
+            if j.get("type") == "internal":
+                continue
+            net.junctions[j.get("id", "")] = Junction(
+                id=j.get("id", ""),
+                type=j.get("type", ""),
+                xy=(float(j.get("x", "0")), float(j.get("y", "0"))),
+                shape=_shape(j.get("shape")),
+                inc_lanes=tuple((j.get("incLanes") or "").split()),
+            )
+        for c in root.iter("connection"):
+            fe, te = c.get("from", ""), c.get("to", "")
+            if fe in net.edges and te in net.edges:
+                net.connections.append(Connection(
+                    from_edge=fe, to_edge=te,
+                    from_lane=int(c.get("fromLane", "0")), to_lane=int(c.get("toLane", "0")),
+                    via=c.get("via"), direction=c.get("dir", "s"),
+                ))
+        if not net.edges:
+            raise NetworkError(f"{path}: network has no drivable edges")
+        return net
+
+    def successors(self, edge: str) -> list[str]:
+        """Edges reachable from ``edge`` through one junction, in file order, unique."""
+        out: list[str] = []
+        for c in self.connections:
+            if c.from_edge == edge and c.to_edge not in out:
+                out.append(c.to_edge)
+        return out
+
+    def connection(self, a: str, b: str) -> Connection | None:
+        """A connection from edge ``a`` to edge ``b`` (lowest lanes first)."""
+        best = None
+        for c in self.connections:
+            if c.from_edge == a and c.to_edge == b and (
+                best is None or (c.from_lane, c.to_lane) < (best.from_lane, best.to_lane)
+            ):
+                best = c
+        return best
+
+    def route_shape(self, edges: list[str]) -> FloatArray:
+        """Centre line of a route: lane shapes joined through the internal junction lanes."""
+        parts: list[FloatArray] = []
+        for k, eid in enumerate(edges):
+            edge = self.edges[eid]
+            lane = edge.lanes[0]
+            if k + 1 < len(edges):
+                c = self.connection(eid, edges[k + 1])
+                if c is not None:
+                    lane = edge.lanes[min(c.from_lane, len(edge.lanes) - 1)]
+                    parts.append(lane.shape)
+                    via = c.via
+                    seen = 0
+                    while via and via in self.internal_lanes and seen < 8:
+                        parts.append(self.internal_lanes[via].shape)
+                        via = self._next_internal(via)
+                        seen += 1
+                    continue
+            parts.append(lane.shape)
+        pts = np.vstack(parts)
+        keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
+        return pts[keep]
+
+    def _next_internal(self, lane_id: str) -> str | None:
+        # Internal lanes chain through <connection from=":J_0" ... via=":J_1_0"> entries.
+        return self._internal_chain.get(lane_id)
+
+    @property
+    def _internal_chain(self) -> dict[str, str]:
+        cached: dict[str, str] | None = getattr(self, "_chain_cache", None)
+        if cached is None:
+            cached = {}
+            root = ET.parse(self.file).getroot()
+            for c in root.iter("connection"):
+                fe, via = c.get("from", ""), c.get("via")
+                if fe.startswith(":") and via:
+                    cached[f"{fe}_{c.get('fromLane', '0')}"] = via
+            self._chain_cache = cached
+        return cached
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Lower-left and upper-right corners of all lanes."""
+        pts = np.vstack([ln.shape for e in self.edges.values() for ln in e.lanes])
+        return pts.min(axis=0), pts.max(axis=0)
+
+
+# ---- the default site ---------------------------------------------------------------------------
+
+LANE_WIDTH = 3.2
+SPEED = 13.89  # 50 km/h
+
+
+def _arc(c: tuple[float, float], r: float, a0: float, a1: float, n: int = 8) -> str:
+    angles = np.radians(np.linspace(a0, a1, n + 2)[1:-1])
+    return " ".join(f"{c[0] + r * math.cos(a):.2f},{c[1] + r * math.sin(a):.2f}" for a in angles)
+
+
+def _default_plain_xml() -> tuple[str, str]:
+    """Nodes and edges of our town: signalised crossroads A, priority T-junction B,
+    roundabout C, curved merge D, joined by roads so traffic drives from zone to zone."""
+    rc, rr = (150.0, 150.0), 16.0
+    ring = {"Cs": 270.0, "Ce": 0.0, "Cn": 90.0, "Cw": 180.0}
+    nodes = {
+        "A": (0.0, 0.0, "traffic_light"),
+        "Aw": (-150.0, 0.0, "priority"), "As": (0.0, -150.0, "priority"),
+        "B": (150.0, 0.0, "priority"), "Be": (300.0, 0.0, "priority"),
+        "D": (0.0, 150.0, "priority"), "Dw": (-150.0, 150.0, "priority"),
+        "Cee": (300.0, 150.0, "priority"), "Cnn": (150.0, 300.0, "priority"),
+    }
+    for name, ang in ring.items():
+        a = math.radians(ang)
+        nodes[name] = (rc[0] + rr * math.cos(a), rc[1] + rr * math.sin(a), "priority")
+    nod = ["<nodes>"]
+    for nid, (x, y, typ) in nodes.items():
+        nod.append(f'  <node id="{nid}" x="{x:.2f}" y="{y:.2f}" type="{typ}"/>')
+    nod.append("</nodes>")
+
+    def two_way(a: str, b: str, prio: int = 2, shape: str = "") -> list[str]:
+        s = f' shape="{shape}"' if shape else ""
+        rs = f' shape="{" ".join(reversed(shape.split()))}"' if shape else ""
+        return [
+            f'  <edge id="{a}2{b}" from="{a}" to="{b}" priority="{prio}" numLanes="1" '
+            f'speed="{SPEED}" width="{LANE_WIDTH}"{s}/>',
+            f'  <edge id="{b}2{a}" from="{b}" to="{a}" priority="{prio}" numLanes="1" '
+            f'speed="{SPEED}" width="{LANE_WIDTH}"{rs}/>',
+        ]
+
+    edg = ["<edges>"]
+    edg += two_way("Aw", "A") + two_way("As", "A")
+    edg += two_way("A", "B", prio=3) + two_way("B", "Be", prio=3)  # B: E-W main road
+    edg += two_way("B", "Cs", prio=1)  # the T-junction's minor arm leads north to C
+    edg += two_way("Cw", "D", prio=3) + two_way("D", "Dw", prio=3)
+    edg += two_way("Ce", "Cee") + two_way("Cn", "Cnn")
+    # The curved merge: a one-way ramp from A bends north-east, then merges into the
+    # westbound main road at D from the south-east.
+    ramp = "8.00,40.00 22.00,80.00 30.00,110.00 22.00,135.00"
+    edg.append(f'  <edge id="A2D" from="A" to="D" priority="1" numLanes="1" speed="{SPEED}" '
+               f'width="{LANE_WIDTH}" shape="{ramp}"/>')
+    # Roundabout ring, counter-clockwise (right-hand traffic).
+    order = ["Cs", "Ce", "Cn", "Cw"]
+    for k, a in enumerate(order):
+        b = order[(k + 1) % 4]
+        a0, a1 = ring[a], ring[b] if ring[b] > ring[a] else ring[b] + 360.0
+        edg.append(f'  <edge id="{a}2{b}" from="{a}" to="{b}" priority="4" numLanes="1" '
+                   f'speed="8.0" width="{LANE_WIDTH}" shape="{_arc(rc, rr, a0, a1)}"/>')
+    edg.append(f'  <roundabout nodes="{" ".join(order)}" '
+               f'edges="{" ".join(f"{a}2{order[(k + 1) % 4]}" for k, a in enumerate(order))}"/>')
+    edg.append("</edges>")
+    return "\n".join(nod) + "\n", "\n".join(edg) + "\n"
+
+
+def build_default_network(out_dir: Path) -> Path:
+    """Write our town's plain XML and build ``town.net.xml`` with netconvert (deterministic)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    nod, edg = _default_plain_xml()
+    (out_dir / "town.nod.xml").write_text(nod)
+    (out_dir / "town.edg.xml").write_text(edg)
+    net = out_dir / "town.net.xml"
+    cmd = [
+        sumo_binary("netconvert"),
+        "--node-files", str(out_dir / "town.nod.xml"),
+        "--edge-files", str(out_dir / "town.edg.xml"),
+        "--output-file", str(net),
+        "--no-turnarounds", "true",
+        "--offset.disable-normalization", "true",
+        "--junctions.corner-detail", "8",
+        "--tls.default-type", "static",
+        "--no-warnings", "true",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise NetworkError(f"netconvert failed for the default network: {res.stderr.strip()}")
+    # netconvert stamps the date in a comment; drop comments so the file is reproducible.
+    text = net.read_text()
+    while "<!--" in text:
+        a = text.index("<!--")
+        b = text.index("-->", a) + 3
+        text = text[:a] + text[b:]
+    net.write_text(text)
+    return net

@@ -1,0 +1,224 @@
+"""``vtwin twin suite``: a site, K scenarios, their videos and ground truth, deterministic by seed.
+
+Layout of ``DIR``::
+
+    site.yaml        cameras (model + derived homography), zones: the common/site.py format
+    layout.json      the twin's view: network file, zones, cameras, manoeuvres (paths)
+    net/             the SUMO network (our town, or a copy of --net)
+    manifest.json    {"scenarios": [{"id", "label", "duration_s", "fps", "collisions", ...}]}
+    <id>/cam<k>.mp4  one video per camera (unless --no-video)
+    <id>/truth.msgpack  poses, footprints, routes, per-camera boxes and visibility, collisions
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from twin.layout import TwinLayout, auto_zones, default_zones, manoeuvres, place_cameras
+from twin.network import Network, build_default_network
+from twin.render import LIGHTINGS, CameraRenderer, StaticScene
+from twin.scenario import TwinWorld, simulate_scenario
+from twin.truth import ScenarioTruth
+
+__all__ = ["SuiteOptions", "build_site", "generate_suite", "load_world", "render_scenario"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SuiteOptions:
+    """Everything ``vtwin twin suite`` takes."""
+
+    out: Path
+    net: Path | None = None
+    cameras: int = 4
+    scenarios: int = 10
+    seed: int = 0
+    duration: float = 15.0
+    fps: float = 20.0
+    collision_share: float = 0.5
+    video: bool = True
+    width: int = 1280
+    height: int = 720
+    workers: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.cameras < 1:
+            raise ValueError(f"cameras must be >= 1, got {self.cameras!r}")
+        if self.scenarios < 1:
+            raise ValueError(f"scenarios must be >= 1, got {self.scenarios!r}")
+        if not 3.0 <= self.duration <= 600.0:
+            raise ValueError(f"duration must be in [3, 600] s, got {self.duration!r}")
+        if not 1.0 <= self.fps <= 120.0:
+            raise ValueError(f"fps must be in [1, 120], got {self.fps!r}")
+        if not 0.0 <= self.collision_share <= 1.0:
+            raise ValueError(f"collision_share must be in [0, 1], got {self.collision_share!r}")
+        if min(self.width, self.height) < 16 or max(self.width, self.height) > 4096:
+            raise ValueError(f"image size must be 16..4096 px, got {self.width}x{self.height}")
+
+
+def build_site(out: Path, net_file: Path | None = None, n_cameras: int = 4, width: int = 1280,
+               height: int = 720) -> TwinLayout:
+    """Network, zones, cameras and manoeuvres; writes ``site.yaml`` and ``layout.json``."""
+    out.mkdir(parents=True, exist_ok=True)
+    net_dir = out / "net"
+    if net_file is None:
+        net_path = build_default_network(net_dir)
+        net = Network.load(net_path)
+        zones = default_zones(net)
+    else:
+        net_dir.mkdir(parents=True, exist_ok=True)
+        net_path = net_dir / Path(net_file).name
+        if Path(net_file).resolve() != net_path.resolve():
+            shutil.copyfile(net_file, net_path)
+        net = Network.load(net_path)
+        zones = auto_zones(net, n_cameras)
+    layout = TwinLayout(
+        net_file=str(net_path.relative_to(out)),
+        zones=tuple(zones),
+        cameras=tuple(place_cameras(zones, net, n_cameras, width, height)),
+        manoeuvres=tuple(m for z in zones for m in manoeuvres(net, z)),
+    )
+    if not layout.manoeuvres:
+        raise ValueError(f"{net_path}: no routes pass through the camera zones")
+    layout.save(out / "layout.json")
+    layout.site_config(name="twin").save(out / "site.yaml")
+    return layout
+
+
+def _labels(n: int, share: float) -> list[str]:
+    """``round(n * share)`` collision labels spread evenly through the suite."""
+    n_col = int(round(n * share))
+    return ["collision" if (k + 1) * n_col // n > k * n_col // n else "safe" for k in range(n)]
+
+
+def render_scenario(world: TwinWorld, scene: StaticScene, truth: ScenarioTruth,
+                    out_dir: Path | None, lighting: str, seed: int, video: bool,
+                    renderers: dict[tuple[str, str], CameraRenderer]) -> None:
+    """Fill the truth's per-camera boxes; write one video per camera when ``video``."""
+    cams = world.layout.cameras
+    truth.cameras = [c.id for c in cams]
+    bf, bv, bc, bb = [], [], [], []
+    for ci, cam in enumerate(cams):
+        key = (cam.id, lighting)
+        if key not in renderers:
+            renderers[key] = CameraRenderer(cam.model, scene, LIGHTINGS[lighting], seed=seed)
+        r = renderers[key]
+        writer = None
+        if video and out_dir is not None:
+            writer = cv2.VideoWriter(str(out_dir / f"{cam.id}.mp4"),
+                                     cv2.VideoWriter.fourcc(*"mp4v"), truth.fps,
+                                     (cam.model.width, cam.model.height))
+        for k in range(len(truth.frame_times)):
+            vidx, pose = truth.frame(k)
+            rows = []
+            for vi, p in zip(vidx, pose, strict=True):
+                info = truth.vehicles[int(vi)]
+                rows.append((int(vi), info.vtype, info.color, p[0], p[1], p[2], info.length,
+                             info.width, info.height))
+            fr = r.render(rows, draw=writer is not None)
+            if writer is not None:
+                writer.write(fr.image)
+            bf.append(np.full(len(fr.vehicle), k, dtype=np.int32))
+            bv.append(fr.vehicle)
+            bc.append(np.full(len(fr.vehicle), ci, dtype=np.int32))
+            bb.append(fr.boxes)
+        if writer is not None:
+            writer.release()
+    truth.box_frame = np.concatenate(bf).astype(np.int32)
+    truth.box_vehicle = np.concatenate(bv).astype(np.int32)
+    truth.box_camera = np.concatenate(bc).astype(np.int32)
+    truth.box = np.round(np.vstack(bb), 3)
+
+
+# ---- worker processes (spawned: libsumo is one simulation per process) --------------------------
+
+_WORLD: TwinWorld | None = None
+_SCENE: StaticScene | None = None
+_RENDERERS: dict[tuple[str, str], CameraRenderer] = {}
+
+
+def load_world(out: Path) -> tuple[TwinWorld, StaticScene]:
+    """The world and static scene of a suite folder."""
+    layout = TwinLayout.load(out / "layout.json")
+    net = Network.load(out / layout.net_file)
+    return TwinWorld.build(net, layout), StaticScene.from_network(net, seed=0)
+
+
+def _init_worker(out: str) -> None:
+    global _WORLD, _SCENE
+    cv2.setNumThreads(1)
+    _WORLD, _SCENE = load_world(Path(out))
+    _RENDERERS.clear()
+
+
+def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
+    sid, label, seed, duration, fps, video, out = job
+    assert _WORLD is not None and _SCENE is not None
+    plan, truth = simulate_scenario(_WORLD, sid, label, seed, duration, fps)
+    lighting = sorted(LIGHTINGS)[seed % len(LIGHTINGS)]
+    sdir = Path(out) / sid
+    sdir.mkdir(parents=True, exist_ok=True)
+    render_scenario(_WORLD, _SCENE, truth, sdir, lighting, seed, video, _RENDERERS)
+    truth.save(sdir / "truth.msgpack")
+    return {
+        "id": sid,
+        "label": label,
+        "duration_s": duration,
+        "fps": fps,
+        "seed": plan.seed,
+        "lighting": lighting,
+        "conflict": {"zone": plan.conflict.zone, "paths": [plan.conflict.a, plan.conflict.b],
+                     "vehicles": ["s0", "s1"], "planned_meeting_t": round(plan.meet_t, 3)},
+        "collisions": [{"t": round(c.t, 3), "ids": list(c.ids),
+                        "at": [round(c.at[0], 3), round(c.at[1], 3)],
+                        "reported_by_sumo": c.reported_by_sumo} for c in truth.collisions],
+        "vehicles": len(truth.vehicles),
+    }
+
+
+def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
+    """Build the site and every scenario; returns the manifest (also written to disk)."""
+    out = opts.out
+    build_site(out, opts.net, opts.cameras, opts.width, opts.height)
+    labels = _labels(opts.scenarios, opts.collision_share)
+    jobs = [(f"s{k:03d}", labels[k], opts.seed * 100003 + k, opts.duration, opts.fps,
+             opts.video, str(out)) for k in range(opts.scenarios)]
+    results: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), desc="scenarios", unit="scn", disable=not opts.progress,
+               file=sys.stderr)
+    if opts.workers <= 1:
+        _init_worker(str(out))
+        for job in jobs:
+            results.append(_one(job))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(opts.workers, mp_context=get_context("spawn"),
+                                 initializer=_init_worker, initargs=(str(out),)) as pool:
+            for res in pool.map(_one, jobs):
+                results.append(res)
+                bar.update()
+    bar.close()
+    manifest = {
+        "version": 1,
+        "site": "site.yaml",
+        "seed": opts.seed,
+        "cameras": opts.cameras,
+        "image_size": [opts.width, opts.height],
+        "scenarios": results,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    return manifest

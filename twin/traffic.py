@@ -1,0 +1,214 @@
+"""Traffic in the twin: SUMO (through libsumo) moves every vehicle; we script who drives where.
+
+A scenario is background traffic of law-abiding drivers on random routes, plus one scripted
+conflict: two drivers on crossing or merging manoeuvres of one zone, timed to reach the conflict
+point together (a collision scenario) or a second or two apart (a near miss). Scripted drivers
+hold a constant speed with all of SUMO's safety checks off (speed mode 0) and ignore right of
+way, so the timing is exact; SUMO reports the collisions (``--collision.check-junctions``).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.paths import RoutePath
+from twin.layout import Manoeuvre
+from twin.network import Network
+
+__all__ = [
+    "VEHICLE_TYPES",
+    "SimResult",
+    "VehicleSpec",
+    "VehicleType",
+    "conflict_points",
+    "run_sumo",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class VehicleType:
+    """Body size in metres and detector class index."""
+
+    id: str
+    cls: int
+    length: float
+    width: float
+    height: float
+    share: float
+
+
+VEHICLE_TYPES = (
+    VehicleType("car", 0, 4.5, 1.8, 1.5, 0.7),
+    VehicleType("van", 1, 5.6, 2.0, 2.3, 0.2),
+    VehicleType("bus", 2, 11.0, 2.5, 3.1, 0.1),
+)
+TYPE_BY_ID = {t.id: t for t in VEHICLE_TYPES}
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle to insert: route edges, departure time (s, after pre-roll) and how it drives."""
+
+    vid: str
+    edges: tuple[str, ...]
+    depart: float
+    vtype: str = "car"
+    speed: float | None = None  # constant speed with safety checks off; None drives normally
+    route_id: str = ""
+    color: tuple[int, int, int] = (200, 200, 200)
+
+
+@dataclass
+class SimResult:
+    """Per recorded step: time and the state of every vehicle in the network.
+
+    ``states[k]`` holds rows ``(vid index, x, y, heading rad CCW from +x, speed m/s)`` of the
+    vehicle *centres*; ``vids`` maps the index to the SUMO id.
+    """
+
+    times: FloatArray
+    vids: list[str]
+    states: list[FloatArray]
+    collisions: list[tuple[float, str, str]] = field(default_factory=list)
+
+
+def _types_file(directory: Path) -> Path:
+    lines = ["<additional>"]
+    for t in VEHICLE_TYPES:
+        vclass = "bus" if t.id == "bus" else "passenger"
+        lines.append(
+            f'  <vType id="{t.id}" vClass="{vclass}" length="{t.length}" width="{t.width}" '
+            f'height="{t.height}" minGap="2.0" speedFactor="normc(1,0.1,0.7,1.3)" tau="1.0"/>'
+        )
+    lines.append("</additional>")
+    path = directory / "vtypes.add.xml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_sumo(
+    net: Network,
+    specs: Sequence[VehicleSpec],
+    duration: float,
+    fps: float,
+    seed: int,
+    preroll: float = 0.0,
+) -> SimResult:
+    """Run SUMO for ``preroll + duration`` seconds and record every step after the pre-roll.
+
+    Times in ``specs`` and in the result are relative to the end of the pre-roll.
+    """
+    import libsumo as traci  # extra 'twin'
+
+    step = 1.0 / fps
+    with tempfile.TemporaryDirectory(prefix="vtwin-sumo-") as tmp:
+        types = _types_file(Path(tmp))
+        traci.start([
+            "sumo", "-n", str(net.file), "-a", str(types),
+            "--step-length", f"{step:.6f}", "--seed", str(seed),
+            "--collision.action", "warn", "--collision.stoptime", "3",
+            "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+            "--time-to-teleport", "-1", "--no-step-log", "true", "--no-warnings", "true",
+            "--default.action-step-length", f"{step:.6f}",
+        ])
+        try:
+            return _simulate(traci, specs, duration, step, preroll)
+        finally:
+            traci.close()
+
+
+def _simulate(traci: object, specs: Sequence[VehicleSpec], duration: float, step: float,
+              preroll: float) -> SimResult:
+    tc = traci  # libsumo module
+    pending = sorted(specs, key=lambda s: (s.depart, s.vid))
+    fixed: dict[str, float] = {}
+    vids: list[str] = []
+    index: dict[str, int] = {}
+    times, states = [], []
+    collisions: list[tuple[float, str, str]] = []
+    n_steps = int(round((preroll + duration) / step))
+    added_routes: set[tuple[str, ...]] = set()
+    for k in range(n_steps + 1):
+        t_rel = k * step - preroll
+        while pending and pending[0].depart <= t_rel + 1e-9:
+            s = pending.pop(0)
+            rid = "r_" + "_".join(s.edges)
+            if s.edges not in added_routes:
+                tc.route.add(rid, list(s.edges))  # type: ignore[attr-defined]
+                added_routes.add(s.edges)
+            depart_speed = f"{s.speed:.3f}" if s.speed is not None else "max"
+            tc.vehicle.add(s.vid, rid, typeID=s.vtype, depart="now",  # type: ignore[attr-defined]
+                           departLane="best", departPos="base", departSpeed=depart_speed)
+            tc.vehicle.setColor(s.vid, (*s.color, 255))  # type: ignore[attr-defined]
+            if s.speed is not None:
+                tc.vehicle.setSpeedMode(s.vid, 0)  # type: ignore[attr-defined]
+                tc.vehicle.setLaneChangeMode(s.vid, 0)  # type: ignore[attr-defined]
+                tc.vehicle.setSpeed(s.vid, s.speed)  # type: ignore[attr-defined]
+                fixed[s.vid] = s.speed
+        tc.simulationStep()  # type: ignore[attr-defined]
+        t_rel = (k + 1) * step - preroll
+        for col in tc.simulation.getCollisions():  # type: ignore[attr-defined]
+            collisions.append((t_rel, col.collider, col.victim))
+            for v in (col.collider, col.victim):
+                if v in fixed:  # hand it back to SUMO, which stops it after the crash
+                    tc.vehicle.setSpeed(v, -1)  # type: ignore[attr-defined]
+                    del fixed[v]
+        if t_rel < -1e-9:
+            continue
+        rows = []
+        for vid in tc.vehicle.getIDList():  # type: ignore[attr-defined]
+            if vid not in index:
+                index[vid] = len(vids)
+                vids.append(vid)
+            x, y = tc.vehicle.getPosition(vid)  # type: ignore[attr-defined]
+            ang = math.radians(tc.vehicle.getAngle(vid))  # type: ignore[attr-defined]
+            length = tc.vehicle.getLength(vid)  # type: ignore[attr-defined]
+            # SUMO reports the front bumper; angle 0 is north, clockwise.
+            cx, cy = x - 0.5 * length * math.sin(ang), y - 0.5 * length * math.cos(ang)
+            heading = math.pi / 2 - ang
+            rows.append((index[vid], cx, cy, heading,
+                         tc.vehicle.getSpeed(vid)))  # type: ignore[attr-defined]
+        times.append(t_rel)
+        states.append(np.asarray(rows, dtype=np.float64).reshape(-1, 5))
+    return SimResult(np.asarray(times), vids, states, collisions)
+
+
+def conflict_points(
+    a: RoutePath, b: RoutePath, zone_center: tuple[float, float], zone_radius: float,
+    max_gap: float = 1.0,
+) -> tuple[float, float] | None:
+    """Arc lengths where two manoeuvres' centre lines first come within ``max_gap`` in the zone.
+
+    Returns ``None`` for manoeuvres that do not conflict there (or that share their entry,
+    where the conflict would be a rear-end, not a crossing or merge).
+    """
+    if np.hypot(*(a.points[0] - b.points[0])) < 1.0:
+        return None
+    d = np.hypot(*(a.points[:, None, :] - b.points[None, :, :]).transpose(2, 0, 1))
+    c = np.asarray(zone_center)
+    in_a = np.hypot(*(a.points - c).T) <= zone_radius
+    in_b = np.hypot(*(b.points - c).T) <= zone_radius
+    d[~in_a, :] = np.inf
+    d[:, ~in_b] = np.inf
+    hits = np.argwhere(d <= max_gap)
+    if not len(hits):
+        return None
+    # The first meeting along route a (a merge shares everything after it).
+    i, j = hits[np.lexsort((hits[:, 1], hits[:, 0]))][0]
+    return float(a.arc[i]), float(b.arc[j])
+
+
+def manoeuvre_path(net: Network, m: Manoeuvre) -> RoutePath:
+    """The centre line of a manoeuvre as a path (true geometry, for scripting only)."""
+    from common.geometry import resample_polyline
+
+    return RoutePath(m.id, resample_polyline(net.route_shape(list(m.edges)), 0.5))
