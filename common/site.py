@@ -69,6 +69,7 @@ class Thresholds:
     alarm_p: float = _f(0.5, "probability at which a risk is an alarm", 0, 1)
     max_missed_s: float = _f(0.5, "how long a track coasts without detections, s", 0, 10)
     min_hits: int = _f(3, "detections before a track is confirmed", 1, 50)
+    ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
 
     def tracker(self) -> TrackerConfig:
         """Settings for :class:`common.tracking.Tracker`."""
@@ -349,8 +350,11 @@ def _camera_calibration(site: SiteConfig, where: str) -> None:
                 raise _err(where, f"cameras[{k}].homography", "is singular")
             model = cam.model()
             if model is not None and not _same_homography(h, model.image_to_world()):
-                raise _err(where, f"cameras[{k}].homography",
-                           "disagrees with the camera's intrinsics and pose")
+                raise _err(
+                    where,
+                    f"cameras[{k}].homography",
+                    "disagrees with the camera's intrinsics and pose",
+                )
         if cam.pose is not None and len(cam.pose.position) != 3:
             raise _err(where, f"cameras[{k}].pose.position", "must be [x, y, z]")
         if len(cam.image_size) != 2 or min(cam.image_size) < 1:

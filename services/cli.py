@@ -32,6 +32,56 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=7, help="random seed")
     demo.add_argument("--quiet", action="store_true", help="no progress bars or live warnings")
 
+    twin = sub.add_parser("twin", help="the SUMO digital twin: scenario suites and previews")
+    twin_sub = twin.add_subparsers(dest="twin", metavar="TWIN", required=True)
+    suite = twin_sub.add_parser(
+        "suite",
+        help="generate a site and K scenarios with videos and ground truth",
+        description="Write DIR/site.yaml, DIR/manifest.json and per scenario DIR/<id>/cam<k>.mp4 "
+        "and DIR/<id>/truth.msgpack. Same seed, same manifest and truth, byte for byte.",
+    )
+    suite.add_argument("--out", type=Path, required=True, help="output folder DIR")
+    suite.add_argument(
+        "--net", type=Path, default=None, help="any SUMO .net.xml (default: our four-zone town)"
+    )
+    suite.add_argument("--cameras", type=int, default=4, help="number of cameras")
+    suite.add_argument("--scenarios", type=int, default=10, help="number of scenarios K")
+    suite.add_argument("--seed", type=int, default=0, help="random seed")
+    suite.add_argument("--duration", type=float, default=15.0, help="seconds per scenario")
+    suite.add_argument("--fps", type=float, default=20.0, help="frames per second")
+    suite.add_argument(
+        "--collision-share",
+        type=float,
+        default=0.5,
+        help="share of collision scenarios (the rest are near misses)",
+    )
+    suite.add_argument("--no-video", action="store_true", help="ground truth only, no videos")
+    suite.add_argument("--size", default="1280x720", help="image size WxH (e.g. 2048x2048)")
+    suite.add_argument("--workers", type=int, default=1, help="parallel processes")
+    prev = twin_sub.add_parser("preview", help="a PNG mosaic of all cameras at one frame")
+    prev.add_argument("dir", type=Path, help="suite folder")
+    prev.add_argument("--scenario", default=None, help="scenario id (default: first collision)")
+    prev.add_argument("--frame", type=int, default=None, help="frame index (default: contact)")
+    prev.add_argument("--out", type=Path, required=True, help="PNG file to write")
+
+    paths = sub.add_parser("paths", help="path maps (Alg. 1)")
+    paths_sub = paths.add_subparsers(dest="paths", metavar="PATHS", required=True)
+    pbuild = paths_sub.add_parser(
+        "build", help="drive every route alone, observe it through the cameras, fuse path maps"
+    )
+    pbuild.add_argument("--site", type=Path, required=True, help="DIR/site.yaml of a twin suite")
+    pbuild.add_argument("--out", type=Path, required=True, help="paths file to write")
+    pbuild.add_argument(
+        "--from",
+        dest="source",
+        choices=("truth", "video"),
+        default="truth",
+        help="ground-truth boxes with noise, or the detector on rendered video",
+    )
+    pbuild.add_argument("--traversals", type=int, default=5, help="drives per route")
+    pbuild.add_argument("--noise-px", type=float, default=2.0, help="box noise (truth), pixels")
+    pbuild.add_argument("--seed", type=int, default=0, help="random seed")
+
     bench = sub.add_parser("bench", help="benchmarks that print JSON")
     bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
     core = bench_sub.add_parser(
@@ -65,6 +115,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             print(f"             video {sc['video']}  picture {sc['picture']}")
         return 0
+    if args.command == "twin":
+        return _twin(args)
+    if args.command == "paths":
+        from twin.pathbuild import PathBuildOptions, build_paths
+
+        pmap = build_paths(
+            PathBuildOptions(
+                site=args.site,
+                out=args.out,
+                source=args.source,
+                traversals=args.traversals,
+                noise_px=args.noise_px,
+                seed=args.seed,
+            )
+        )
+        print(f"wrote {len(pmap)} paths to {args.out}")
+        return 0
     if args.command == "bench" and args.bench == "core":
         from benchmarks.core import run
 
@@ -72,6 +139,45 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(result, indent=None if args.json else 2))
         return 0
     raise AssertionError(f"unhandled command {args.command!r}")  # pragma: no cover
+
+
+def _twin(args: argparse.Namespace) -> int:
+    if args.twin == "suite":
+        from twin.suite import SuiteOptions, generate_suite
+
+        try:
+            width, height = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            print(f"vtwin: --size must look like 1280x720, got {args.size!r}", file=sys.stderr)
+            return 2
+        opts = SuiteOptions(
+            out=args.out,
+            net=args.net,
+            cameras=args.cameras,
+            scenarios=args.scenarios,
+            seed=args.seed,
+            duration=args.duration,
+            fps=args.fps,
+            collision_share=args.collision_share,
+            video=not args.no_video,
+            width=width,
+            height=height,
+            workers=args.workers,
+        )
+        manifest = generate_suite(opts)
+        n_col = sum(len(s["collisions"]) for s in manifest["scenarios"])
+        labels = [s["label"] for s in manifest["scenarios"]]
+        print(
+            f"wrote {args.out}/manifest.json: {labels.count('collision')} collision and "
+            f"{labels.count('safe')} safe scenarios, {n_col} collisions"
+        )
+        return 0
+    if args.twin == "preview":
+        from twin.preview import preview
+
+        print(f"wrote {preview(args.dir, args.scenario, args.out, args.frame)}")
+        return 0
+    raise AssertionError(args.twin)  # pragma: no cover
 
 
 if __name__ == "__main__":

@@ -74,8 +74,13 @@ def default_zones(net: Network) -> list[Zone]:
 
 
 def _zone(net: Network, zid: str, center: tuple[float, float], radius: float) -> Zone:
-    nodes = tuple(sorted(j.id for j in net.junctions.values()
-                         if j.type != "dead_end" and math.dist(j.xy, center) <= radius))
+    nodes = tuple(
+        sorted(
+            j.id
+            for j in net.junctions.values()
+            if j.type != "dead_end" and math.dist(j.xy, center) <= radius
+        )
+    )
     return Zone(zid, center, radius, nodes)
 
 
@@ -107,8 +112,9 @@ def manoeuvres(net: Network, zone: Zone) -> list[Manoeuvre]:
     """Every way through ``zone``: enter on one edge, follow edges inside, leave on another."""
     inside = set(zone.nodes)
     out: list[Manoeuvre] = []
-    entries = sorted(e.id for e in net.edges.values()
-                     if e.to_node in inside and e.from_node not in inside)
+    entries = sorted(
+        e.id for e in net.edges.values() if e.to_node in inside and e.from_node not in inside
+    )
     for entry in entries:
         stack: list[tuple[str, ...]] = [(entry,)]
         while stack:
@@ -160,9 +166,15 @@ def place_cameras(
         pos = np.asarray(z.center) - distance * back
         pitch = math.degrees(math.atan2(height_m, distance))
         model = PinholeCamera(
-            fx=fx, fy=fx, cx=width / 2, cy=height / 2,
+            fx=fx,
+            fy=fx,
+            cx=width / 2,
+            cy=height / 2,
             position=(float(pos[0]), float(pos[1]), height_m),
-            yaw_deg=float(yaw % 360.0), pitch_deg=float(pitch), width=width, height=height,
+            yaw_deg=float(yaw % 360.0),
+            pitch_deg=float(pitch),
+            width=width,
+            height=height,
         )
         out.append(CameraSpec(f"cam{k + 1}", z.id, model))
     return out
@@ -182,18 +194,27 @@ class TwinLayout:
         cams = []
         for c in self.cameras:
             m = c.model
-            cams.append(CameraConfig(
-                id=c.id, source=f"{c.id}.mp4", image_size=[m.width, m.height],
-                homography=np.round(m.image_to_world(), 10).tolist(),
-                intrinsics=Intrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy),
-                pose=CameraPose(position=list(m.position), yaw_deg=m.yaw_deg,
-                                pitch_deg=m.pitch_deg, roll_deg=m.roll_deg),
-            ))
+            cams.append(
+                CameraConfig(
+                    id=c.id,
+                    source=f"{c.id}.mp4",
+                    image_size=[m.width, m.height],
+                    homography=np.round(m.image_to_world(), 10).tolist(),
+                    intrinsics=Intrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy),
+                    pose=CameraPose(
+                        position=list(m.position),
+                        yaw_deg=m.yaw_deg,
+                        pitch_deg=m.pitch_deg,
+                        roll_deg=m.roll_deg,
+                    ),
+                )
+            )
         zones = []
         for z in self.zones:
             a = np.linspace(0, 2 * np.pi, 17)[:-1]
-            poly = np.stack([z.center[0] + z.radius * np.cos(a),
-                             z.center[1] + z.radius * np.sin(a)], axis=1)
+            poly = np.stack(
+                [z.center[0] + z.radius * np.cos(a), z.center[1] + z.radius * np.sin(a)], axis=1
+            )
             zones.append(ZoneConfig(id=z.id, polygon=np.round(poly, 3).tolist()))
         return SiteConfig(site=name, paths="paths.json", cameras=cams, zones=zones)
 
@@ -201,8 +222,9 @@ class TwinLayout:
         return {
             "net": self.net_file,
             "zones": [asdict(z) for z in self.zones],
-            "cameras": [{"id": c.id, "zone": c.zone, "model": asdict(c.model)}
-                        for c in self.cameras],
+            "cameras": [
+                {"id": c.id, "zone": c.zone, "model": asdict(c.model)} for c in self.cameras
+            ],
             "manoeuvres": [asdict(m) for m in self.manoeuvres],
         }
 
@@ -214,11 +236,19 @@ class TwinLayout:
         d = json.loads(Path(file).read_text())
         return cls(
             net_file=d["net"],
-            zones=tuple(Zone(z["id"], tuple(z["center"]), z["radius"], tuple(z["nodes"]))
-                        for z in d["zones"]),
-            cameras=tuple(CameraSpec(c["id"], c["zone"], PinholeCamera(**{
-                **c["model"], "position": tuple(c["model"]["position"])}))
-                for c in d["cameras"]),
-            manoeuvres=tuple(Manoeuvre(m["id"], m["zone"], tuple(m["edges"]))
-                             for m in d["manoeuvres"]),
+            zones=tuple(
+                Zone(z["id"], tuple(z["center"]), z["radius"], tuple(z["nodes"]))
+                for z in d["zones"]
+            ),
+            cameras=tuple(
+                CameraSpec(
+                    c["id"],
+                    c["zone"],
+                    PinholeCamera(**{**c["model"], "position": tuple(c["model"]["position"])}),
+                )
+                for c in d["cameras"]
+            ),
+            manoeuvres=tuple(
+                Manoeuvre(m["id"], m["zone"], tuple(m["edges"])) for m in d["manoeuvres"]
+            ),
         )

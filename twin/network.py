@@ -35,7 +35,7 @@ class NetworkError(ValueError):
 
 
 def sumo_binary(name: str) -> str:
-    """Path of a SUMO tool (``sumo``, ``netconvert``, ``netgenerate``) from the eclipse-sumo wheel."""
+    """Path of a SUMO tool (``sumo``, ``netconvert``, ``netgenerate``) from the SUMO wheel."""
     try:
         import sumo  # the eclipse-sumo wheel (extra 'twin')
     except ImportError as exc:
@@ -147,8 +147,12 @@ class Network:
                     net.internal_lanes[lane.id] = lane
             elif lanes:
                 eid = e.get("id", "")
-                net.edges[eid] = Edge(eid, e.get("from", ""), e.get("to", ""),
-                                      tuple(sorted(lanes, key=lambda x: x.index)))
+                net.edges[eid] = Edge(
+                    eid,
+                    e.get("from", ""),
+                    e.get("to", ""),
+                    tuple(sorted(lanes, key=lambda x: x.index)),
+                )
         for j in root.iter("junction"):
             if j.get("type") == "internal":
                 continue
@@ -162,11 +166,16 @@ class Network:
         for c in root.iter("connection"):
             fe, te = c.get("from", ""), c.get("to", "")
             if fe in net.edges and te in net.edges:
-                net.connections.append(Connection(
-                    from_edge=fe, to_edge=te,
-                    from_lane=int(c.get("fromLane", "0")), to_lane=int(c.get("toLane", "0")),
-                    via=c.get("via"), direction=c.get("dir", "s"),
-                ))
+                net.connections.append(
+                    Connection(
+                        from_edge=fe,
+                        to_edge=te,
+                        from_lane=int(c.get("fromLane", "0")),
+                        to_lane=int(c.get("toLane", "0")),
+                        via=c.get("via"),
+                        direction=c.get("dir", "s"),
+                    )
+                )
         if not net.edges:
             raise NetworkError(f"{path}: network has no drivable edges")
         return net
@@ -183,8 +192,10 @@ class Network:
         """A connection from edge ``a`` to edge ``b`` (lowest lanes first)."""
         best = None
         for c in self.connections:
-            if c.from_edge == a and c.to_edge == b and (
-                best is None or (c.from_lane, c.to_lane) < (best.from_lane, best.to_lane)
+            if (
+                c.from_edge == a
+                and c.to_edge == b
+                and (best is None or (c.from_lane, c.to_lane) < (best.from_lane, best.to_lane))
             ):
                 best = c
         return best
@@ -210,7 +221,7 @@ class Network:
             parts.append(lane.shape)
         pts = np.vstack(parts)
         keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
-        return pts[keep]
+        return np.asarray(pts[keep], dtype=np.float64)
 
     def _next_internal(self, lane_id: str) -> str | None:
         # Internal lanes chain through <connection from=":J_0" ... via=":J_1_0"> entries.
@@ -253,10 +264,14 @@ def _default_plain_xml() -> tuple[str, str]:
     ring = {"Cs": 270.0, "Ce": 0.0, "Cn": 90.0, "Cw": 180.0}
     nodes = {
         "A": (0.0, 0.0, "traffic_light"),
-        "Aw": (-150.0, 0.0, "priority"), "As": (0.0, -150.0, "priority"),
-        "B": (150.0, 0.0, "priority"), "Be": (300.0, 0.0, "priority"),
-        "D": (0.0, 150.0, "priority"), "Dw": (-150.0, 150.0, "priority"),
-        "Cee": (300.0, 150.0, "priority"), "Cnn": (150.0, 300.0, "priority"),
+        "Aw": (-150.0, 0.0, "priority"),
+        "As": (0.0, -150.0, "priority"),
+        "B": (150.0, 0.0, "priority"),
+        "Be": (300.0, 0.0, "priority"),
+        "D": (0.0, 150.0, "priority"),
+        "Dw": (-150.0, 150.0, "priority"),
+        "Cee": (300.0, 150.0, "priority"),
+        "Cnn": (150.0, 300.0, "priority"),
     }
     for name, ang in ring.items():
         a = math.radians(ang)
@@ -285,17 +300,23 @@ def _default_plain_xml() -> tuple[str, str]:
     # The curved merge: a one-way ramp from A bends north-east, then merges into the
     # westbound main road at D from the south-east.
     ramp = "8.00,40.00 22.00,80.00 30.00,110.00 22.00,135.00"
-    edg.append(f'  <edge id="A2D" from="A" to="D" priority="1" numLanes="1" speed="{SPEED}" '
-               f'width="{LANE_WIDTH}" shape="{ramp}"/>')
+    edg.append(
+        f'  <edge id="A2D" from="A" to="D" priority="1" numLanes="1" speed="{SPEED}" '
+        f'width="{LANE_WIDTH}" shape="{ramp}"/>'
+    )
     # Roundabout ring, counter-clockwise (right-hand traffic).
     order = ["Cs", "Ce", "Cn", "Cw"]
-    for k, a in enumerate(order):
-        b = order[(k + 1) % 4]
-        a0, a1 = ring[a], ring[b] if ring[b] > ring[a] else ring[b] + 360.0
-        edg.append(f'  <edge id="{a}2{b}" from="{a}" to="{b}" priority="4" numLanes="1" '
-                   f'speed="8.0" width="{LANE_WIDTH}" shape="{_arc(rc, rr, a0, a1)}"/>')
-    edg.append(f'  <roundabout nodes="{" ".join(order)}" '
-               f'edges="{" ".join(f"{a}2{order[(k + 1) % 4]}" for k, a in enumerate(order))}"/>')
+    for k, na in enumerate(order):
+        nb = order[(k + 1) % 4]
+        a0, a1 = ring[na], ring[nb] if ring[nb] > ring[na] else ring[nb] + 360.0
+        edg.append(
+            f'  <edge id="{na}2{nb}" from="{na}" to="{nb}" priority="4" numLanes="1" '
+            f'speed="8.0" width="{LANE_WIDTH}" shape="{_arc(rc, rr, a0, a1)}"/>'
+        )
+    edg.append(
+        f'  <roundabout nodes="{" ".join(order)}" '
+        f'edges="{" ".join(f"{a}2{order[(k + 1) % 4]}" for k, a in enumerate(order))}"/>'
+    )
     edg.append("</edges>")
     return "\n".join(nod) + "\n", "\n".join(edg) + "\n"
 
@@ -309,14 +330,22 @@ def build_default_network(out_dir: Path) -> Path:
     net = out_dir / "town.net.xml"
     cmd = [
         sumo_binary("netconvert"),
-        "--node-files", str(out_dir / "town.nod.xml"),
-        "--edge-files", str(out_dir / "town.edg.xml"),
-        "--output-file", str(net),
-        "--no-turnarounds", "true",
-        "--offset.disable-normalization", "true",
-        "--junctions.corner-detail", "8",
-        "--tls.default-type", "static",
-        "--no-warnings", "true",
+        "--node-files",
+        str(out_dir / "town.nod.xml"),
+        "--edge-files",
+        str(out_dir / "town.edg.xml"),
+        "--output-file",
+        str(net),
+        "--no-turnarounds",
+        "true",
+        "--offset.disable-normalization",
+        "true",
+        "--junctions.corner-detail",
+        "8",
+        "--tls.default-type",
+        "static",
+        "--no-warnings",
+        "true",
     ]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:

@@ -18,8 +18,9 @@ __all__ = ["draw_polyline_3d", "preview"]
 PATH_COLOURS = [(255, 180, 0), (0, 200, 255), (255, 0, 200), (0, 255, 120), (120, 120, 255)]
 
 
-def draw_polyline_3d(img: Image, r: CameraRenderer, pts: np.ndarray, colour: tuple[int, ...],
-                     thickness: int = 1) -> None:
+def draw_polyline_3d(
+    img: Image, r: CameraRenderer, pts: np.ndarray, colour: tuple[int, ...], thickness: int = 1
+) -> None:
     """Draw a ground polyline ``(N, 2)`` metres, dropping points behind the camera."""
     cam = r.to_cam(np.column_stack([pts, np.zeros(len(pts))]))
     ok = cam[:, 2] > 1.0
@@ -45,21 +46,39 @@ def preview(suite: Path, scenario: str | None, out: Path, frame: int | None = No
     info = scenarios[scenario]
     truth = ScenarioTruth.load(suite / scenario / "truth.msgpack")
     if frame is None:
-        frame = (int(np.searchsorted(truth.frame_times, info["collisions"][0]["t"]))
-                 if info["collisions"] else len(truth.frame_times) // 2)
+        frame = (
+            int(np.searchsorted(truth.frame_times, info["collisions"][0]["t"]))
+            if info["collisions"]
+            else len(truth.frame_times) // 2
+        )
     frame = int(np.clip(frame, 0, len(truth.frame_times) - 1))
     world, scene = load_world(suite)
     paths_file = suite / "paths.json"
-    path_lines = ([p.points for p in PathMap.load(paths_file).paths] if paths_file.exists()
-                  else [p.points for p in world.paths.values()])
+    path_lines = (
+        [p.points for p in PathMap.load(paths_file).paths]
+        if paths_file.exists()
+        else [p.points for p in world.paths.values()]
+    )
     tiles = []
     vidx, pose = truth.frame(frame)
-    rows = [(int(v), truth.vehicles[int(v)].vtype, truth.vehicles[int(v)].color, p[0], p[1],
-             p[2], truth.vehicles[int(v)].length, truth.vehicles[int(v)].width,
-             truth.vehicles[int(v)].height) for v, p in zip(vidx, pose, strict=True)]
+    rows = [
+        (
+            int(v),
+            truth.vehicles[int(v)].vtype,
+            truth.vehicles[int(v)].color,
+            p[0],
+            p[1],
+            p[2],
+            truth.vehicles[int(v)].length,
+            truth.vehicles[int(v)].width,
+            truth.vehicles[int(v)].height,
+        )
+        for v, p in zip(vidx, pose, strict=True)
+    ]
     for ci, cam in enumerate(world.layout.cameras):
-        r = CameraRenderer(cam.model, scene, LIGHTINGS[info.get("lighting", "day")],
-                           seed=info.get("seed", 0))
+        r = CameraRenderer(
+            cam.model, scene, LIGHTINGS[info.get("lighting", "day")], seed=info.get("seed", 0)
+        )
         img = r.render(rows).image
         for k, line in enumerate(path_lines):
             draw_polyline_3d(img, r, line, PATH_COLOURS[k % len(PATH_COLOURS)])
@@ -67,20 +86,42 @@ def preview(suite: Path, scenario: str | None, out: Path, frame: int | None = No
         for v, b in zip(bv, boxes, strict=True):
             colour = (0, 255, 0) if b[4] >= 0.3 else (0, 200, 255)
             cv2.rectangle(img, (int(b[0]), int(b[1])), (int(b[2]), int(b[3])), colour, 2)
-            cv2.putText(img, f"{truth.vehicles[int(v)].vid} {b[4]:.0%}",
-                        (int(b[0]), max(12, int(b[1]) - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        colour, 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                f"{truth.vehicles[int(v)].vid} {b[4]:.0%}",
+                (int(b[0]), max(12, int(b[1]) - 4)),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                colour,
+                1,
+                cv2.LINE_AA,
+            )
         for c in info["collisions"]:
             cc = r.to_cam(np.array([[c["at"][0], c["at"][1], 0.0]]))
             if cc[0, 2] > 1.0:
                 uv = (cc @ r.camera.intrinsics().T)[0]
                 p = (int(uv[0] / uv[2]), int(uv[1] / uv[2]))
                 cv2.drawMarker(img, p, (0, 0, 255), cv2.MARKER_TILTED_CROSS, 28, 3)
-                cv2.putText(img, f"collision {c['ids'][0]}-{c['ids'][1]} t={c['t']:.2f}s",
-                            (p[0] + 12, p[1]), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2)
-        cv2.putText(img, f"{cam.id} (zone {cam.zone})  {scenario} {info['label']} "
-                    f"t={truth.frame_times[frame]:.2f}s", (10, 28), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.8, (255, 255, 255), 2, cv2.LINE_AA)
+                cv2.putText(
+                    img,
+                    f"collision {c['ids'][0]}-{c['ids'][1]} t={c['t']:.2f}s",
+                    (p[0] + 12, p[1]),
+                    cv2.FONT_HERSHEY_SIMPLEX,
+                    0.6,
+                    (0, 0, 255),
+                    2,
+                )
+        cv2.putText(
+            img,
+            f"{cam.id} (zone {cam.zone})  {scenario} {info['label']} "
+            f"t={truth.frame_times[frame]:.2f}s",
+            (10, 28),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.8,
+            (255, 255, 255),
+            2,
+            cv2.LINE_AA,
+        )
         tiles.append(img)
     cols = 2 if len(tiles) > 1 else 1
     h, w = tiles[0].shape[:2]
@@ -88,7 +129,7 @@ def preview(suite: Path, scenario: str | None, out: Path, frame: int | None = No
     mosaic = np.zeros((rows_n * h, cols * w, 3), dtype=np.uint8)
     for k, t in enumerate(tiles):
         rr, cc_ = divmod(k, cols)
-        mosaic[rr * h:(rr + 1) * h, cc_ * w:(cc_ + 1) * w] = t
+        mosaic[rr * h : (rr + 1) * h, cc_ * w : (cc_ + 1) * w] = t
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), mosaic)
     return out

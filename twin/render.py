@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -111,11 +112,18 @@ class StaticScene:
             if occ and min(np.hypot(xy[0] - o.xy[0], xy[1] - o.xy[1]) for o in occ) < 6.0:
                 continue
             if rng.random() < 0.7:
-                occ.append(Occluder("tree", (float(xy[0]), float(xy[1])),
-                                    float(rng.uniform(5, 8)), float(rng.uniform(1.8, 3.0))))
+                occ.append(
+                    Occluder(
+                        "tree",
+                        (float(xy[0]), float(xy[1])),
+                        float(rng.uniform(5, 8)),
+                        float(rng.uniform(1.8, 3.0)),
+                    )
+                )
             else:
-                occ.append(Occluder("pole", (float(xy[0]), float(xy[1])),
-                                    float(rng.uniform(6, 9)), 0.12))
+                occ.append(
+                    Occluder("pole", (float(xy[0]), float(xy[1])), float(rng.uniform(6, 9)), 0.12)
+                )
         return cls(asphalt, markings, occ)
 
 
@@ -165,37 +173,56 @@ class RenderedFrame:
 
 # Body parts of each vehicle type: (front offset, length, width, z0, z1) as fractions of the
 # body's length/width/height, and which faces are glass.
-_PARTS = {
+_PARTS: dict[str, list[tuple[tuple[float, float, float, float, float], bool | str]]] = {
     "car": [((0.0, 1.0, 1.0, 0.12, 0.55), False), ((-0.08, 0.52, 0.88, 0.55, 1.0), True)],
     "van": [((0.0, 1.0, 1.0, 0.1, 0.5), False), ((0.0, 1.0, 1.0, 0.5, 1.0), "front")],
-    "bus": [((0.0, 1.0, 1.0, 0.08, 0.45), False), ((0.0, 1.0, 1.0, 0.45, 0.82), True),
-            ((0.0, 1.0, 1.0, 0.82, 1.0), False)],
+    "bus": [
+        ((0.0, 1.0, 1.0, 0.08, 0.45), False),
+        ((0.0, 1.0, 1.0, 0.45, 0.82), True),
+        ((0.0, 1.0, 1.0, 0.82, 1.0), False),
+    ],
 }
 
 
-def _box_corners(x: float, y: float, h: float, length: float, width: float, z0: float,
-                 z1: float, fwd_off: float) -> FloatArray:
+def _box_corners(
+    x: float, y: float, h: float, length: float, width: float, z0: float, z1: float, fwd_off: float
+) -> FloatArray:
     c, s = np.cos(h), np.sin(h)
     f, r = np.array([c, s]), np.array([s, -c])
     ctr = np.array([x, y]) + fwd_off * f
-    base = [ctr + f * length / 2 + r * width / 2, ctr - f * length / 2 + r * width / 2,
-            ctr - f * length / 2 - r * width / 2, ctr + f * length / 2 - r * width / 2]
+    base = [
+        ctr + f * length / 2 + r * width / 2,
+        ctr - f * length / 2 + r * width / 2,
+        ctr - f * length / 2 - r * width / 2,
+        ctr + f * length / 2 - r * width / 2,
+    ]
     bottom = [np.array([p[0], p[1], z0]) for p in base]
     top = [np.array([p[0], p[1], z1]) for p in base]
     return np.asarray(bottom + top, dtype=np.float64)
 
 
 # Faces of a box by corner index (see _box_corners), with a name for glass selection.
-_FACES = [((4, 5, 6, 7), "top"), ((0, 1, 5, 4), "right"), ((1, 2, 6, 5), "back"),
-          ((2, 3, 7, 6), "left"), ((3, 0, 4, 7), "front")]
+_FACES = [
+    ((4, 5, 6, 7), "top"),
+    ((0, 1, 5, 4), "right"),
+    ((1, 2, 6, 5), "back"),
+    ((2, 3, 7, 6), "left"),
+    ((3, 0, 4, 7), "front"),
+]
 _FACE_IDX = np.array([f for f, _ in _FACES])
 
 
 class CameraRenderer:
     """Renders frames for one camera under one lighting."""
 
-    def __init__(self, camera: PinholeCamera, scene: StaticScene, lighting: Lighting,
-                 seed: int = 0, noise_frames: int = 6) -> None:
+    def __init__(
+        self,
+        camera: PinholeCamera,
+        scene: StaticScene,
+        lighting: Lighting,
+        seed: int = 0,
+        noise_frames: int = 6,
+    ) -> None:
         self.camera = camera
         self.scene = scene
         self.light = lighting
@@ -206,15 +233,18 @@ class CameraRenderer:
         self.background = self._draw_background()
         self._sprites = self._occluder_sprites()
         gain = lighting.shadow
-        self.shadowed = np.clip(self.background.astype(np.float32) * gain, 0, 255).astype(
-            np.uint8)
+        self.shadowed = np.clip(self.background.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         rng = np.random.default_rng(seed)
         h, w = camera.height, camera.width
         self._noise = [
-            np.repeat(np.clip(rng.normal(0, lighting.noise, (h, w, 1)) + 16, 0, 32).astype(
-                np.uint8), 3, axis=2)
+            np.repeat(
+                np.clip(rng.normal(0, lighting.noise, (h, w, 1)) + 16, 0, 32).astype(np.uint8),
+                3,
+                axis=2,
+            )
             for _ in range(noise_frames)
         ]
+        self._noise_bias = np.full((h, w, 3), 16, dtype=np.uint8)
         self._frame_no = 0
 
     # ---- projection ----------------------------------------------------------------------------
@@ -241,14 +271,17 @@ class CameraRenderer:
         k = lt.ambient + lt.diffuse * max(0.0, float(normal @ lt.sun()))
         return tuple(int(min(255, c * k * g)) for c, g in zip(colour, lt.tint, strict=True))  # type: ignore[return-value]
 
-    def _occluder_sprites(self) -> list[tuple[float, tuple[int, int, int, int], Image,
-                                               NDArray[np.bool_]]]:
+    def _occluder_sprites(
+        self,
+    ) -> list[tuple[float, tuple[int, int, int, int], Image, NDArray[np.bool_]]]:
         """Draw the static occluders into the background, far to near, and keep each one's
         pixels so it can be pasted again over a vehicle that drives behind it."""
         cam = self.camera
         sprites = []
-        order = sorted(self.scene.occluders, key=lambda o: -np.hypot(
-            o.xy[0] - cam.position[0], o.xy[1] - cam.position[1]))
+        order = sorted(
+            self.scene.occluders,
+            key=lambda o: -np.hypot(o.xy[0] - cam.position[0], o.xy[1] - cam.position[1]),
+        )
         for occ in order:
             canvas = np.zeros_like(self.background)
             mask = np.zeros((cam.height, cam.width), dtype=np.uint16)
@@ -270,8 +303,9 @@ class CameraRenderer:
         img[:] = self._shade(SKY, np.array([0.0, 0.0, 1.0]))
         big = 1500.0
         cx, cy = cam.position[0], cam.position[1]
-        ground = np.array([[cx - big, cy - big], [cx + big, cy - big], [cx + big, cy + big],
-                           [cx - big, cy + big]])
+        ground = np.array(
+            [[cx - big, cy - big], [cx + big, cy - big], [cx + big, cy + big], [cx - big, cy + big]]
+        )
         up = np.array([0.0, 0.0, 1.0])
         self._ground_poly(img, ground, self._shade(GRASS, up))
         for poly in self.scene.asphalt:
@@ -282,9 +316,14 @@ class CameraRenderer:
 
     # ---- per frame -----------------------------------------------------------------------------
 
-    def render(self, vehicles: Sequence[tuple[int, str, tuple[int, int, int], float, float, float,
-                                               float, float, float]],
-               noise: bool = True, draw: bool = True) -> RenderedFrame:
+    def render(
+        self,
+        vehicles: Sequence[
+            tuple[int, str, tuple[int, int, int], float, float, float, float, float, float]
+        ],
+        noise: bool = True,
+        draw: bool = True,
+    ) -> RenderedFrame:
         """Draw one frame.
 
         Args:
@@ -295,23 +334,28 @@ class CameraRenderer:
         cam = self.camera
         img = self.background.copy() if draw else self.background
         ids = np.zeros((cam.height, cam.width), dtype=np.uint16)
-        objects: list[tuple[float, str, object]] = []
+        objects: list[tuple[float, str, Any]] = []
         sun = self.light.sun()
         drawn: list[tuple[int, FloatArray, float]] = []
         for row in vehicles:
             idx, vtype, colour, x, y, h, length, width, height = row
             parts = []
             for (off, lf, wf, z0, z1), glass in _PARTS.get(vtype, _PARTS["car"]):
-                corners = _box_corners(x, y, h, length * lf, width * wf, height * z0,
-                                       height * z1, off * length)
+                corners = _box_corners(
+                    x, y, h, length * lf, width * wf, height * z0, height * z1, off * length
+                )
                 parts.append((corners, glass))
             allc = np.vstack([p[0] for p in parts])
             cc = self.to_cam(allc)
             if np.any(cc[:, 2] < NEAR):
                 continue
             uv = self._project_cam(cc)
-            if (uv[:, 0].max() < 0 or uv[:, 1].max() < 0 or uv[:, 0].min() >= cam.width
-                    or uv[:, 1].min() >= cam.height):
+            if (
+                uv[:, 0].max() < 0
+                or uv[:, 1].max() < 0
+                or uv[:, 0].min() >= cam.width
+                or uv[:, 1].min() >= cam.height
+            ):
                 continue
             if draw:
                 self._shadow(img, allc, sun)
@@ -322,7 +366,7 @@ class CameraRenderer:
         boxes_so_far: list[tuple[float, float, float, float]] = []
         for _, kind, obj in sorted(objects, key=lambda o: -o[0]):
             if kind == "vehicle":
-                idx, colour, parts, uv, h = obj  # type: ignore[misc]
+                idx, colour, parts, uv, h = obj
                 hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
                 for corners, glass in parts if draw else ():
                     self._draw_box(img, corners, h, colour, glass)
@@ -332,19 +376,23 @@ class CameraRenderer:
                 lo, hi = uv.min(axis=0), uv.max(axis=0)
                 boxes_so_far.append((lo[0], lo[1], hi[0], hi[1]))
             else:
-                # The occluder is already in the background; paste it again only where a
-                # vehicle drawn so far (hence farther away) may have covered it.
-                _, (y0, y1, x0, x1), pix, m = obj  # type: ignore[misc]
-                if any(bx0 < x1 and bx1 > x0 and by0 < y1 and by1 > y0
-                       for bx0, by0, bx1, by1 in boxes_so_far):
+                # The occluder is already in the background; paste it again only where
+                # something drawn so far (hence farther away) may have covered it, and then
+                # count it as drawn, so nearer occluders over it are pasted again too.
+                _, (y0, y1, x0, x1), pix, m = obj
+                if any(
+                    bx0 < x1 and bx1 > x0 and by0 < y1 and by1 > y0
+                    for bx0, by0, bx1, by1 in boxes_so_far
+                ):
                     if draw:
                         img[y0:y1, x0:x1][m] = pix[m]
                     ids[y0:y1, x0:x1][m] = 0
+                    boxes_so_far.append((x0, y0, x1, y1))
         if noise and draw:
             n = self._noise[self._frame_no % len(self._noise)]
             self._frame_no += 1
             cv2.add(img, n, dst=img)
-            cv2.subtract(img, (16, 16, 16, 0), dst=img)
+            cv2.subtract(img, self._noise_bias, dst=img)
         rows, boxes = [], []
         for idx, uv, area in drawn:
             x1, y1 = np.clip(uv.min(axis=0), 0, [cam.width, cam.height])
@@ -357,8 +405,11 @@ class CameraRenderer:
             vis = min(1.0, seen / max(area, 1.0))
             rows.append(idx)
             boxes.append((x1, y1, x2, y2, vis))
-        return RenderedFrame(img, np.asarray(rows, dtype=np.int32),
-                             np.asarray(boxes, dtype=np.float64).reshape(-1, 5))
+        return RenderedFrame(
+            img,
+            np.asarray(rows, dtype=np.int32),
+            np.asarray(boxes, dtype=np.float64).reshape(-1, 5),
+        )
 
     def _shadow(self, img: Image, corners: FloatArray, sun: FloatArray) -> None:
         if sun[2] <= 0.05 or self.light.shadow >= 0.99:
@@ -380,8 +431,14 @@ class CameraRenderer:
         cv2.fillConvexPoly(mask, local, 255, cv2.LINE_8, shift=4)
         cv2.copyTo(self.shadowed[y0:y1, x0:x1], mask, img[y0:y1, x0:x1])
 
-    def _draw_box(self, img: Image, corners: FloatArray, heading: float,
-                  colour: tuple[int, int, int], glass: bool | str) -> None:
+    def _draw_box(
+        self,
+        img: Image,
+        corners: FloatArray,
+        heading: float,
+        colour: tuple[int, int, int],
+        glass: bool | str,
+    ) -> None:
         c, s = np.cos(heading), np.sin(heading)
         normals = np.array([[0, 0, 1], [s, -c, 0], [-c, -s, 0], [-s, c, 0], [c, s, 0]])
         centres = corners[_FACE_IDX].mean(axis=1)
@@ -397,8 +454,9 @@ class CameraRenderer:
             shade = tuple(int(min(255, b * k[f] * g)) for b, g in zip(base, lt.tint, strict=True))
             cv2.fillConvexPoly(img, pts[_FACE_IDX[f]], shade, cv2.LINE_AA, shift=4)
 
-    def _draw_occluder(self, img: Image, ids: NDArray[np.uint16], occ: Occluder,
-                       mark: int = 0) -> None:
+    def _draw_occluder(
+        self, img: Image, ids: NDArray[np.uint16], occ: Occluder, mark: int = 0
+    ) -> None:
         x, y = occ.xy
         trunk_h = occ.height if occ.kind == "pole" else occ.height * 0.45
         w = 0.18 if occ.kind == "pole" else 0.35
@@ -409,8 +467,9 @@ class CameraRenderer:
         colour = (110, 110, 115) if occ.kind == "pole" else (40, 60, 90)
         self._draw_box(img, corners, 0.0, colour, False)
         uv = self._project_cam(cam)
-        cv2.fillConvexPoly(ids, cv2.convexHull(np.round(uv * 16).astype(np.int32)), mark,
-                           cv2.LINE_8, shift=4)
+        cv2.fillConvexPoly(
+            ids, cv2.convexHull(np.round(uv * 16).astype(np.int32)), mark, cv2.LINE_8, shift=4
+        )
         if occ.kind == "tree":
             ctr = np.array([[x, y, occ.height - occ.radius]])
             cc = self.to_cam(ctr)
@@ -424,8 +483,14 @@ class CameraRenderer:
             shade = self._shade((50, 120, 60), np.array([0.0, 0.0, 1.0]))
             cv2.ellipse(img, centre, (int(r), int(r * 0.9)), 0, 0, 360, shade, -1, cv2.LINE_AA)
             hi = tuple(min(255, int(v * 1.25)) for v in shade)
-            cv2.circle(img, (centre[0] - int(r * 0.3), centre[1] - int(r * 0.3)), int(r * 0.45),
-                       hi, -1, cv2.LINE_AA)
+            cv2.circle(
+                img,
+                (centre[0] - int(r * 0.3), centre[1] - int(r * 0.3)),
+                int(r * 0.45),
+                hi,
+                -1,
+                cv2.LINE_AA,
+            )
             cv2.ellipse(ids, centre, (int(r), int(r * 0.9)), 0, 0, 360, mark, -1)
 
 

@@ -27,8 +27,14 @@ from twin.traffic import (
     manoeuvre_path,
     run_sumo,
 )
-from twin.truth import CollisionEvent, ScenarioTruth, VehicleInfo, footprint, footprints_overlap
-from twin.truth import overlap_point
+from twin.truth import (
+    CollisionEvent,
+    ScenarioTruth,
+    VehicleInfo,
+    footprint,
+    footprints_overlap,
+    overlap_point,
+)
 
 __all__ = ["ConflictPair", "ScenarioPlan", "TwinWorld", "simulate_scenario"]
 
@@ -67,8 +73,9 @@ class TwinWorld:
             z = zones[zid]
             for i, ma in enumerate(ms):
                 for mb in ms[i + 1 :]:
-                    hit = conflict_points(world.paths[ma.id], world.paths[mb.id], z.center,
-                                          z.radius)
+                    hit = conflict_points(
+                        world.paths[ma.id], world.paths[mb.id], z.center, z.radius
+                    )
                     if hit is not None:
                         world.conflicts.append(ConflictPair(zid, ma.id, mb.id, *hit))
         if not world.conflicts:
@@ -101,8 +108,9 @@ def _vtype(rng: np.random.Generator, allow_bus: bool = True) -> str:
     return types[int(rng.choice(len(types), p=p / p.sum()))].id
 
 
-def plan_scenario(world: TwinWorld, sid: str, label: str, seed: int, duration: float
-                  ) -> ScenarioPlan:
+def plan_scenario(
+    world: TwinWorld, sid: str, label: str, seed: int, duration: float
+) -> ScenarioPlan:
     """Draw a scenario: the conflict pair, its timing, and background traffic."""
     rng = np.random.default_rng(seed)
     conflict = world.conflicts[int(rng.integers(len(world.conflicts)))]
@@ -138,9 +146,17 @@ def plan_scenario(world: TwinWorld, sid: str, label: str, seed: int, duration: f
         platoon = 2 if label == "safe" and rng.random() < 0.3 else 1
         for p in range(platoon):  # a tight follower, 1.1-1.6 s behind
             k += 1
-            specs.append(VehicleSpec(f"b{k}", tuple(edges),
-                                     depart + p * float(rng.uniform(1.1, 1.6)),
-                                     _vtype(rng), None, m.id, _colour(rng)))
+            specs.append(
+                VehicleSpec(
+                    f"b{k}",
+                    tuple(edges),
+                    depart + p * float(rng.uniform(1.1, 1.6)),
+                    _vtype(rng),
+                    None,
+                    m.id,
+                    _colour(rng),
+                )
+            )
     return ScenarioPlan(sid, label, seed, tuple(specs), conflict, meet)
 
 
@@ -159,13 +175,16 @@ def _collisions(sim: SimResult, infos: dict[str, VehicleInfo]) -> list[Collision
             pair = (vids[i], vids[j]) if vids[i] < vids[j] else (vids[j], vids[i])
             if pair in first:
                 continue
-            fa = footprint(st[i, 1], st[i, 2], st[i, 3], infos[vids[i]].length,
-                           infos[vids[i]].width)
-            fb = footprint(st[j, 1], st[j, 2], st[j, 3], infos[vids[j]].length,
-                           infos[vids[j]].width)
+            fa = footprint(
+                st[i, 1], st[i, 2], st[i, 3], infos[vids[i]].length, infos[vids[i]].width
+            )
+            fb = footprint(
+                st[j, 1], st[j, 2], st[j, 3], infos[vids[j]].length, infos[vids[j]].width
+            )
             if footprints_overlap(fa, fb):
-                first[pair] = CollisionEvent(float(t), pair, overlap_point(fa, fb),
-                                             pair in reported)
+                first[pair] = CollisionEvent(
+                    float(t), pair, overlap_point(fa, fb), pair in reported
+                )
     return sorted(first.values(), key=lambda c: (c.t, c.ids))
 
 
@@ -177,8 +196,15 @@ def _seen(cameras: list[PinholeCamera], xy: tuple[float, float]) -> bool:
     return False
 
 
-def simulate_scenario(world: TwinWorld, sid: str, label: str, seed: int, duration: float,
-                      fps: float, max_tries: int = 12) -> tuple[ScenarioPlan, ScenarioTruth]:
+def simulate_scenario(
+    world: TwinWorld,
+    sid: str,
+    label: str,
+    seed: int,
+    duration: float,
+    fps: float,
+    max_tries: int = 12,
+) -> tuple[ScenarioPlan, ScenarioTruth]:
     """Plan, simulate and check a scenario; redraw with seed+1000*k until it is what it says."""
     cams = [c.model for c in world.layout.cameras]
     for attempt in range(max_tries):
@@ -190,19 +216,30 @@ def simulate_scenario(world: TwinWorld, sid: str, label: str, seed: int, duratio
         for vid in sim.vids:
             sp = spec_of[vid]
             vt = TYPE_BY_ID[sp.vtype]
-            infos[vid] = VehicleInfo(vid, vt.id, vt.cls, vt.length, vt.width, vt.height,
-                                     sp.edges, sp.color, sp.speed is not None)
+            infos[vid] = VehicleInfo(
+                vid,
+                vt.id,
+                vt.cls,
+                vt.length,
+                vt.width,
+                vt.height,
+                sp.edges,
+                sp.color,
+                sp.speed is not None,
+            )
         events = _collisions(sim, infos)
         seen = [e for e in events if _seen(cams, e.at)]
         ok = (label == "collision" and any(set(e.ids) == {"s0", "s1"} for e in seen)) or (
-            label == "safe" and not events)
+            label == "safe" and not events
+        )
         if ok:
             return plan, _truth(sim, infos, events, fps)
     raise RuntimeError(f"scenario {sid}: no {label} outcome in {max_tries} draws from seed {seed}")
 
 
-def _truth(sim: SimResult, infos: dict[str, VehicleInfo], events: list[CollisionEvent],
-           fps: float) -> ScenarioTruth:
+def _truth(
+    sim: SimResult, infos: dict[str, VehicleInfo], events: list[CollisionEvent], fps: float
+) -> ScenarioTruth:
     order = {v: k for k, v in enumerate(sim.vids)}
     frames, veh, pose = [], [], []
     for k, st in enumerate(sim.states):

@@ -70,8 +70,13 @@ class SuiteOptions:
             raise ValueError(f"image size must be 16..4096 px, got {self.width}x{self.height}")
 
 
-def build_site(out: Path, net_file: Path | None = None, n_cameras: int = 4, width: int = 1280,
-               height: int = 720) -> TwinLayout:
+def build_site(
+    out: Path,
+    net_file: Path | None = None,
+    n_cameras: int = 4,
+    width: int = 1280,
+    height: int = 720,
+) -> TwinLayout:
     """Network, zones, cameras and manoeuvres; writes ``site.yaml`` and ``layout.json``."""
     out.mkdir(parents=True, exist_ok=True)
     net_dir = out / "net"
@@ -105,9 +110,16 @@ def _labels(n: int, share: float) -> list[str]:
     return ["collision" if (k + 1) * n_col // n > k * n_col // n else "safe" for k in range(n)]
 
 
-def render_scenario(world: TwinWorld, scene: StaticScene, truth: ScenarioTruth,
-                    out_dir: Path | None, lighting: str, seed: int, video: bool,
-                    renderers: dict[tuple[str, str], CameraRenderer]) -> None:
+def render_scenario(
+    world: TwinWorld,
+    scene: StaticScene,
+    truth: ScenarioTruth,
+    out_dir: Path | None,
+    lighting: str,
+    seed: int,
+    video: bool,
+    renderers: dict[tuple[str, str], CameraRenderer],
+) -> None:
     """Fill the truth's per-camera boxes; write one video per camera when ``video``."""
     cams = world.layout.cameras
     truth.cameras = [c.id for c in cams]
@@ -119,16 +131,30 @@ def render_scenario(world: TwinWorld, scene: StaticScene, truth: ScenarioTruth,
         r = renderers[key]
         writer = None
         if video and out_dir is not None:
-            writer = cv2.VideoWriter(str(out_dir / f"{cam.id}.mp4"),
-                                     cv2.VideoWriter.fourcc(*"mp4v"), truth.fps,
-                                     (cam.model.width, cam.model.height))
+            writer = cv2.VideoWriter(
+                str(out_dir / f"{cam.id}.mp4"),
+                cv2.VideoWriter.fourcc(*"mp4v"),
+                truth.fps,
+                (cam.model.width, cam.model.height),
+            )
         for k in range(len(truth.frame_times)):
             vidx, pose = truth.frame(k)
             rows = []
             for vi, p in zip(vidx, pose, strict=True):
                 info = truth.vehicles[int(vi)]
-                rows.append((int(vi), info.vtype, info.color, p[0], p[1], p[2], info.length,
-                             info.width, info.height))
+                rows.append(
+                    (
+                        int(vi),
+                        info.vtype,
+                        info.color,
+                        p[0],
+                        p[1],
+                        p[2],
+                        info.length,
+                        info.width,
+                        info.height,
+                    )
+                )
             fr = r.render(rows, draw=writer is not None)
             if writer is not None:
                 writer.write(fr.image)
@@ -141,7 +167,7 @@ def render_scenario(world: TwinWorld, scene: StaticScene, truth: ScenarioTruth,
     truth.box_frame = np.concatenate(bf).astype(np.int32)
     truth.box_vehicle = np.concatenate(bv).astype(np.int32)
     truth.box_camera = np.concatenate(bc).astype(np.int32)
-    truth.box = np.round(np.vstack(bb), 3)
+    truth.box = np.asarray(np.round(np.vstack(bb), 3), dtype=np.float64)
 
 
 # ---- worker processes (spawned: libsumo is one simulation per process) --------------------------
@@ -181,11 +207,21 @@ def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
         "fps": fps,
         "seed": plan.seed,
         "lighting": lighting,
-        "conflict": {"zone": plan.conflict.zone, "paths": [plan.conflict.a, plan.conflict.b],
-                     "vehicles": ["s0", "s1"], "planned_meeting_t": round(plan.meet_t, 3)},
-        "collisions": [{"t": round(c.t, 3), "ids": list(c.ids),
-                        "at": [round(c.at[0], 3), round(c.at[1], 3)],
-                        "reported_by_sumo": c.reported_by_sumo} for c in truth.collisions],
+        "conflict": {
+            "zone": plan.conflict.zone,
+            "paths": [plan.conflict.a, plan.conflict.b],
+            "vehicles": ["s0", "s1"],
+            "planned_meeting_t": round(plan.meet_t, 3),
+        },
+        "collisions": [
+            {
+                "t": round(c.t, 3),
+                "ids": list(c.ids),
+                "at": [round(c.at[0], 3), round(c.at[1], 3)],
+                "reported_by_sumo": c.reported_by_sumo,
+            }
+            for c in truth.collisions
+        ],
         "vehicles": len(truth.vehicles),
     }
 
@@ -195,19 +231,34 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
     out = opts.out
     build_site(out, opts.net, opts.cameras, opts.width, opts.height)
     labels = _labels(opts.scenarios, opts.collision_share)
-    jobs = [(f"s{k:03d}", labels[k], opts.seed * 100003 + k, opts.duration, opts.fps,
-             opts.video, str(out)) for k in range(opts.scenarios)]
+    jobs = [
+        (
+            f"s{k:03d}",
+            labels[k],
+            opts.seed * 100003 + k,
+            opts.duration,
+            opts.fps,
+            opts.video,
+            str(out),
+        )
+        for k in range(opts.scenarios)
+    ]
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), desc="scenarios", unit="scn", disable=not opts.progress,
-               file=sys.stderr)
+    bar = tqdm(
+        total=len(jobs), desc="scenarios", unit="scn", disable=not opts.progress, file=sys.stderr
+    )
     if opts.workers <= 1:
         _init_worker(str(out))
         for job in jobs:
             results.append(_one(job))
             bar.update()
     else:
-        with ProcessPoolExecutor(opts.workers, mp_context=get_context("spawn"),
-                                 initializer=_init_worker, initargs=(str(out),)) as pool:
+        with ProcessPoolExecutor(
+            opts.workers,
+            mp_context=get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(str(out),),
+        ) as pool:
             for res in pool.map(_one, jobs):
                 results.append(res)
                 bar.update()

@@ -10,10 +10,12 @@ way, so the timing is exact; SUMO reports the collisions (``--collision.check-ju
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -102,32 +104,61 @@ def run_sumo(
     fps: float,
     seed: int,
     preroll: float = 0.0,
+    collisions: bool = True,
 ) -> SimResult:
     """Run SUMO for ``preroll + duration`` seconds and record every step after the pre-roll.
 
-    Times in ``specs`` and in the result are relative to the end of the pre-roll.
+    Times in ``specs`` and in the result are relative to the end of the pre-roll. With
+    ``collisions=False`` vehicles pass through each other (for driving routes "alone" at once).
     """
     import libsumo as traci  # extra 'twin'
+
+    from twin.network import sumo_binary
+
+    # libsumo looks for its XML schemas under SUMO_HOME; the wheel knows where they are.
+    os.environ.setdefault("SUMO_HOME", str(Path(sumo_binary("sumo")).parents[1]))
 
     step = 1.0 / fps
     with tempfile.TemporaryDirectory(prefix="vtwin-sumo-") as tmp:
         types = _types_file(Path(tmp))
-        traci.start([
-            "sumo", "-n", str(net.file), "-a", str(types),
-            "--step-length", f"{step:.6f}", "--seed", str(seed),
-            "--collision.action", "warn", "--collision.stoptime", "3",
-            "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
-            "--time-to-teleport", "-1", "--no-step-log", "true", "--no-warnings", "true",
-            "--default.action-step-length", f"{step:.6f}",
-        ])
+        traci.start(
+            [
+                "sumo",
+                "-n",
+                str(net.file),
+                "-a",
+                str(types),
+                "--step-length",
+                f"{step:.6f}",
+                "--seed",
+                str(seed),
+                "--collision.action",
+                "warn" if collisions else "none",
+                "--collision.stoptime",
+                "3",
+                "--collision.check-junctions",
+                "true",
+                "--collision.mingap-factor",
+                "0",
+                "--time-to-teleport",
+                "-1",
+                "--no-step-log",
+                "true",
+                "--no-warnings",
+                "true",
+                "--default.action-step-length",
+                f"{step:.6f}",
+            ]
+        )
         try:
             return _simulate(traci, specs, duration, step, preroll)
         finally:
             traci.close()
 
 
-def _simulate(traci: object, specs: Sequence[VehicleSpec], duration: float, step: float,
-              preroll: float) -> SimResult:
+def _simulate(
+    traci: Any, specs: Sequence[VehicleSpec], duration: float, step: float, preroll: float
+) -> SimResult:
     tc = traci  # libsumo module
     pending = sorted(specs, key=lambda s: (s.depart, s.vid))
     fixed: dict[str, float] = {}
@@ -143,47 +174,56 @@ def _simulate(traci: object, specs: Sequence[VehicleSpec], duration: float, step
             s = pending.pop(0)
             rid = "r_" + "_".join(s.edges)
             if s.edges not in added_routes:
-                tc.route.add(rid, list(s.edges))  # type: ignore[attr-defined]
+                tc.route.add(rid, list(s.edges))
                 added_routes.add(s.edges)
             depart_speed = f"{s.speed:.3f}" if s.speed is not None else "max"
-            tc.vehicle.add(s.vid, rid, typeID=s.vtype, depart="now",  # type: ignore[attr-defined]
-                           departLane="best", departPos="base", departSpeed=depart_speed)
-            tc.vehicle.setColor(s.vid, (*s.color, 255))  # type: ignore[attr-defined]
+            tc.vehicle.add(
+                s.vid,
+                rid,
+                typeID=s.vtype,
+                depart="now",
+                departLane="best",
+                departPos="base",
+                departSpeed=depart_speed,
+            )
+            tc.vehicle.setColor(s.vid, (*s.color, 255))
             if s.speed is not None:
-                tc.vehicle.setSpeedMode(s.vid, 0)  # type: ignore[attr-defined]
-                tc.vehicle.setLaneChangeMode(s.vid, 0)  # type: ignore[attr-defined]
-                tc.vehicle.setSpeed(s.vid, s.speed)  # type: ignore[attr-defined]
+                tc.vehicle.setSpeedMode(s.vid, 0)
+                tc.vehicle.setLaneChangeMode(s.vid, 0)
+                tc.vehicle.setSpeed(s.vid, s.speed)
                 fixed[s.vid] = s.speed
-        tc.simulationStep()  # type: ignore[attr-defined]
+        tc.simulationStep()
         t_rel = (k + 1) * step - preroll
-        for col in tc.simulation.getCollisions():  # type: ignore[attr-defined]
+        for col in tc.simulation.getCollisions():
             collisions.append((t_rel, col.collider, col.victim))
             for v in (col.collider, col.victim):
                 if v in fixed:  # hand it back to SUMO, which stops it after the crash
-                    tc.vehicle.setSpeed(v, -1)  # type: ignore[attr-defined]
+                    tc.vehicle.setSpeed(v, -1)
                     del fixed[v]
-        if t_rel < -1e-9:
-            continue
+        if t_rel < -1e-9 or t_rel > duration - step / 2:
+            continue  # frames at k / fps for 0 <= k < duration * fps
         rows = []
-        for vid in tc.vehicle.getIDList():  # type: ignore[attr-defined]
+        for vid in tc.vehicle.getIDList():
             if vid not in index:
                 index[vid] = len(vids)
                 vids.append(vid)
-            x, y = tc.vehicle.getPosition(vid)  # type: ignore[attr-defined]
-            ang = math.radians(tc.vehicle.getAngle(vid))  # type: ignore[attr-defined]
-            length = tc.vehicle.getLength(vid)  # type: ignore[attr-defined]
+            x, y = tc.vehicle.getPosition(vid)
+            ang = math.radians(tc.vehicle.getAngle(vid))
+            length = tc.vehicle.getLength(vid)
             # SUMO reports the front bumper; angle 0 is north, clockwise.
             cx, cy = x - 0.5 * length * math.sin(ang), y - 0.5 * length * math.cos(ang)
             heading = math.pi / 2 - ang
-            rows.append((index[vid], cx, cy, heading,
-                         tc.vehicle.getSpeed(vid)))  # type: ignore[attr-defined]
+            rows.append((index[vid], cx, cy, heading, tc.vehicle.getSpeed(vid)))
         times.append(t_rel)
         states.append(np.asarray(rows, dtype=np.float64).reshape(-1, 5))
     return SimResult(np.asarray(times), vids, states, collisions)
 
 
 def conflict_points(
-    a: RoutePath, b: RoutePath, zone_center: tuple[float, float], zone_radius: float,
+    a: RoutePath,
+    b: RoutePath,
+    zone_center: tuple[float, float],
+    zone_radius: float,
     max_gap: float = 1.0,
 ) -> tuple[float, float] | None:
     """Arc lengths where two manoeuvres' centre lines first come within ``max_gap`` in the zone.

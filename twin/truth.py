@@ -94,8 +94,20 @@ class ScenarioTruth:
             "v": TRUTH_VERSION,
             "fps": self.fps,
             "frame_times": arr(self.frame_times, "<f8"),
-            "vehicles": [[v.vid, v.vtype, v.cls, v.length, v.width, v.height, list(v.route),
-                          list(v.color), v.scripted] for v in self.vehicles],
+            "vehicles": [
+                [
+                    v.vid,
+                    v.vtype,
+                    v.cls,
+                    v.length,
+                    v.width,
+                    v.height,
+                    list(v.route),
+                    list(v.color),
+                    v.scripted,
+                ]
+                for v in self.vehicles
+            ],
             "pose_frame": arr(self.pose_frame, "<i4"),
             "pose_vehicle": arr(self.pose_vehicle, "<i4"),
             "pose": arr(self.pose, "<f8"),
@@ -104,8 +116,9 @@ class ScenarioTruth:
             "box_vehicle": arr(self.box_vehicle, "<i4"),
             "box_camera": arr(self.box_camera, "<i4"),
             "box": arr(self.box, "<f4"),
-            "collisions": [[c.t, list(c.ids), list(c.at), c.reported_by_sumo]
-                           for c in self.collisions],
+            "collisions": [
+                [c.t, list(c.ids), list(c.at), c.reported_by_sumo] for c in self.collisions
+            ],
         }
         return bytes(msgpack.packb(doc, use_bin_type=True))
 
@@ -125,8 +138,20 @@ class ScenarioTruth:
         return cls(
             fps=d["fps"],
             frame_times=arr("frame_times", "<f8").astype(np.float64),
-            vehicles=[VehicleInfo(v[0], v[1], v[2], v[3], v[4], v[5], tuple(v[6]),
-                                  (v[7][0], v[7][1], v[7][2]), v[8]) for v in d["vehicles"]],
+            vehicles=[
+                VehicleInfo(
+                    v[0],
+                    v[1],
+                    v[2],
+                    v[3],
+                    v[4],
+                    v[5],
+                    tuple(v[6]),
+                    (v[7][0], v[7][1], v[7][2]),
+                    v[8],
+                )
+                for v in d["vehicles"]
+            ],
             pose_frame=arr("pose_frame", "<i4").astype(np.int32),
             pose_vehicle=arr("pose_vehicle", "<i4").astype(np.int32),
             pose=arr("pose", "<f8", 4).astype(np.float64),
@@ -135,8 +160,10 @@ class ScenarioTruth:
             box_vehicle=arr("box_vehicle", "<i4").astype(np.int32),
             box_camera=arr("box_camera", "<i4").astype(np.int32),
             box=arr("box", "<f4", 5).astype(np.float64),
-            collisions=[CollisionEvent(c[0], (c[1][0], c[1][1]), (c[2][0], c[2][1]), c[3])
-                        for c in d["collisions"]],
+            collisions=[
+                CollisionEvent(c[0], (c[1][0], c[1][1]), (c[2][0], c[2][1]), c[3])
+                for c in d["collisions"]
+            ],
         )
 
 

@@ -39,6 +39,8 @@ EXPECTED = {
         "PinholeCamera",
         "apply_homography",
         "as_points",
+        "box_ground_points",
+        "boxes_truncated",
         "cumulative_arc_length",
         "fit_homography",
         "point_at_arc",

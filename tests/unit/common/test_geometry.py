@@ -9,6 +9,8 @@ from hypothesis.extra.numpy import arrays
 from common.geometry import (
     PinholeCamera,
     apply_homography,
+    box_ground_points,
+    boxes_truncated,
     cumulative_arc_length,
     fit_homography,
     point_at_arc,
@@ -106,3 +108,20 @@ def test_fit_homography_recovers_a_known_one() -> None:
     src = np.array([[0, 0], [10, 0], [10, 10], [0, 10], [5, 2]], dtype=float)
     fitted = fit_homography(src, apply_homography(h, src))
     np.testing.assert_allclose(fitted, h, rtol=1e-6, atol=1e-6)
+
+
+def test_box_ground_point_lands_on_the_vehicle_centre_for_a_flat_box() -> None:
+    """A zero-height box: its bottom-centre is its near edge; depth_m moves it to the centre."""
+    centre = np.array([3.0, 4.0])
+    cam_xy = np.array(CAMERA.position[:2])
+    ray = (centre - cam_xy) / np.hypot(*(centre - cam_xy))
+    near_edge = centre - 2.0 * ray
+    px = apply_homography(CAMERA.world_to_image(), near_edge[None, :])[0]
+    box = np.array([[px[0] - 10, px[1] - 30, px[0] + 10, px[1]]])
+    got = box_ground_points(box, CAMERA.image_to_world(), cam_xy, depth_m=2.0)
+    np.testing.assert_allclose(got[0], centre, atol=1e-6)
+
+
+def test_truncated_boxes_are_flagged() -> None:
+    boxes = np.array([[0, 10, 50, 60], [10, 10, 50, 60], [10, 10, 50, 720], [600, 5, 1280, 40]])
+    assert boxes_truncated(boxes, 1280, 720).tolist() == [True, False, True, True]

@@ -1,0 +1,283 @@
+"""The SUMO twin end to end: real SUMO runs, real renders, real files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from common.geometry import apply_homography
+from common.paths import PathMap
+from common.site import SiteConfig
+from twin.network import Network, sumo_binary
+from twin.render import CameraRenderer, Lighting
+from twin.suite import SuiteOptions, generate_suite, load_world
+from twin.truth import ScenarioTruth, footprint, footprints_overlap
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def test_suite_has_the_documented_layout(small_suite: Path) -> None:
+    manifest = json.loads((small_suite / "manifest.json").read_text())
+    labels = sorted(s["label"] for s in manifest["scenarios"])
+    assert labels == ["collision", "safe"]
+    for s in manifest["scenarios"]:
+        assert {"id", "label", "duration_s", "fps", "collisions"} <= set(s)
+        for k in range(1, 5):
+            cap = cv2.VideoCapture(str(small_suite / s["id"] / f"cam{k}.mp4"))
+            assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 80
+            assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 640
+            cap.release()
+        assert (small_suite / s["id"] / "truth.msgpack").exists()
+    site = SiteConfig.load(small_suite / "site.yaml")
+    assert [c.id for c in site.cameras] == ["cam1", "cam2", "cam3", "cam4"]
+    assert [z.id for z in site.zones] == ["A", "B", "C", "D"]
+
+
+def test_generation_is_deterministic(small_suite: Path, tmp_path: Path) -> None:
+    """Same seed, same manifest and truth, byte for byte (videos skipped here)."""
+    again = tmp_path / "again"
+    generate_suite(
+        SuiteOptions(
+            out=again,
+            scenarios=2,
+            seed=5,
+            duration=8.0,
+            fps=10.0,
+            width=640,
+            height=360,
+            video=False,
+            progress=False,
+        )
+    )
+    assert (again / "manifest.json").read_bytes() == (small_suite / "manifest.json").read_bytes()
+    for sid in ("s000", "s001"):
+        assert (again / sid / "truth.msgpack").read_bytes() == (
+            small_suite / sid / "truth.msgpack"
+        ).read_bytes()
+
+
+def test_collisions_are_confirmed_by_footprint_overlap_and_safe_has_none(
+    small_suite: Path,
+) -> None:
+    manifest = json.loads((small_suite / "manifest.json").read_text())
+    for s in manifest["scenarios"]:
+        truth = ScenarioTruth.load(small_suite / s["id"] / "truth.msgpack")
+        vid = {v.vid: k for k, v in enumerate(truth.vehicles)}
+        if s["label"] == "safe":
+            assert s["collisions"] == []
+            for k in range(len(truth.frame_times)):
+                vi, pose = truth.frame(k)
+                fps_ = [
+                    footprint(p[0], p[1], p[2], truth.vehicles[v].length, truth.vehicles[v].width)
+                    for v, p in zip(vi, pose, strict=True)
+                ]
+                for i in range(len(fps_)):
+                    for j in range(i + 1, len(fps_)):
+                        if np.hypot(*(pose[i, :2] - pose[j, :2])) < 15:
+                            assert not footprints_overlap(fps_[i], fps_[j])
+            continue
+        assert any(set(c["ids"]) == {"s0", "s1"} for c in s["collisions"])
+        assert len({tuple(c["ids"]) for c in s["collisions"]}) == len(s["collisions"])  # by pair
+        for c in s["collisions"]:
+            k = int(np.argmin(np.abs(truth.frame_times - c["t"])))
+            vi, pose = truth.frame(k)
+            rows = {int(v): p for v, p in zip(vi, pose, strict=True)}
+            a, b = (vid[i] for i in c["ids"])
+            fa = footprint(*rows[a][:3], truth.vehicles[a].length, truth.vehicles[a].width)
+            fb = footprint(*rows[b][:3], truth.vehicles[b].length, truth.vehicles[b].width)
+            assert footprints_overlap(fa, fb)
+
+
+def test_camera_homographies_round_trip_on_the_ground(small_suite: Path) -> None:
+    """world -> image -> world within 5 cm, for every camera's written homography."""
+    site = SiteConfig.load(small_suite / "site.yaml")
+    world, _ = load_world(small_suite)
+    rng = np.random.default_rng(1)
+    for cam, spec in zip(site.cameras, world.layout.cameras, strict=True):
+        z = np.asarray(world.zone(spec.zone).center)
+        pts = z + rng.uniform(-20, 20, (100, 2))
+        px = apply_homography(spec.model.world_to_image(), pts)
+        back = apply_homography(cam.image_to_world(), px)
+        assert np.max(np.hypot(*(back - pts).T)) < 0.05
+
+
+def test_every_rendered_vehicle_pixel_lies_inside_its_truth_box(small_suite: Path) -> None:
+    world, scene = load_world(small_suite)
+    no_shadow = Lighting("test", 135.0, 50.0, 0.6, 0.5, (1.0, 1.0, 1.0), 1.0, 0.0)
+    truth = ScenarioTruth.load(small_suite / "s001" / "truth.msgpack")
+    k = len(truth.frame_times) // 2
+    vi, pose = truth.frame(k)
+    checked = 0
+    for cam in world.layout.cameras:
+        r = CameraRenderer(cam.model, scene, no_shadow)
+        for v, p in zip(vi, pose, strict=True):
+            info = truth.vehicles[int(v)]
+            fr = r.render(
+                [
+                    (
+                        int(v),
+                        info.vtype,
+                        info.color,
+                        p[0],
+                        p[1],
+                        p[2],
+                        info.length,
+                        info.width,
+                        info.height,
+                    )
+                ],
+                noise=False,
+            )
+            if not len(fr.vehicle):
+                continue
+            changed = np.any(fr.image != r.background, axis=2)
+            ys, xs = np.nonzero(changed)
+            x1, y1, x2, y2, vis = fr.boxes[0]
+            if vis < 0.05:
+                continue
+            assert xs.min() >= np.floor(x1) - 1 and xs.max() <= np.ceil(x2) + 1
+            assert ys.min() >= np.floor(y1) - 1 and ys.max() <= np.ceil(y2) + 1
+            checked += 1
+    assert checked >= 3
+
+
+def test_truth_boxes_match_the_videos(small_suite: Path) -> None:
+    """The saved boxes of a frame hold vehicles: the video differs from the empty road there."""
+    world, scene = load_world(small_suite)
+    manifest = json.loads((small_suite / "manifest.json").read_text())
+    info = manifest["scenarios"][1]
+    truth = ScenarioTruth.load(small_suite / info["id"] / "truth.msgpack")
+    cap = cv2.VideoCapture(str(small_suite / info["id"] / "cam3.mp4"))
+    k = 40
+    cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+    ok, img = cap.read()
+    cap.release()
+    assert ok
+    from twin.render import LIGHTINGS
+
+    empty = CameraRenderer(world.layout.cameras[2].model, scene, LIGHTINGS[info["lighting"]])
+    diff = np.abs(img.astype(int) - empty.background.astype(int)).sum(axis=2)
+    _, boxes = truth.boxes(k, 2)
+    for b in boxes[boxes[:, 4] > 0.6]:
+        x1, y1, x2, y2 = (int(round(v)) for v in b[:4])
+        assert diff[y1:y2, x1:x2].mean() > 20
+
+
+def test_preview_and_paths_build_from_the_command_line(small_suite: Path) -> None:
+    png = small_suite / "preview.png"
+    paths = small_suite / "paths.json"
+    for args in (
+        ["twin", "preview", str(small_suite), "--out", str(png)],
+        [
+            "paths",
+            "build",
+            "--site",
+            str(small_suite / "site.yaml"),
+            "--out",
+            str(paths),
+            "--traversals",
+            "3",
+        ],
+    ):
+        res = subprocess.run(
+            [sys.executable, "-m", "services.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=False,
+        )
+        assert res.returncode == 0, res.stderr
+    img = cv2.imread(str(png))
+    assert img.shape == (720, 1280, 3)
+    pmap = PathMap.load(paths)
+    world, _ = load_world(small_suite)
+    assert set(pmap.ids) == set(world.paths)
+    dev = np.concatenate([cKDTree(world.paths[p.id].points).query(p.points)[0] for p in pmap.paths])
+    assert np.median(dev) < 0.5  # observed through cameras, projected, fused (Alg. 1)
+
+
+def test_paths_from_video_says_what_is_missing(small_suite: Path) -> None:
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "paths",
+            "build",
+            "--site",
+            str(small_suite / "site.yaml"),
+            "--out",
+            "/dev/null",
+            "--from",
+            "video",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert res.returncode != 0
+    assert "detector" in res.stderr
+
+
+@pytest.mark.parametrize("kind", ["grid", "spider"])
+def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_path: Path) -> None:
+    net = tmp_path / f"{kind}.net.xml"
+    args = {
+        "grid": ["--grid", "--grid.number", "3", "--grid.length", "120"],
+        "spider": [
+            "--spider",
+            "--spider.arm-number",
+            "5",
+            "--spider.circle-number",
+            "3",
+            "--spider.space-radius",
+            "80",
+        ],
+    }[kind]
+    subprocess.run(
+        [
+            sumo_binary("netgenerate"),
+            *args,
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(net),
+            "--no-warnings",
+            "true",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    out = tmp_path / "suite"
+    manifest = generate_suite(
+        SuiteOptions(
+            out=out,
+            net=net,
+            scenarios=2,
+            seed=2,
+            duration=8.0,
+            fps=10.0,
+            video=False,
+            progress=False,
+        )
+    )
+    assert any(s["collisions"] for s in manifest["scenarios"])
+    site = SiteConfig.load(out / "site.yaml")
+    assert len(site.cameras) == 4
+    Network.load(out / "net" / net.name)
+    from twin.pathbuild import PathBuildOptions, build_paths
+
+    pmap = build_paths(
+        PathBuildOptions(
+            site=out / "site.yaml", out=out / "paths.json", traversals=2, progress=False
+        )
+    )
+    assert len(pmap) >= 8
