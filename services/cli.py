@@ -90,6 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     core.add_argument("--json", action="store_true", help="print only the JSON object")
     core.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
+    rbench = bench_sub.add_parser("render", help="virtual camera frames per second on one core")
+    rbench.add_argument("--json", action="store_true", help="print only the JSON object")
+    rbench.add_argument("--size", default="1280x720", help="image size WxH")
+    rbench.add_argument("--vehicles", type=int, default=30, help="vehicles placed in view")
+    rbench.add_argument("--frames", type=int, default=100, help="frames to time")
     return parser
 
 
@@ -131,6 +136,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         )
         print(f"wrote {len(pmap)} paths to {args.out}")
+        return 0
+    if args.command == "bench" and args.bench == "render":
+        from benchmarks.render import run as run_render
+
+        width, height = (int(v) for v in args.size.lower().split("x"))
+        result = run_render(width, height, args.vehicles, args.frames)
+        print(json.dumps(result, indent=None if args.json else 2))
         return 0
     if args.command == "bench" and args.bench == "core":
         from benchmarks.core import run
