@@ -22,16 +22,20 @@ from twin.scenario import TwinWorld
 from twin.traffic import VEHICLE_TYPES
 
 
-def run(width: int = 1280, height: int = 720, n_vehicles: int = 30, frames: int = 100,
-        seed: int = 0) -> dict[str, Any]:
+def run(
+    width: int = 1280, height: int = 720, n_vehicles: int = 30, frames: int = 100, seed: int = 0
+) -> dict[str, Any]:
     """Median per-frame render and encode times, as frames per second."""
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory(prefix="vtwin-bench-") as tmp:
         net = Network.load(build_default_network(Path(tmp)))
         zones = default_zones(net)
-        layout = TwinLayout(str(net.file), tuple(zones),
-                            tuple(place_cameras(zones, net, None, width, height)),
-                            tuple(m for z in zones for m in manoeuvres(net, z)))
+        layout = TwinLayout(
+            str(net.file),
+            tuple(zones),
+            tuple(place_cameras(zones, net, None, width, height)),
+            tuple(m for z in zones for m in manoeuvres(net, z)),
+        )
         world = TwinWorld.build(net, layout)
         scene = StaticScene.from_network(net)
         cam = layout.cameras[0]
@@ -45,18 +49,30 @@ def run(width: int = 1280, height: int = 720, n_vehicles: int = 30, frames: int 
             xy = path.at(s)
             tan = path.tangent(s)
             vt = VEHICLE_TYPES[k % len(VEHICLE_TYPES)]
-            rows.append([k, vt.id, (90, 140, 200), xy[0], xy[1],
-                         float(np.arctan2(tan[1], tan[0])), vt.length, vt.width, vt.height])
+            rows.append(
+                [
+                    k,
+                    vt.id,
+                    (90, 140, 200),
+                    xy[0],
+                    xy[1],
+                    float(np.arctan2(tan[1], tan[0])),
+                    vt.length,
+                    vt.width,
+                    vt.height,
+                ]
+            )
         speed = rng.uniform(8, 12, n_vehicles)
         render_t, encode_t, visible = [], [], []
-        writer = cv2.VideoWriter(str(Path(tmp) / "bench.mp4"), cv2.VideoWriter.fourcc(*"mp4v"),
-                                 20.0, (width, height))
+        writer = cv2.VideoWriter(
+            str(Path(tmp) / "bench.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), 20.0, (width, height)
+        )
         for _ in range(frames):
             for r, v in zip(rows, speed, strict=True):
                 r[3] += v / 20.0 * np.cos(r[5])
                 r[4] += v / 20.0 * np.sin(r[5])
             t0 = time.perf_counter()
-            fr = renderer.render([tuple(r) for r in rows])  # type: ignore[misc]
+            fr = renderer.render([tuple(r) for r in rows])
             t1 = time.perf_counter()
             writer.write(fr.image)
             t2 = time.perf_counter()

@@ -144,19 +144,19 @@ def apply_homography(h: ArrayLike, points: ArrayLike) -> FloatArray:
 
 
 def box_ground_points(
-    boxes: ArrayLike, image_to_world: ArrayLike, camera_xy: ArrayLike, depth_m: float = 2.0
+    boxes: ArrayLike, image_to_world: ArrayLike, depth_m: float = 2.0
 ) -> FloatArray:
     """Ground-plane positions of vehicles from their image boxes.
 
     The bottom centre of a box is where the vehicle's nearest side meets the road; its centre
-    lies about ``depth_m`` further along the ray from the camera (measured on twin renders:
-    1.7-2.6 m for cars and vans seen from 18 m up). The box centre itself is a poor choice on an
-    oblique view: the body's height pushes it 1.5-4 m beyond the vehicle.
+    lies about ``depth_m`` further from the camera (measured on twin renders: 1.7-2.6 m for cars
+    and vans seen from 18 m up). "Further from the camera" is the ground direction of moving up
+    the image from that point, so the homography alone is enough. The box centre itself is a
+    poor choice on an oblique view: the body's height pushes it 1.5-4 m beyond the vehicle.
 
     Args:
         boxes: ``(M, >=4)`` pixels ``x1, y1, x2, y2, ...``.
         image_to_world: 3x3 homography, pixels to ground metres.
-        camera_xy: camera centre on the ground plane, metres.
         depth_m: distance from the bottom-centre ground point to the vehicle centre.
 
     Returns:
@@ -165,7 +165,8 @@ def box_ground_points(
     b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
     foot = np.stack([(b[:, 0] + b[:, 2]) / 2, b[:, 3]], axis=1)
     g = apply_homography(image_to_world, foot)
-    ray = g - np.asarray(camera_xy, dtype=np.float64)[None, :]
+    up = apply_homography(image_to_world, foot - [0.0, 8.0])
+    ray = up - g
     norm = np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-9)
     return np.asarray(g + depth_m * ray / norm[:, None], dtype=np.float64)
 

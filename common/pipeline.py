@@ -6,6 +6,7 @@ them here, so every path through vtwin shares one implementation.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,7 @@ class TickResult:
     tracks: TrackSnapshot
     predictions: Predictions
     risks: list[CollisionRisk] = field(default_factory=list)
+    stage_ms: dict[str, float] = field(default_factory=dict)
 
 
 class SitePipeline:
@@ -45,11 +47,20 @@ class SitePipeline:
 
     def step(self, t: float, centroids: ArrayLike) -> TickResult:
         """One tick on this frame's ground-plane centroids ``(M, 2)`` metres."""
+        t0 = time.perf_counter()
         snap = self.tracker.update(t, centroids)
+        t1 = time.perf_counter()
         live = snap.confirmed
         pred = self.predictor.predict(t, snap.ids[live], snap.xy[live], snap.velocity[live])
+        t2 = time.perf_counter()
         risks = assess_collisions(pred, self.collision)
-        return TickResult(t=t, tracks=snap, predictions=pred, risks=risks)
+        t3 = time.perf_counter()
+        stage_ms = {
+            "tracking": (t1 - t0) * 1e3,
+            "association_prediction": (t2 - t1) * 1e3,
+            "collision": (t3 - t2) * 1e3,
+        }
+        return TickResult(t=t, tracks=snap, predictions=pred, risks=risks, stage_ms=stage_ms)
 
     @property
     def horizon_s(self) -> float:

@@ -82,6 +82,35 @@ def build_parser() -> argparse.ArgumentParser:
     pbuild.add_argument("--noise-px", type=float, default=2.0, help="box noise (truth), pixels")
     pbuild.add_argument("--seed", type=int, default=0, help="random seed")
 
+    ev = sub.add_parser(
+        "eval",
+        help="run the pipeline's code over a twin suite and score it against ground truth",
+        description="Collision detection rate, false alarms, lead time and tracking quality "
+        "(MOTA, IDF1, HOTA in world coordinates) over every scenario of a suite.",
+    )
+    ev.add_argument("dir", type=Path, help="suite folder (vtwin twin suite --out DIR)")
+    ev.add_argument(
+        "--from",
+        dest="source",
+        choices=("truth", "video"),
+        default="truth",
+        help="noised ground-truth boxes, or the detector on the suite's videos",
+    )
+    ev.add_argument(
+        "--paths",
+        type=Path,
+        default=None,
+        help="paths file (default DIR/paths.json, built from truth if missing)",
+    )
+    ev.add_argument("--noise-px", type=float, default=2.0, help="box noise (truth), pixels")
+    ev.add_argument(
+        "--alarm-p",
+        type=float,
+        default=None,
+        help="alarm threshold (default: the site's thresholds.alarm_p)",
+    )
+    ev.add_argument("--json", action="store_true", help="print only the JSON object")
+
     bench = sub.add_parser("bench", help="benchmarks that print JSON")
     bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
     core = bench_sub.add_parser(
@@ -122,6 +151,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.command == "twin":
         return _twin(args)
+    if args.command == "eval":
+        from services.evaluate import EvalOptions, evaluate_suite
+
+        result = evaluate_suite(
+            EvalOptions(
+                suite=args.dir,
+                source=args.source,
+                paths=args.paths,
+                noise_px=args.noise_px,
+                alarm_p=args.alarm_p,
+                progress=not args.json,
+            )
+        )
+        if args.json:
+            print(json.dumps(result))
+        else:
+            brief = {k: v for k, v in result.items() if k != "per_scenario"}
+            print(json.dumps(brief, indent=2))
+        return 0
     if args.command == "paths":
         from twin.pathbuild import PathBuildOptions, build_paths
 

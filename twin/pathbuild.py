@@ -152,7 +152,7 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
                 if not seen.any():
                     continue
                 noisy = boxes[seen] + rng.normal(0, opts.noise_px, (int(seen.sum()), 4))
-                g = box_ground_points(noisy, h_inv[cam.id], cam.model.position[:2], depth)
+                g = box_ground_points(noisy, h_inv[cam.id], depth)
                 prev = np.nan_to_num(obs[seen]) * count[seen, None]
                 count[seen] += 1
                 obs[seen] = (prev + g) / count[seen, None]

@@ -281,3 +281,30 @@ def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_
         )
     )
     assert len(pmap) >= 8
+
+
+def test_eval_from_truth_prints_the_documented_metrics(small_suite: Path) -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "services.cli", "eval", str(small_suite), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    for key in (
+        "collision_recall",
+        "false_alarm_rate",
+        "median_lead_s",
+        "mota",
+        "idf1",
+        "hota",
+        "scenarios",
+        "collisions",
+    ):
+        assert key in out
+    assert out["scenarios"] == 2 and out["collisions"] >= 1
+    assert 0.0 <= out["collision_recall"] <= 1.0
+    assert out["mota"] > 0.5  # noised truth boxes: tracking must mostly work
+    assert {s["label"] for s in out["per_scenario"]} == {"collision", "safe"}

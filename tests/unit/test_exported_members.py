@@ -35,6 +35,13 @@ EXPECTED = {
         "risks_by_pair",
         "time_band",
     ],
+    "common.evaluation": [
+        "CollisionOutcome",
+        "TrackingScorer",
+        "assign_frame",
+        "summarise_collisions",
+    ],
+    "common.fusion": ["CameraView", "ground_observations", "merge_observations"],
     "common.geometry": [
         "PinholeCamera",
         "apply_homography",
@@ -114,6 +121,7 @@ ALLOWED_IN_COMMON = {
     "json",
     "math",
     "pathlib",
+    "time",
     "types",
     "typing",
     "numpy",

@@ -111,15 +111,14 @@ def test_fit_homography_recovers_a_known_one() -> None:
 
 
 def test_box_ground_point_lands_on_the_vehicle_centre_for_a_flat_box() -> None:
-    """A zero-height box: its bottom-centre is its near edge; depth_m moves it to the centre."""
-    centre = np.array([3.0, 4.0])
+    """On the image's central column "up the image" is straight away from the camera, so a
+    flat box's bottom centre moved depth_m lands on the vehicle centre."""
+    near_edge = apply_homography(CAMERA.image_to_world(), [[CAMERA.cx, 500.0]])[0]
     cam_xy = np.array(CAMERA.position[:2])
-    ray = (centre - cam_xy) / np.hypot(*(centre - cam_xy))
-    near_edge = centre - 2.0 * ray
-    px = apply_homography(CAMERA.world_to_image(), near_edge[None, :])[0]
-    box = np.array([[px[0] - 10, px[1] - 30, px[0] + 10, px[1]]])
-    got = box_ground_points(box, CAMERA.image_to_world(), cam_xy, depth_m=2.0)
-    np.testing.assert_allclose(got[0], centre, atol=1e-6)
+    ray = (near_edge - cam_xy) / np.hypot(*(near_edge - cam_xy))
+    box = np.array([[CAMERA.cx - 10, 470.0, CAMERA.cx + 10, 500.0]])
+    got = box_ground_points(box, CAMERA.image_to_world(), depth_m=2.0)
+    np.testing.assert_allclose(got[0], near_edge + 2.0 * ray, atol=1e-6)
 
 
 def test_truncated_boxes_are_flagged() -> None:

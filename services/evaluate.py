@@ -1,0 +1,185 @@
+"""``vtwin eval``: the pipeline's code, in process, over every scenario of a twin suite.
+
+``--from truth`` feeds each camera's ground-truth boxes (vehicles at least ``min_visible``
+visible, plus Gaussian pixel noise) through the same fusion, tracking, association, prediction
+and collision code the services run. ``--from video`` (the committed detector on the suite's
+videos) needs the detector, which does not exist yet.
+
+A warning is a tick where a pair's ``p`` is at least the alarm threshold. Tracks are mapped to
+true vehicles frame by frame (Hungarian, within 3 m), so a warning names a true pair. A true
+collision counts when its contact point is inside some camera's view; it is *detected* when its
+pair was warned before first contact; lead time is contact time minus first warning.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from common.evaluation import CollisionOutcome, TrackingScorer, assign_frame, summarise_collisions
+from common.fusion import CameraView, ground_observations
+from common.paths import PathMap
+from common.pipeline import SitePipeline
+from common.site import SiteConfig
+
+__all__ = ["EvalOptions", "evaluate_suite"]
+
+MATCH_M = 3.0
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """What ``vtwin eval`` takes."""
+
+    suite: Path
+    source: str = "truth"
+    paths: Path | None = None
+    noise_px: float = 2.0
+    min_visible: float = 0.3
+    alarm_p: float | None = None
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.source not in ("truth", "video"):
+            raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
+
+
+def _views(site: SiteConfig) -> list[CameraView]:
+    return [
+        CameraView(c.id, c.image_to_world(), c.image_size[0], c.image_size[1]) for c in site.cameras
+    ]
+
+
+def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
+    from common.geometry import apply_homography
+
+    for c in site.cameras:
+        h = np.linalg.inv(c.image_to_world())
+        uv = apply_homography(h, np.array([xy]))[0]
+        if 0 <= uv[0] < c.image_size[0] and 0 <= uv[1] < c.image_size[1]:
+            return True
+    return False
+
+
+def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
+    """Run every scenario and return the metrics (per scenario and overall)."""
+    if opts.source == "video":
+        raise NotImplementedError(
+            "--from video needs the vehicle detector (models/ and common/detection.py), which "
+            "does not exist yet; use --from truth"
+        )
+    from twin.truth import ScenarioTruth
+
+    suite = opts.suite
+    site = SiteConfig.load(suite / "site.yaml")
+    thr = site.thresholds
+    alarm = thr.alarm_p if opts.alarm_p is None else opts.alarm_p
+    paths_file = opts.paths or suite / "paths.json"
+    if not paths_file.exists():
+        from twin.pathbuild import PathBuildOptions, build_paths
+
+        build_paths(
+            PathBuildOptions(site=suite / "site.yaml", out=paths_file, progress=opts.progress)
+        )
+    path_map = PathMap.load(paths_file)
+    manifest = json.loads((suite / "manifest.json").read_text())
+    views = _views(site)
+    scorer = TrackingScorer(max_dist=MATCH_M)
+    outcomes: list[CollisionOutcome] = []
+    stage_ms: dict[str, list[float]] = {
+        "fusion": [],
+        "tracking": [],
+        "association_prediction": [],
+        "collision": [],
+    }
+    per_scenario = []
+    for info in tqdm(
+        manifest["scenarios"], desc="eval", disable=not opts.progress, file=sys.stderr
+    ):
+        truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
+        vindex = {v.vid: k for k, v in enumerate(truth.vehicles)}
+        contacts = {}
+        for c in info["collisions"]:
+            if _visible(site, (c["at"][0], c["at"][1])):
+                a, b = sorted(vindex[i] for i in c["ids"])
+                contacts[(a, b)] = float(c["t"])
+        out = CollisionOutcome(info["id"], info["label"], contacts)
+        rng = np.random.default_rng(opts.seed * 7919 + int(info.get("seed", 0)))
+        pipe = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
+        sc_scorer = TrackingScorer(max_dist=MATCH_M)
+        for k, t in enumerate(truth.frame_times):
+            t0 = time.perf_counter()
+            boxes, observable = [], set()
+            for ci in range(len(views)):
+                vidx, cam_boxes = truth.boxes(k, ci)
+                keep = cam_boxes[:, 4] >= opts.min_visible
+                noisy = cam_boxes[keep, :4] + rng.normal(0.0, opts.noise_px, (int(keep.sum()), 4))
+                boxes.append(noisy)
+                observable |= {int(v) for v in vidx[keep]}
+            pts, _ = ground_observations(views, boxes, thr.ground_depth_m)
+            stage_ms["fusion"].append((time.perf_counter() - t0) * 1e3)
+            tick = pipe.step(float(t), pts)
+            for name, ms in tick.stage_ms.items():
+                stage_ms[name].append(ms)
+            vi, pose = truth.frame(k)
+            obs = np.array([int(v) in observable for v in vi], dtype=bool)
+            g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
+            live = tick.tracks.confirmed
+            t_ids, t_xy = tick.tracks.ids[live], tick.tracks.xy[live]
+            scorer.update(g_ids, g_xy, t_ids, t_xy)
+            sc_scorer.update(g_ids, g_xy, t_ids, t_xy)
+            out.vehicle_minutes += len(g_ids) / truth.fps / 60.0
+            r, c = assign_frame(g_xy, t_xy, MATCH_M)
+            to_truth = {int(t_ids[cc]): int(g_ids[rr]) for rr, cc in zip(r, c, strict=True)}
+            for risk in tick.risks:
+                # An unmatched track stands for no true vehicle: name it by a negative id.
+                ta = to_truth.get(risk.ids[0], -risk.ids[0])
+                tb = to_truth.get(risk.ids[1], -risk.ids[1])
+                pair = (min(ta, tb), max(ta, tb))
+                out.first_any.setdefault(pair, float(t))
+                if risk.p >= alarm:
+                    out.first_warning.setdefault(pair, float(t))
+                    out.warnings += 1
+                    if pair not in contacts:
+                        out.false_warnings += 1
+                        out.false_pairs.add(pair)
+        outcomes.append(out)
+        s = sc_scorer.summary()
+        per_scenario.append(
+            {
+                "id": info["id"],
+                "label": info["label"],
+                "collisions": [
+                    {
+                        "ids": [truth.vehicles[a].vid, truth.vehicles[b].vid],
+                        "t": t,
+                        "lead_s": out.warned_before((a, b)),
+                        "lead_any_p_s": out.warned_before((a, b), any_p=True),
+                    }
+                    for (a, b), t in sorted(out.contacts.items())
+                ],
+                "false_warning_pairs": len(out.false_pairs),
+                "mota": s["mota"],
+                "idf1": s["idf1"],
+                "hota": s["hota"],
+            }
+        )
+    summary: dict[str, Any] = {
+        "source": opts.source,
+        "alarm_p": alarm,
+        "noise_px": opts.noise_px,
+        "scenarios": len(outcomes),
+        **summarise_collisions(outcomes),
+        **scorer.summary(),
+        "stage_ms_p50": {k: float(np.median(v)) if v else 0.0 for k, v in stage_ms.items()},
+        "per_scenario": per_scenario,
+    }
+    return summary

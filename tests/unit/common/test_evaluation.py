@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.evaluation import CollisionOutcome, TrackingScorer, assign_frame, summarise_collisions
+
+
+def _run(
+    frames: list[tuple[list[int], list[list[float]], list[int], list[list[float]]]],
+) -> dict[str, float]:
+    sc = TrackingScorer(max_dist=3.0)
+    for gi, gx, ti, tx in frames:
+        sc.update(gi, np.array(gx, float).reshape(-1, 2), ti, np.array(tx, float).reshape(-1, 2))
+    return sc.summary()
+
+
+def test_perfect_tracking_scores_one() -> None:
+    frames = [([1, 2], [[k, 0], [k, 10]], [7, 8], [[k, 0], [k, 10]]) for k in range(10)]
+    s = _run(frames)
+    assert s["mota"] == 1.0 and s["idf1"] == 1.0 and s["hota"] == pytest.approx(1.0)
+
+
+def test_an_id_switch_halfway_hand_checked() -> None:
+    """Truth 1 is track 7 for five frames, then track 8.
+
+    MOTA = 1 - 1/10 (one switch); IDF1 = 2*5 / (10 + 10); HOTA: DetA = 1, AssA = 0.5 (each
+    pairing has 5 matches of a 10 + 5 - 5 union), so HOTA = sqrt(0.5).
+    """
+    frames = [([1], [[k, 0]], [7 if k < 5 else 8], [[k, 0]]) for k in range(10)]
+    s = _run(frames)
+    assert s["mota"] == pytest.approx(0.9)
+    assert s["id_switches"] == 1
+    assert s["idf1"] == pytest.approx(0.5)
+    assert s["deta"] == pytest.approx(1.0)
+    assert s["assa"] == pytest.approx(0.5)
+    assert s["hota"] == pytest.approx(math.sqrt(0.5))
+
+
+def test_missed_frames_and_a_far_false_track() -> None:
+    """Truth seen 10 frames, tracked 8; one false track 100 m away for 2 frames.
+
+    MOTA = 1 - (2 FN + 2 FP) / 10; IDF1 = 2*8 / (10 + 10).
+    """
+    frames = []
+    for k in range(10):
+        ti, tx = ([5], [[k, 0.5]]) if k >= 2 else ([], [])
+        if k in (3, 4):
+            ti, tx = [*ti, 9], [*tx, [100, 100]]
+        frames.append(([1], [[k, 0]], ti, tx))
+    s = _run(frames)
+    assert s["false_negatives"] == 2 and s["false_positives"] == 2
+    assert s["mota"] == pytest.approx(0.6)
+    assert s["idf1"] == pytest.approx(16 / 20)
+    assert s["motp_m"] == pytest.approx(0.5)
+
+
+def test_assign_frame_respects_the_radius() -> None:
+    r, c = assign_frame([[0, 0], [10, 0]], [[0.5, 0], [20, 0]], 3.0)
+    assert r.tolist() == [0] and c.tolist() == [0]
+
+
+def test_collision_summary_counts_recall_false_alarms_and_lead() -> None:
+    hit = CollisionOutcome(
+        "a",
+        "collision",
+        {(1, 2): 5.0},
+        first_warning={(1, 2): 3.5},
+        first_any={(1, 2): 3.0},
+        vehicle_minutes=1.0,
+    )
+    late = CollisionOutcome(
+        "b",
+        "collision",
+        {(3, 4): 5.0},
+        first_warning={(3, 4): 5.5},
+        first_any={(3, 4): 4.0},
+        vehicle_minutes=1.0,
+    )
+    quiet = CollisionOutcome("c", "safe", {}, vehicle_minutes=1.0)
+    noisy = CollisionOutcome(
+        "d", "safe", {}, first_warning={(5, 6): 1.0}, false_pairs={(5, 6)}, vehicle_minutes=1.0
+    )
+    s = summarise_collisions([hit, late, quiet, noisy])
+    assert s["collisions"] == 2
+    assert s["collision_recall"] == 0.5  # warned after contact does not count
+    assert s["collision_recall_any_p"] == 1.0
+    assert s["false_alarm_rate"] == 0.5
+    assert s["median_lead_s"] == pytest.approx(1.5)
+    assert s["false_warning_pairs_per_vehicle_minute"] == pytest.approx(0.25)
