@@ -16,7 +16,8 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +27,11 @@ from tqdm import tqdm
 from common.evaluation import CollisionOutcome, TrackingScorer, assign_frame, summarise_collisions
 from common.fusion import CameraView, ground_observations
 from common.paths import PathMap
-from common.pipeline import SitePipeline
+from common.pipeline import SitePipeline, TickResult
 from common.site import SiteConfig
+from twin.truth import ScenarioTruth
 
-__all__ = ["EvalOptions", "evaluate_suite"]
+__all__ = ["EvalOptions", "FrameResult", "ScenarioRun", "evaluate_suite", "load_paths"]
 
 MATCH_M = 3.0
 
@@ -69,73 +71,66 @@ def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
     return False
 
 
-def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
-    """Run every scenario and return the metrics (per scenario and overall)."""
-    if opts.source == "video":
-        raise NotImplementedError(
-            "--from video needs the vehicle detector (models/ and common/detection.py), which "
-            "does not exist yet; use --from truth"
-        )
-    from twin.truth import ScenarioTruth
+@dataclass
+class FrameResult:
+    """One frame of one scenario: the tick, and which true vehicle each track is."""
 
-    suite = opts.suite
-    site = SiteConfig.load(suite / "site.yaml")
-    thr = site.thresholds
-    alarm = thr.alarm_p if opts.alarm_p is None else opts.alarm_p
-    paths_file = opts.paths or suite / "paths.json"
-    if not paths_file.exists():
-        from twin.pathbuild import PathBuildOptions, build_paths
+    k: int
+    t: float
+    tick: TickResult
+    to_truth: dict[int, int]
+    fusion_ms: float
 
-        build_paths(
-            PathBuildOptions(site=suite / "site.yaml", out=paths_file, progress=opts.progress)
-        )
-    path_map = PathMap.load(paths_file)
-    manifest = json.loads((suite / "manifest.json").read_text())
-    views = _views(site)
-    scorer = TrackingScorer(max_dist=MATCH_M)
-    outcomes: list[CollisionOutcome] = []
-    stage_ms: dict[str, list[float]] = {
-        "fusion": [],
-        "tracking": [],
-        "association_prediction": [],
-        "collision": [],
-    }
-    per_scenario = []
-    for info in tqdm(
-        manifest["scenarios"], desc="eval", disable=not opts.progress, file=sys.stderr
-    ):
-        truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
-        vindex = {v.vid: k for k, v in enumerate(truth.vehicles)}
+
+@dataclass
+class ScenarioRun:
+    """Runs one scenario frame by frame and scores it as it goes."""
+
+    site: SiteConfig
+    path_map: PathMap
+    info: dict[str, Any]
+    truth: ScenarioTruth
+    opts: EvalOptions
+    scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
+    outcome: CollisionOutcome = field(init=False)
+
+    def __post_init__(self) -> None:
+        vindex = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
         contacts = {}
-        for c in info["collisions"]:
-            if _visible(site, (c["at"][0], c["at"][1])):
+        for c in self.info["collisions"]:
+            if _visible(self.site, (c["at"][0], c["at"][1])):
                 a, b = sorted(vindex[i] for i in c["ids"])
                 contacts[(a, b)] = float(c["t"])
-        out = CollisionOutcome(info["id"], info["label"], contacts)
-        rng = np.random.default_rng(opts.seed * 7919 + int(info.get("seed", 0)))
-        pipe = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
-        sc_scorer = TrackingScorer(max_dist=MATCH_M)
+        self.outcome = CollisionOutcome(self.info["id"], self.info["label"], contacts)
+
+    @property
+    def alarm_p(self) -> float:
+        return self.site.thresholds.alarm_p if self.opts.alarm_p is None else self.opts.alarm_p
+
+    def frames(self) -> Iterator[FrameResult]:
+        thr = self.site.thresholds
+        views = _views(self.site)
+        truth, out, alarm = self.truth, self.outcome, self.alarm_p
+        rng = np.random.default_rng(self.opts.seed * 7919 + int(self.info.get("seed", 0)))
+        pipe = SitePipeline(self.path_map, thr.tracker(), thr.prediction(), thr.collision())
         for k, t in enumerate(truth.frame_times):
             t0 = time.perf_counter()
             boxes, observable = [], set()
             for ci in range(len(views)):
                 vidx, cam_boxes = truth.boxes(k, ci)
-                keep = cam_boxes[:, 4] >= opts.min_visible
-                noisy = cam_boxes[keep, :4] + rng.normal(0.0, opts.noise_px, (int(keep.sum()), 4))
-                boxes.append(noisy)
+                keep = cam_boxes[:, 4] >= self.opts.min_visible
+                noise = rng.normal(0.0, self.opts.noise_px, (int(keep.sum()), 4))
+                boxes.append(cam_boxes[keep, :4] + noise)
                 observable |= {int(v) for v in vidx[keep]}
             pts, _ = ground_observations(views, boxes, thr.ground_depth_m)
-            stage_ms["fusion"].append((time.perf_counter() - t0) * 1e3)
+            fusion_ms = (time.perf_counter() - t0) * 1e3
             tick = pipe.step(float(t), pts)
-            for name, ms in tick.stage_ms.items():
-                stage_ms[name].append(ms)
             vi, pose = truth.frame(k)
             obs = np.array([int(v) in observable for v in vi], dtype=bool)
             g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
             live = tick.tracks.confirmed
             t_ids, t_xy = tick.tracks.ids[live], tick.tracks.xy[live]
-            scorer.update(g_ids, g_xy, t_ids, t_xy)
-            sc_scorer.update(g_ids, g_xy, t_ids, t_xy)
+            self.scorer.update(g_ids, g_xy, t_ids, t_xy)
             out.vehicle_minutes += len(g_ids) / truth.fps / 60.0
             r, c = assign_frame(g_xy, t_xy, MATCH_M)
             to_truth = {int(t_ids[cc]): int(g_ids[rr]) for rr, cc in zip(r, c, strict=True)}
@@ -148,30 +143,74 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
                 if risk.p >= alarm:
                     out.first_warning.setdefault(pair, float(t))
                     out.warnings += 1
-                    if pair not in contacts:
+                    if pair not in out.contacts:
                         out.false_warnings += 1
                         out.false_pairs.add(pair)
-        outcomes.append(out)
-        s = sc_scorer.summary()
-        per_scenario.append(
-            {
-                "id": info["id"],
-                "label": info["label"],
-                "collisions": [
-                    {
-                        "ids": [truth.vehicles[a].vid, truth.vehicles[b].vid],
-                        "t": t,
-                        "lead_s": out.warned_before((a, b)),
-                        "lead_any_p_s": out.warned_before((a, b), any_p=True),
-                    }
-                    for (a, b), t in sorted(out.contacts.items())
-                ],
-                "false_warning_pairs": len(out.false_pairs),
-                "mota": s["mota"],
-                "idf1": s["idf1"],
-                "hota": s["hota"],
-            }
+            yield FrameResult(k, float(t), tick, to_truth, fusion_ms)
+
+    def report(self) -> dict[str, Any]:
+        s = self.scorer.summary()
+        out, truth = self.outcome, self.truth
+        return {
+            "id": out.id,
+            "label": out.label,
+            "collisions": [
+                {
+                    "ids": [truth.vehicles[a].vid, truth.vehicles[b].vid],
+                    "t": t,
+                    "warned_before": out.warned_before((a, b)) is not None,
+                    "lead_s": out.warned_before((a, b)),
+                    "lead_any_p_s": out.warned_before((a, b), any_p=True),
+                }
+                for (a, b), t in sorted(out.contacts.items())
+            ],
+            "false_warning_pairs": len(out.false_pairs),
+            "mota": s["mota"],
+            "idf1": s["idf1"],
+            "hota": s["hota"],
+        }
+
+
+def load_paths(opts: EvalOptions) -> PathMap:
+    """The suite's path map; built from truth (and saved) when missing."""
+    paths_file = opts.paths or opts.suite / "paths.json"
+    if not paths_file.exists():
+        from twin.pathbuild import PathBuildOptions, build_paths
+
+        build_paths(PathBuildOptions(site=opts.suite / "site.yaml", out=paths_file,
+                                     progress=opts.progress))
+    return PathMap.load(paths_file)
+
+
+def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
+    """Run every scenario and return the metrics (per scenario and overall)."""
+    if opts.source == "video":
+        raise NotImplementedError(
+            "--from video needs the vehicle detector (models/ and common/detection.py), which "
+            "does not exist yet; use --from truth"
         )
+    suite = opts.suite
+    site = SiteConfig.load(suite / "site.yaml")
+    path_map = load_paths(opts)
+    manifest = json.loads((suite / "manifest.json").read_text())
+    scorer = TrackingScorer(max_dist=MATCH_M)
+    outcomes: list[CollisionOutcome] = []
+    stage_ms: dict[str, list[float]] = {
+        "fusion": [], "tracking": [], "association_prediction": [], "collision": []}
+    per_scenario = []
+    alarm = site.thresholds.alarm_p
+    for info in tqdm(manifest["scenarios"], desc="eval", disable=not opts.progress,
+                     file=sys.stderr):
+        truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
+        run = ScenarioRun(site, path_map, info, truth, opts)
+        alarm = run.alarm_p
+        for fr in run.frames():
+            stage_ms["fusion"].append(fr.fusion_ms)
+            for name, ms in fr.tick.stage_ms.items():
+                stage_ms[name].append(ms)
+        scorer.absorb(run.scorer)
+        outcomes.append(run.outcome)
+        per_scenario.append(run.report())
     summary: dict[str, Any] = {
         "source": opts.source,
         "alarm_p": alarm,

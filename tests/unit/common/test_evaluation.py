@@ -90,3 +90,16 @@ def test_collision_summary_counts_recall_false_alarms_and_lead() -> None:
     assert s["false_alarm_rate"] == 0.5
     assert s["median_lead_s"] == pytest.approx(1.5)
     assert s["false_warning_pairs_per_vehicle_minute"] == pytest.approx(0.25)
+
+
+def test_absorbed_scenarios_keep_their_ids_apart() -> None:
+    """Regression: both scenarios number from 1; pooled naively, truth 1 of one and truth 1 of
+    the other looked like one vehicle tracked by two tracks, halving IDF1."""
+    pooled = TrackingScorer()
+    for _ in range(2):
+        sc = TrackingScorer()
+        for k in range(10):
+            sc.update([1], [[k, 0]], [1], [[k, 0]])
+        pooled.absorb(sc)
+    s = pooled.summary()
+    assert s["idf1"] == 1.0 and s["mota"] == 1.0 and s["gt_frames"] == 20
