@@ -77,8 +77,9 @@ class TrackingScorer:
     def absorb(self, other: TrackingScorer) -> None:
         """Add another scenario's frames; its ids are kept apart from those already here
         (each scenario numbers its vehicles and tracks from scratch)."""
-        base = 1 + max((int(max(g.max(initial=0), t.max(initial=0)))
-                        for g, t, _ in self._frames), default=0)
+        base = 1 + max(
+            (int(max(g.max(initial=0), t.max(initial=0))) for g, t, _ in self._frames), default=0
+        )
         for gi, ti, d in other._frames:
             self._frames.append((gi + base, ti + base, d))
 

@@ -12,7 +12,7 @@ from common.collision import CollisionRisk
 from common.paths import PathMap
 from common.pipeline import TickResult
 
-__all__ = ["TopDownView", "mosaic"]
+__all__ = ["CameraOverlay", "TopDownView", "mosaic"]
 
 # BGR colours, one per hypothesis of a track (as in the paper's Fig. 2).
 HYP_COLOURS = [(255, 160, 0), (0, 200, 0), (200, 0, 200), (0, 200, 255), (255, 255, 0)]
@@ -105,3 +105,75 @@ def mosaic(images: Sequence[Image], cols: int = 3) -> Image:
         r, c = divmod(k, cols)
         out[r * h : (r + 1) * h, c * w : (c + 1) * w] = im
     return out
+
+
+class CameraOverlay:
+    """Draws tracks, their predicted futures and risks on one camera's image."""
+
+    def __init__(self, image_to_world: NDArray[np.float64], width: int, height: int) -> None:
+        self.h = np.linalg.inv(image_to_world)
+        self.width, self.height = width, height
+
+    def _px(self, xy: NDArray[np.float64]) -> NDArray[np.int32]:
+        return self._project(xy)[0]
+
+    def _project(self, xy: NDArray[np.float64]) -> tuple[NDArray[np.int32], NDArray[np.bool_]]:
+        """Pixels of ground points, and which of them lie in front of the camera."""
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        ph = p @ self.h[:, :2].T + self.h[:, 2]
+        ok = ph[:, 2] > 1e-9
+        uv = np.full((len(p), 2), -10_000.0)
+        uv[ok] = ph[ok, :2] / ph[ok, 2:3]
+        ok &= np.all(np.abs(uv) < 10_000, axis=1)
+        return np.clip(np.round(uv), -10_000, 10_000).astype(np.int32), ok
+
+    def _polyline(self, img: Image, xy: NDArray[np.float64], colour: tuple[int, int, int]) -> None:
+        uv, ok = self._project(xy)
+        # Draw only runs of points in front of the camera: a point behind it has no pixel.
+        runs = np.split(np.arange(len(uv)), np.flatnonzero(np.diff(ok.astype(int))) + 1)
+        for run in runs:
+            if len(run) >= 2 and ok[run[0]]:
+                cv2.polylines(img, [uv[run]], False, colour, 2, cv2.LINE_AA)
+
+    def draw(self, img: Image, tick: TickResult, alarm_p: float = 0.5) -> Image:
+        pred = tick.predictions
+        for _tid, hyps in pred.by_track().items():
+            for n, h in enumerate(hyps):
+                self._polyline(img, pred.future[h], HYP_COLOURS[n % len(HYP_COLOURS)])
+        snap = tick.tracks
+        pos = {}
+        for k in range(len(snap)):
+            if not snap.confirmed[k]:
+                continue
+            c = self._px(snap.xy[k])[0]
+            pos[int(snap.ids[k])] = c
+            tip = self._px(snap.xy[k] + snap.velocity[k] * 0.5)[0]
+            cv2.line(img, tuple(c), tuple(tip), (0, 0, 255), 2, cv2.LINE_AA)
+            cv2.circle(img, tuple(c), 5, (255, 255, 255), -1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                str(int(snap.ids[k])),
+                (int(c[0]) + 7, int(c[1]) - 7),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.7,
+                (255, 255, 255),
+                2,
+                cv2.LINE_AA,
+            )
+        for r in tick.risks:
+            colour = (0, 0, 255) if r.p >= alarm_p else (0, 200, 255)
+            at = self._px(np.array(r.at))[0]
+            cv2.drawMarker(img, tuple(at), colour, cv2.MARKER_TILTED_CROSS, 22, 3)
+            if r.ids[0] in pos and r.ids[1] in pos:
+                cv2.line(img, tuple(pos[r.ids[0]]), tuple(pos[r.ids[1]]), colour, 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                f"{r.p:.0%}",
+                (int(at[0]) + 10, int(at[1]) + 20),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.8,
+                colour,
+                2,
+                cv2.LINE_AA,
+            )
+        return img

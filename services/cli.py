@@ -140,12 +140,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         summary = run_demo(args.out, seed=args.seed, quiet=args.quiet)
         print(f"wrote {args.out}/summary.json")
         for sc in summary["scenarios"]:
-            warned = sum(c["warned_before"] for c in sc["true_collisions"])
-            leads = [f"{c['lead_s']:.2f}s" for c in sc["true_collisions"] if c["lead_s"]]
+            warned = sum(c["warned_before"] for c in sc["collisions"])
+            leads = [f"{c['lead_s']:.2f}s" for c in sc["collisions"] if c["lead_s"]]
             print(
-                f"  {sc['id']:>9}: {len(sc['true_collisions'])} true collision(s), "
+                f"  {sc['label']:>9}: {len(sc['collisions'])} true collision(s), "
                 f"{warned} warned before contact (lead {', '.join(leads) or '-'}), "
-                f"{len(sc['false_alarm_pairs'])} false-alarm pair(s)"
+                f"{sc['false_warning_pairs']} falsely warned pair(s), IDF1 {sc['idf1']:.2f}"
             )
             print(f"             video {sc['video']}  picture {sc['picture']}")
         return 0

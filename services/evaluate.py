@@ -177,8 +177,9 @@ def load_paths(opts: EvalOptions) -> PathMap:
     if not paths_file.exists():
         from twin.pathbuild import PathBuildOptions, build_paths
 
-        build_paths(PathBuildOptions(site=opts.suite / "site.yaml", out=paths_file,
-                                     progress=opts.progress))
+        build_paths(
+            PathBuildOptions(site=opts.suite / "site.yaml", out=paths_file, progress=opts.progress)
+        )
     return PathMap.load(paths_file)
 
 
@@ -196,11 +197,16 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     scorer = TrackingScorer(max_dist=MATCH_M)
     outcomes: list[CollisionOutcome] = []
     stage_ms: dict[str, list[float]] = {
-        "fusion": [], "tracking": [], "association_prediction": [], "collision": []}
+        "fusion": [],
+        "tracking": [],
+        "association_prediction": [],
+        "collision": [],
+    }
     per_scenario = []
     alarm = site.thresholds.alarm_p
-    for info in tqdm(manifest["scenarios"], desc="eval", disable=not opts.progress,
-                     file=sys.stderr):
+    for info in tqdm(
+        manifest["scenarios"], desc="eval", disable=not opts.progress, file=sys.stderr
+    ):
         truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
         run = ScenarioRun(site, path_map, info, truth, opts)
         alarm = run.alarm_p

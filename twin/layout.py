@@ -139,15 +139,17 @@ def place_cameras(
     n_cameras: int | None = None,
     width: int = 1280,
     height: int = 720,
-    distance: float = 30.0,
-    height_m: float = 18.0,
-    hfov_deg: float = 70.0,
+    distance: float = 28.0,
+    height_m: float = 25.0,
+    hfov_deg: float = 90.0,
 ) -> list[CameraSpec]:
     """Oblique cameras behind their zones, looking over them towards the town centre.
 
     Looking inwards makes each view's far field reach towards its neighbours, so neighbouring
-    views overlap a little. With more cameras than zones, camera ``k`` watches zone
-    ``k % len(zones)`` from a direction turned further round for each extra camera.
+    views overlap a little. 25 m up, 28 m back and a 90 degree lens put the zone centre in the
+    image centre and keep about 20 m of the arms on the camera's side in view. With more
+    cameras than zones, camera ``k`` watches zone ``k % len(zones)`` from a direction turned
+    further round for each extra camera.
     """
     lo, hi = net.bounds()
     mid = (lo + hi) / 2

@@ -48,9 +48,9 @@ class Lighting:
 
 
 LIGHTINGS = {
-    "day": Lighting("day", 135.0, 50.0, 0.55, 0.55, (1.0, 1.0, 1.0), 0.55, 3.0),
-    "dusk": Lighting("dusk", 250.0, 12.0, 0.35, 0.45, (0.75, 0.85, 1.05), 0.7, 6.0),
-    "overcast": Lighting("overcast", 90.0, 70.0, 0.8, 0.15, (1.0, 0.97, 0.95), 0.9, 4.0),
+    "day": Lighting("day", 135.0, 50.0, 0.55, 0.55, (1.0, 1.0, 1.0), 0.55, 2.5),
+    "dusk": Lighting("dusk", 250.0, 12.0, 0.35, 0.45, (0.75, 0.85, 1.05), 0.7, 4.0),
+    "overcast": Lighting("overcast", 90.0, 70.0, 0.8, 0.15, (1.0, 0.97, 0.95), 0.9, 3.0),
 }
 
 ASPHALT = (78, 80, 82)
@@ -236,14 +236,15 @@ class CameraRenderer:
         self.shadowed = np.clip(self.background.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         rng = np.random.default_rng(seed)
         h, w = camera.height, camera.width
-        self._noise = [
-            np.repeat(
-                np.clip(rng.normal(0, lighting.noise, (h, w, 1)) + 16, 0, 32).astype(np.uint8),
-                3,
-                axis=2,
-            )
-            for _ in range(noise_frames)
-        ]
+        # Sensor noise, grey, at half resolution and smoothed up: real sensor noise after the
+        # camera's own processing is spatially correlated, and independent per-pixel noise
+        # would make every video several times larger for no realism.
+        self._noise = []
+        for _ in range(noise_frames):
+            n = rng.normal(0, lighting.noise, ((h + 1) // 2, (w + 1) // 2)).astype(np.float32)
+            up = cv2.resize(n, (w, h), interpolation=cv2.INTER_LINEAR)
+            grey = np.clip(up + 16, 0, 32).astype(np.uint8)[:, :, None]
+            self._noise.append(np.repeat(grey, 3, axis=2))
         self._noise_bias = np.full((h, w, 3), 16, dtype=np.uint8)
         self._frame_no = 0
 

@@ -188,10 +188,12 @@ def _collisions(sim: SimResult, infos: dict[str, VehicleInfo]) -> list[Collision
     return sorted(first.values(), key=lambda c: (c.t, c.ids))
 
 
-def _seen(cameras: list[PinholeCamera], xy: tuple[float, float]) -> bool:
+def _seen(cameras: list[PinholeCamera], xy: tuple[float, float], margin: float = 0.1) -> bool:
+    """Inside some camera's view, at least ``margin`` of the image away from its border."""
     for cam in cameras:
         uv, front = cam.project(np.array([[xy[0], xy[1], 0.0]]))
-        if front[0] and 0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height:
+        mx, my = margin * cam.width, margin * cam.height
+        if front[0] and mx <= uv[0, 0] < cam.width - mx and my <= uv[0, 1] < cam.height - my:
             return True
     return False
 
