@@ -50,7 +50,8 @@ class SitePipeline:
         t0 = time.perf_counter()
         snap = self.tracker.update(t, centroids)
         t1 = time.perf_counter()
-        live = snap.confirmed
+        # Only tracks detected lately are predicted (see PredictionConfig.max_coast_s).
+        live = snap.confirmed & (t - snap.last_hit <= self.predictor.config.max_coast_s + 1e-9)
         pred = self.predictor.predict(t, snap.ids[live], snap.xy[live], snap.velocity[live])
         t2 = time.perf_counter()
         risks = assess_collisions(pred, self.collision)

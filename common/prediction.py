@@ -47,6 +47,13 @@ class PredictionConfig:
         horizon_s: prediction horizon [T], seconds.
         n_future: future points per hypothesis [N].
         reverse_tol: a hypothesis whose speed is below ``-reverse_tol`` m/s is dropped.
+        max_coast_s: a track whose latest detection is older than this is not predicted: it
+            coasts on its last velocity, and a stale track left behind when another track took
+            over its detections "collided" with that one (measured on the twin).
+        min_age: ticks a track must have been recorded before it is predicted (default: the
+            whole downsampling window). A track three frames old has no usable speed yet: at
+            scenario start its slope over two or three noisy points predicted crashes between
+            vehicles 20 m apart driving the same way.
     """
 
     d_path: float = 2.5
@@ -55,6 +62,8 @@ class PredictionConfig:
     horizon_s: float = 3.0
     n_future: int = 30
     reverse_tol: float = 1.0
+    max_coast_s: float = 0.15
+    min_age: int | None = None
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -69,6 +78,8 @@ class PredictionConfig:
             raise ValueError(f"n_future must be >= 2, got {self.n_future!r}")
         if self.reverse_tol < 0:
             raise ValueError(f"reverse_tol must be >= 0, got {self.reverse_tol!r}")
+        if self.min_age is not None and self.min_age < 1:
+            raise ValueError(f"min_age must be >= 1, got {self.min_age!r}")
 
     @property
     def span(self) -> int:
@@ -164,6 +175,7 @@ class AssociationHistory:
         self.s = np.full((0, capacity, n_paths), np.nan)
         self.index = np.full((0, capacity, n_paths), -1, dtype=np.int64)
         self.ids = np.zeros(0, dtype=np.int64)
+        self.age = np.zeros(0, dtype=np.int64)  # ticks recorded per track
         self.head = -1  # slot of the newest tick
         self.ticks = 0
 
@@ -184,7 +196,9 @@ class AssociationHistory:
         index[:, self.head, :] = -1
         s[assoc.det, self.head, assoc.path] = assoc.arc
         index[assoc.det, self.head, assoc.path] = assoc.index
-        self.s, self.index, self.ids = s, index, ids
+        age = np.ones(len(ids), dtype=np.int64)
+        age[old] += self.age[rows[old]]
+        self.s, self.index, self.ids, self.age = s, index, ids, age
 
     def retained_slots(self, l_samples: int, k_stride: int) -> IntArray:
         """Slots of the downsampled history, newest first (fewer while the buffer fills)."""
@@ -239,6 +253,8 @@ class Predictor:
         consistent = np.all(seen | ~alive[:, :, None], axis=1) & newest
         empty = ~consistent.any(axis=1)
         mask = np.where(empty[:, None], newest, consistent)  # (V, P)
+        min_age = cfg.span if cfg.min_age is None else cfg.min_age
+        mask &= (hist.age >= min_age)[:, None]
 
         # Least-squares slope of arc length over time, per (track, path).
         tt = (hist.t[slots] - t)[None, :, None]

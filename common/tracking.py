@@ -40,6 +40,16 @@ class TrackerConfig:
         accel_sigma: process noise, m/s^2 (how hard vehicles may accelerate or turn).
         meas_sigma: measurement noise, metres.
         init_speed_sigma: spread of a new track's unknown velocity, m/s.
+        dup_length: two confirmed tracks less than this apart along their direction of travel
+            (m) and less than ``dup_width`` apart across it, moving alike (within ``dup_speed``
+            m/s), for ``dup_ticks`` ticks in a row are one vehicle: the younger is dropped.
+            Real vehicles cannot overlap like that (a follower keeps a car length plus a gap);
+            overlapping cameras that project one vehicle to points further apart than the
+            fusion radius (far-field boxes err metres along the viewing ray) otherwise leave a
+            twin track that "collides" with it.
+        dup_width: see ``dup_length``, m.
+        dup_speed: see ``dup_length``, m/s.
+        dup_ticks: see ``dup_length``; 0 turns duplicate removal off.
     """
 
     d_trk: float = 3.0
@@ -49,6 +59,10 @@ class TrackerConfig:
     accel_sigma: float = 3.0
     meas_sigma: float = 0.3
     init_speed_sigma: float = 8.0
+    dup_length: float = 4.5
+    dup_width: float = 1.2
+    dup_speed: float = 2.0
+    dup_ticks: int = 4
 
     def __post_init__(self) -> None:
         for name in ("d_trk", "accel_sigma", "meas_sigma", "init_speed_sigma"):
@@ -96,6 +110,7 @@ class TrackSnapshot:
         velocity: ``(T, 2) float64`` m/s.
         confirmed: ``(T,) bool``.
         det: ``(T,) int64`` index of the detection that updated the track this frame, -1 if none.
+        last_hit: ``(T,) float64`` capture time of the track's latest detection, seconds.
     """
 
     ids: IntArray
@@ -103,9 +118,12 @@ class TrackSnapshot:
     velocity: FloatArray
     confirmed: NDArray[np.bool_]
     det: IntArray
+    last_hit: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         n = len(self.ids)
+        if len(self.last_hit) != n:
+            object.__setattr__(self, "last_hit", np.zeros(n))
         for name, shape in (
             ("xy", (n, 2)),
             ("velocity", (n, 2)),
@@ -133,6 +151,7 @@ class Tracker:
         self._history: dict[int, deque[tuple[float, float, float]]] = {}
         self._next_id = 1
         self._t: float | None = None
+        self._dup_count: dict[tuple[int, int], int] = {}
 
     @property
     def time(self) -> float | None:
@@ -175,6 +194,7 @@ class Tracker:
         # Tentative tracks die on their first miss; confirmed ones coast up to max_missed_s.
         confirmed = self._hits >= cfg.min_hits
         keep = matched | (confirmed & (t - self._t_hit <= cfg.max_missed_s + 1e-9))
+        keep &= ~self._duplicates(confirmed)
         for tid in self._ids[~keep]:
             self._history.pop(int(tid), None)
         self._select(keep)
@@ -182,6 +202,9 @@ class Tracker:
 
         used = np.zeros(len(z), dtype=bool)
         used[det_of[det_of >= 0]] = True
+        # A detection inside a confirmed track's footprint is that vehicle seen twice, not a
+        # new vehicle: starting a track on it would only make a twin to remove later.
+        used |= self._inside_footprints(z)
         new = np.flatnonzero(~used)
         if len(new):
             self._spawn(t, z[new])
@@ -197,6 +220,7 @@ class Tracker:
             velocity=self._x[:, 2:].copy(),
             confirmed=self._hits >= cfg.min_hits,
             det=det_of,
+            last_hit=self._t_hit.copy(),
         )
 
     def tracks(self, confirmed_only: bool = True) -> list[Track]:
@@ -218,6 +242,57 @@ class Tracker:
                 )
             )
         return out
+
+    def _inside_footprints(self, z: FloatArray) -> NDArray[np.bool_]:
+        cfg = self.config
+        conf = self._hits >= cfg.min_hits
+        if cfg.dup_ticks <= 0 or not conf.any() or not len(z):
+            return np.zeros(len(z), dtype=bool)
+        xy, v = self._x[conf, :2], self._x[conf, 2:]
+        speed = np.hypot(v[:, 0], v[:, 1])
+        u = np.where(speed[:, None] > 0.5, v / np.maximum(speed, 1e-9)[:, None], 0.0)
+        rel = z[:, None, :] - xy[None, :, :]  # (M, T, 2)
+        along = np.abs(np.einsum("mtk,tk->mt", rel, u))
+        across = np.abs(rel[..., 0] * u[None, :, 1] - rel[..., 1] * u[None, :, 0])
+        dist = np.hypot(rel[..., 0], rel[..., 1])
+        inside = np.where(
+            speed[None, :] > 0.5,
+            (along < cfg.dup_length) & (across < cfg.dup_width),
+            dist < cfg.dup_width,
+        )
+        return np.asarray(inside.any(axis=1), dtype=bool)
+
+    def _duplicates(self, confirmed: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Tracks that have shadowed an older confirmed track for ``dup_ticks`` ticks."""
+        cfg = self.config
+        drop = np.zeros(len(self._ids), dtype=bool)
+        if cfg.dup_ticks <= 0 or confirmed.sum() < 2:
+            self._dup_count.clear()
+            return drop
+        idx = np.flatnonzero(confirmed)
+        xy, v = self._x[idx, :2], self._x[idx, 2:]
+        rel = xy[None, :, :] - xy[:, None, :]  # (n, n, 2)
+        dv = np.hypot(v[:, None, 0] - v[None, :, 0], v[:, None, 1] - v[None, :, 1])
+        vm = (v[:, None, :] + v[None, :, :]) / 2
+        speed = np.hypot(vm[..., 0], vm[..., 1])
+        u = np.where(speed[..., None] > 0.5, vm / np.maximum(speed, 1e-9)[..., None], 0.0)
+        along = np.abs(np.einsum("ijk,ijk->ij", rel, u))
+        across = np.abs(rel[..., 0] * u[..., 1] - rel[..., 1] * u[..., 0])
+        # Standing still, direction is unknown: fall back to a circle of the width.
+        dist = np.hypot(rel[..., 0], rel[..., 1])
+        overlap = np.where(
+            speed > 0.5, (along < cfg.dup_length) & (across < cfg.dup_width), dist < cfg.dup_width
+        )
+        close = np.triu(overlap & (dv < cfg.dup_speed), k=1)
+        counts: dict[tuple[int, int], int] = {}
+        for i, j in zip(*np.nonzero(close), strict=True):
+            a, b = int(self._ids[idx[i]]), int(self._ids[idx[j]])
+            key = (min(a, b), max(a, b))
+            counts[key] = self._dup_count.get(key, 0) + 1
+            if counts[key] >= cfg.dup_ticks:
+                drop[idx[j] if b > a else idx[i]] = True  # ids grow: the larger is younger
+        self._dup_count = counts
+        return drop
 
     # ---- Kalman filter, batched over tracks ----------------------------------------------------
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from common.geometry import PinholeCamera
 from common.site import CameraConfig, CameraPose, Intrinsics, SiteConfig, ZoneConfig
@@ -146,24 +147,24 @@ def place_cameras(
     """Oblique cameras behind their zones, looking over them towards the town centre.
 
     Looking inwards makes each view's far field reach towards its neighbours, so neighbouring
-    views overlap a little. 25 m up, 28 m back and a 90 degree lens put the zone centre in the
-    image centre and keep about 20 m of the arms on the camera's side in view. With more
-    cameras than zones, camera ``k`` watches zone ``k % len(zones)`` from a direction turned
-    further round for each extra camera.
+    views overlap a little; the pole stands between the zone's arms (see :func:`_camera_yaw`).
+    25 m up, 28 m back and a 90 degree lens put the zone centre in the image centre and keep
+    about 20 m of the arms on the camera's side in view. With more cameras than zones, camera
+    ``k`` watches zone ``k % len(zones)`` from a direction turned further round for each extra
+    camera.
     """
     lo, hi = net.bounds()
     mid = (lo + hi) / 2
     n = len(zones) if n_cameras is None else n_cameras
     if n < 1:
         raise ValueError(f"n_cameras must be >= 1, got {n_cameras!r}")
+    lanes = cKDTree(np.vstack([ln.shape for e in net.edges.values() for ln in e.lanes]))
     rounds = -(-n // len(zones))
     out = []
     fx = (width / 2) / math.tan(math.radians(hfov_deg / 2))
     for k in range(n):
         z = zones[k % len(zones)]
-        d = mid - np.asarray(z.center)
-        yaw = math.degrees(math.atan2(d[1], d[0])) if np.hypot(*d) > 1.0 else 45.0
-        yaw += 15.0 + (k // len(zones)) * 360.0 / rounds  # off-axis: roads not all end-on
+        yaw = _camera_yaw(z, mid, distance, lanes, (k // len(zones)) * 360.0 / rounds)
         back = np.array([math.cos(math.radians(yaw)), math.sin(math.radians(yaw))])
         pos = np.asarray(z.center) - distance * back
         pitch = math.degrees(math.atan2(height_m, distance))
@@ -180,6 +181,26 @@ def place_cameras(
         )
         out.append(CameraSpec(f"cam{k + 1}", z.id, model))
     return out
+
+
+def _camera_yaw(
+    zone: Zone, town_centre: np.ndarray, distance: float, lanes: cKDTree, turn: float
+) -> float:
+    """Viewing direction for a zone's camera: its pole stands between the arms, as far from any
+    lane as a 15 m clearance asks (a camera above an arm cannot see what drives under it), and
+    among such places, one looking towards the town centre (plus ``turn`` degrees)."""
+    d = town_centre - np.asarray(zone.center)
+    inward = math.degrees(math.atan2(d[1], d[0])) if np.hypot(*d) > 1.0 else 45.0
+    best, best_score = inward, -np.inf
+    for yaw in np.arange(0.0, 360.0, 7.5):
+        back = np.array([math.cos(math.radians(yaw)), math.sin(math.radians(yaw))])
+        pos = np.asarray(zone.center) - distance * back
+        clearance = min(float(lanes.query(pos)[0]), 15.0)
+        facing = math.cos(math.radians(yaw - inward - turn))
+        score = clearance + 2.0 * facing
+        if score > best_score:
+            best, best_score = float(yaw), score
+    return best
 
 
 @dataclass(frozen=True)

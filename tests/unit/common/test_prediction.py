@@ -126,8 +126,39 @@ def test_bad_prediction_config_names_the_argument(kwargs: dict, name: str) -> No
 
 def test_tracks_that_leave_are_forgotten_and_new_ones_start_clean() -> None:
     route = straight_path("r", [0, 0], [100, 0])
-    pred = Predictor(PathMap([route]))
+    pred = Predictor(PathMap([route]), PredictionConfig(min_age=1))
     pred.predict(0.0, [1, 2], [[10, 0], [50, 0]])
     p = pred.predict(0.05, [2, 3], [[50.5, 0], [70, 0]])
     assert sorted(p.owner.tolist()) == [2, 3]
     assert pred.history.ids.tolist() == [2, 3]
+
+
+def test_young_tracks_are_not_predicted_until_their_window_is_full() -> None:
+    """Regression: a track 3 frames old got a slope from 2-3 noisy points and 'collided' with a
+    vehicle 20 m ahead driving the same way."""
+    route = straight_path("r", [0, 0], [200, 0])
+    cfg = PredictionConfig(history_l=5, history_k=2)  # window of 9 ticks
+    pred = Predictor(PathMap([route]), cfg)
+    counts = [len(pred.predict(k / FPS, [1], [[10 + k * 0.5, 0]])) for k in range(12)]
+    assert counts[: cfg.span - 1] == [0] * (cfg.span - 1)
+    assert all(c == 1 for c in counts[cfg.span - 1 :])
+
+
+def test_a_coasting_track_is_not_predicted_by_the_pipeline() -> None:
+    """Regression: a stale track coasting on a wrong, low velocity "collided" with the track
+    that took over its detections."""
+    from common.pipeline import SitePipeline
+    from common.tracking import TrackerConfig
+
+    route = straight_path("r", [0, 0], [200, 0])
+    pipe = SitePipeline(
+        PathMap([route]),
+        TrackerConfig(min_hits=1, max_missed_s=1.0),
+        PredictionConfig(min_age=1, max_coast_s=0.1),
+    )
+    for k in range(10):
+        tick = pipe.step(k / FPS, [[10 + k * 0.5, 0]])
+    assert tick.predictions.owner.tolist() == [1]
+    for k in range(10, 14):  # detections stop: the track coasts
+        tick = pipe.step(k / FPS, np.zeros((0, 2)))
+    assert len(tick.tracks) == 1 and len(tick.predictions) == 0

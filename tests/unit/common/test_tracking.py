@@ -124,7 +124,8 @@ def test_history_is_bounded() -> None:
     )
 )
 def test_no_two_live_tracks_share_an_id_and_ids_are_never_reused(frames: list) -> None:
-    trk = Tracker(TrackerConfig(min_hits=1))
+    # Duplicate handling off: then every detection must be matched or start a track.
+    trk = Tracker(TrackerConfig(min_hits=1, dup_ticks=0))
     seen_dead: set[int] = set()
     alive_before: set[int] = set()
     for k, det in enumerate(frames):
@@ -136,3 +137,22 @@ def test_no_two_live_tracks_share_an_id_and_ids_are_never_reused(frames: list) -
         alive_before = set(ids)
         # Every detection is either matched or started a track: nothing is lost.
         assert sorted(d for d in snap.det.tolist() if d >= 0) == list(range(len(det)))
+
+
+def test_a_twin_track_of_one_vehicle_is_dropped_but_a_follower_is_kept() -> None:
+    """Regression: two cameras projected one vehicle 3 m apart along its travel; the twin
+    track "collided" with the real one. A real follower keeps a car length plus a gap."""
+    trk = Tracker(TrackerConfig(min_hits=2, dup_ticks=4))
+    for k in range(30):
+        x = 10.0 * k / FPS
+        dets = [[x, 0.0], [x - 3.0, 0.2], [x - 9.0, 0.0]]  # vehicle, its twin, a follower
+        snap = trk.update(k / FPS, dets)
+    ids = sorted(int(i) for i, c in zip(snap.ids, snap.confirmed, strict=True) if c)
+    assert ids == [1, 3]
+
+
+def test_standing_vehicles_side_by_side_are_not_merged() -> None:
+    trk = Tracker(TrackerConfig(min_hits=2, dup_ticks=2))
+    for k in range(10):
+        snap = trk.update(k / FPS, [[0.0, 0.0], [0.0, 3.2]])
+    assert snap.confirmed.sum() == 2
