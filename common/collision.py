@@ -3,8 +3,9 @@
 For every unordered pair of vehicles and every pair of their path hypotheses, the pair of
 predicted trajectories *collides* when some point of one lies within ``d`` metres of some point
 of the other at times no more than ``dt`` seconds apart. The probability for the vehicle pair is
-``n_col / n_comb``, the share of hypothesis combinations that collide (the paper's uniform
-weighting).
+the share of hypothesis combinations that collide, each combination weighted by its two
+hypotheses' weights (:class:`common.prediction.Predictions`); with uniform weights, the paper's
+``n_col / n_comb``.
 
 How this differs from the literal algorithm in :mod:`common.reference` (same ``p``, ``n_comb``
 and ``n_col`` on the same input; tested):
@@ -17,7 +18,9 @@ and ``n_col`` on the same input; tested):
   steps), for all surviving combinations at once. With ~30 points per trajectory this band is a
   few hundred distances per combination, cheaper than building a tree for each;
 * the reported meeting point and ``in_s`` are those of the *earliest* colliding point pair over
-  all colliding combinations (the most urgent one), not the first one the loops happen to find.
+  all colliding combinations (the most urgent one), not the first one the loops happen to find;
+* weighted hypotheses and the braking test (``comfortable_decel``) are ours; with uniform
+  weights and ``comfortable_decel=None`` the result is the reference's.
 """
 
 from __future__ import annotations
@@ -51,11 +54,18 @@ class CollisionConfig:
         d: spatial threshold [D], metres between predicted centroids.
         dt: temporal tolerance [Delta t], seconds.
         chunk: hypothesis combinations tested per vectorised batch (bounds memory).
+        comfortable_decel: a combination where both trajectories head the same way at the
+            meeting point (within 30 degrees: following, or merging behind) does not count when
+            the follower could avoid it by braking at no more than this (m/s^2), the
+            deceleration-rate-to-avoid-crash test of surrogate safety measures. A constant-speed
+            forecast has every car that approaches a queue at a red light run into it; drivers
+            brake. None counts every combination (the paper).
     """
 
-    d: float = 2.0
+    d: float = 1.5
     dt: float = 0.3
     chunk: int = 8192
+    comfortable_decel: float | None = 3.0
 
     def __post_init__(self) -> None:
         if not self.d > 0:
@@ -64,6 +74,8 @@ class CollisionConfig:
             raise ValueError(f"dt must be >= 0, got {self.dt!r}")
         if self.chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk!r}")
+        if self.comfortable_decel is not None and not self.comfortable_decel > 0:
+            raise ValueError(f"comfortable_decel must be > 0, got {self.comfortable_decel!r}")
 
 
 @dataclass(frozen=True)
@@ -147,6 +159,38 @@ def _first_meeting(
     return best_t, best_k, best_l
 
 
+FOLLOW_LENGTH_M = 4.5  # centre-to-centre distance at which a follower touches its leader
+
+
+def _avoidable_by_braking(
+    pred: Predictions, h1: IntArray, h2: IntArray, k: IntArray, l_: IntArray, decel: float
+) -> NDArray[np.bool_]:
+    """Colliding combinations that are a following conflict the follower can brake out of."""
+    n = pred.future.shape[1]
+
+    def heading(h: IntArray, i: IntArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+        a = pred.future[h, np.clip(i - 1, 0, n - 1)]
+        b = pred.future[h, np.clip(i + 1, 0, n - 1)]
+        d = b - a
+        norm = np.hypot(d[:, 0], d[:, 1])
+        return np.asarray(d / np.maximum(norm, 1e-9)[:, None]), norm > 1e-3
+
+    u1, moving1 = heading(h1, k)
+    u2, moving2 = heading(h2, l_)
+    # A standing vehicle is an obstacle ahead: the question is whether the other can stop.
+    u1 = np.where(moving1[:, None], u1, u2)
+    u2 = np.where(moving2[:, None], u2, u1)
+    same_way = np.einsum("ij,ij->i", u1, u2) > np.cos(np.radians(30.0))
+    u = u1 + u2
+    u /= np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-9)[:, None]
+    ahead = np.einsum("ij,ij->i", pred.future[h2, 0] - pred.future[h1, 0], u)  # >0: 2 leads
+    v1, v2 = pred.speed[h1], pred.speed[h2]
+    closing = np.where(ahead > 0, v1 - v2, v2 - v1)
+    gap = np.maximum(np.abs(ahead) - FOLLOW_LENGTH_M, 0.5)
+    drac = np.maximum(closing, 0.0) ** 2 / (2 * gap)
+    return np.asarray(same_way & (drac <= decel), dtype=bool)
+
+
 def _box_gap(lo_a: FloatArray, hi_a: FloatArray, lo_b: FloatArray, hi_b: FloatArray) -> FloatArray:
     gap = np.maximum(0.0, np.maximum(lo_b - hi_a, lo_a - hi_b))
     return np.asarray(np.hypot(gap[..., 0], gap[..., 1]), dtype=np.float64)
@@ -222,7 +266,17 @@ def assess_collisions(
         meet_t[idx], meet_k[idx], meet_l[idx] = mt, mk, ml
 
     col = meet_k >= 0
+    if cfg.comfortable_decel is not None and col.any():
+        col[col] = ~_avoidable_by_braking(
+            pred, h1[col], h2[col], meet_k[col], meet_l[col], cfg.comfortable_decel
+        )
     n_col = np.bincount(pair[col], minlength=len(a))
+    assert pred.weight is not None
+    # p: the weighted share of colliding combinations (weights sum to 1 per vehicle, so the
+    # combinations of a pair sum to 1); with uniform weights exactly N_col / N_comb.
+    p_col = np.bincount(
+        pair[col], weights=pred.weight[h1[col]] * pred.weight[h2[col]], minlength=len(a)
+    )
 
     # The earliest colliding combination of each vehicle pair reports the meeting point.
     hits = np.flatnonzero(col)
@@ -240,7 +294,7 @@ def assess_collisions(
         risks.append(
             CollisionRisk(
                 ids=(ida, idb),
-                p=float(n_col[q] / n_comb[q]),
+                p=float(min(1.0, p_col[q])),
                 n_comb=int(n_comb[q]),
                 n_col=int(n_col[q]),
                 paths=(pa, pb),

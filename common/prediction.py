@@ -50,6 +50,11 @@ class PredictionConfig:
         max_coast_s: a track whose latest detection is older than this is not predicted: it
             coasts on its last velocity, and a stale track left behind when another track took
             over its detections "collided" with that one (measured on the twin).
+        weight_sigma: hypotheses are weighted by how closely the vehicle followed each path
+            over the retained history, ``exp(-mean(d^2) / (2 sigma^2))`` with ``d`` the
+            association distance (m), normalised per vehicle; None weighs them all alike (the
+            paper). Where paths share geometry (an approach before the split) the weights are
+            equal, so both agree there.
         min_age: ticks a track must have been recorded before it is predicted (default: the
             whole downsampling window). A track three frames old has no usable speed yet: at
             scenario start its slope over two or three noisy points predicted crashes between
@@ -63,6 +68,7 @@ class PredictionConfig:
     n_future: int = 30
     reverse_tol: float = 1.0
     max_coast_s: float = 0.15
+    weight_sigma: float | None = 0.75
     min_age: int | None = None
 
     def __post_init__(self) -> None:
@@ -104,6 +110,8 @@ class Predictions:
         future: ``(H, N, 2) float64`` predicted positions, metres.
         times: ``(N,) float64`` seconds ahead for each future point.
         path_ids: names of the paths.
+        weight: ``(H,) float64`` each hypothesis's share of its vehicle, summing to 1 per
+            vehicle (uniform when not given).
     """
 
     owner: IntArray
@@ -114,6 +122,7 @@ class Predictions:
     future: FloatArray
     times: FloatArray
     path_ids: tuple[str, ...]
+    weight: FloatArray | None = None
 
     def __post_init__(self) -> None:
         h, n = len(self.owner), len(self.times)
@@ -132,6 +141,13 @@ class Predictions:
             starts = np.concatenate([[0], change])
             if len(np.unique(self.owner)) != len(starts):
                 raise ValueError("Predictions.owner must list each track's hypotheses together")
+        if self.weight is None:
+            _, inv, counts = np.unique(self.owner, return_inverse=True, return_counts=True)
+            object.__setattr__(self, "weight", 1.0 / counts[inv].astype(np.float64))
+        elif np.shape(self.weight) != (h,):
+            raise ValueError(
+                f"Predictions.weight has shape {np.shape(self.weight)}, expected {(h,)}"
+            )
 
     def __len__(self) -> int:
         return len(self.owner)
@@ -174,6 +190,7 @@ class AssociationHistory:
         self.t = np.full(capacity, np.nan)
         self.s = np.full((0, capacity, n_paths), np.nan)
         self.index = np.full((0, capacity, n_paths), -1, dtype=np.int64)
+        self.dist = np.full((0, capacity, n_paths), np.nan)
         self.ids = np.zeros(0, dtype=np.int64)
         self.age = np.zeros(0, dtype=np.int64)  # ticks recorded per track
         self.head = -1  # slot of the newest tick
@@ -186,19 +203,23 @@ class AssociationHistory:
         rows = np.array([pos.get(int(v), -1) for v in ids], dtype=np.int64)
         s = np.full((len(ids), self.capacity, self.n_paths), np.nan)
         index = np.full((len(ids), self.capacity, self.n_paths), -1, dtype=np.int64)
+        dist = np.full((len(ids), self.capacity, self.n_paths), np.nan)
         old = rows >= 0
         s[old] = self.s[rows[old]]
         index[old] = self.index[rows[old]]
+        dist[old] = self.dist[rows[old]]
         self.head = (self.head + 1) % self.capacity
         self.ticks += 1
         self.t[self.head] = t
         s[:, self.head, :] = np.nan
         index[:, self.head, :] = -1
+        dist[:, self.head, :] = np.nan
         s[assoc.det, self.head, assoc.path] = assoc.arc
         index[assoc.det, self.head, assoc.path] = assoc.index
+        dist[assoc.det, self.head, assoc.path] = assoc.dist
         age = np.ones(len(ids), dtype=np.int64)
         age[old] += self.age[rows[old]]
-        self.s, self.index, self.ids, self.age = s, index, ids, age
+        self.s, self.index, self.dist, self.ids, self.age = s, index, dist, ids, age
 
     def retained_slots(self, l_samples: int, k_stride: int) -> IntArray:
         """Slots of the downsampled history, newest first (fewer while the buffer fills)."""
@@ -281,6 +302,15 @@ class Predictor:
         ok = speed >= -cfg.reverse_tol
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
+        weight = np.ones(len(rows))
+        if cfg.weight_sigma is not None and len(rows):
+            d_ret = hist.dist[:, slots, :][rows, :, paths]  # (H, L)
+            msd = np.nanmean(d_ret**2, axis=1)
+            weight = np.exp(-np.nan_to_num(msd, nan=cfg.d_path**2) / (2 * cfg.weight_sigma**2))
+            weight = np.maximum(weight, 1e-12)
+        total = np.bincount(rows, weights=weight, minlength=len(ids))
+        weight = weight / total[rows]
+
         future = np.empty((len(rows), len(self._times), 2))
         s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
         for p in np.unique(paths):
@@ -296,4 +326,5 @@ class Predictor:
             future=future,
             times=self._times,
             path_ids=tuple(self.path_map.ids),
+            weight=weight,
         )

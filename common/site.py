@@ -60,7 +60,7 @@ class Thresholds:
 
     d_path: float = _f(2.5, "path association radius [D_path], m", 0, 50, lo_open=True)
     d_trk: float = _f(3.0, "tracking gate [D_trk], m", 0, 50, lo_open=True)
-    d: float = _f(2.0, "collision distance [D], m", 0, 50, lo_open=True)
+    d: float = _f(1.5, "collision distance [D], m", 0, 50, lo_open=True)
     dt: float = _f(0.3, "collision time tolerance [dt], s", 0, 10)
     horizon_s: float = _f(3.0, "prediction horizon [T], s", 0, 30, lo_open=True)
     n_future: int = _f(30, "future points per hypothesis [N]", 2, 1000)

@@ -18,7 +18,7 @@ zones:
     polygon: [[-12, -12], [12, -12], [12, 12], [-12, 12]]
 thresholds:
   d_path: 2.5
-  d: 2.0
+  d: 1.5
   dt: 0.3
   horizon_s: 3.0
   n_future: 30

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import assume, given, settings
@@ -114,7 +116,8 @@ def test_default_equals_the_reference_on_random_scenes(scene: tuple[dict, float,
     """Same pairs, p, N_comb and N_col as Alg. 5 as written."""
     futures, d, dt = scene
     times = TIMES[::3]
-    ours = assess_collisions(predictions(futures, times), CollisionConfig(d=d, dt=dt))
+    cfg = CollisionConfig(d=d, dt=dt, comfortable_decel=None)
+    ours = assess_collisions(predictions(futures, times), cfg)
     ref = collision_reference(futures, d, dt, float(times[-1]))
     assert [(r.ids, r.n_comb, r.n_col) for r in ours] == [(r.ids, r.n_comb, r.n_col) for r in ref]
     for r in ours:
@@ -162,3 +165,26 @@ def test_many_vehicles_are_chunked_without_changing_the_answer() -> None:
 def test_bad_collision_config_names_the_argument(kwargs: dict, name: str) -> None:
     with pytest.raises(ValueError, match=f"^{name} must"):
         CollisionConfig(**kwargs)
+
+
+def _following(gap: float, v_follow: float, v_lead: float) -> dict:
+    lead = line((gap, 0.0), (v_lead, 0.0), TIMES)
+    follow = line((0.0, 0.0), (v_follow, 0.0), TIMES)
+    return {1: {"lane": follow}, 2: {"lane": lead}}
+
+
+def test_a_follower_that_can_brake_comfortably_is_no_risk() -> None:
+    """Documented difference: a car approaching a queue 25 m ahead at 10 m/s closing speed
+    needs 2 m/s^2 to stop behind it; the paper's test calls it a certain collision."""
+    scene = predictions(_following(25.0, 10.0, 0.0), TIMES)
+    scene = dataclasses.replace(scene, speed=np.array([10.0, 0.0]))
+    assert assess_collisions(scene, CollisionConfig(comfortable_decel=None))[0].p == 1.0
+    assert assess_collisions(scene, CollisionConfig(comfortable_decel=3.0)) == []
+
+
+def test_a_follower_closing_too_fast_to_brake_is_still_a_risk() -> None:
+    """8 m behind, closing at 12 m/s: stopping in time needs about 20 m/s^2."""
+    scene = predictions(_following(8.0, 14.0, 2.0), TIMES)
+    scene = dataclasses.replace(scene, speed=np.array([14.0, 2.0]))
+    (risk,) = assess_collisions(scene, CollisionConfig(comfortable_decel=3.0))
+    assert risk.p == 1.0

@@ -15,7 +15,7 @@ EXAMPLE = Path(__file__).parents[3] / "deploy" / "example-site" / "site.yaml"
 def test_example_site_loads_with_defaults_filled_in() -> None:
     site = SiteConfig.load(EXAMPLE)
     assert [c.id for c in site.cameras] == ["cam1", "cam2"]
-    assert site.thresholds.d == 2.0
+    assert site.thresholds.d == 1.5
     assert site.thresholds.min_hits == 3  # default
     assert site.paths_file == EXAMPLE.parent / "paths.json"
     assert site.zone_of([0.0, 0.0]) == "junction"
