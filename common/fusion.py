@@ -79,6 +79,7 @@ def ground_observations(
     boxes: Sequence[ArrayLike],
     depth_m: float = 2.0,
     merge_radius: float = 2.5,
+    min_box_px: float = 0.0,
 ) -> tuple[FloatArray, list[tuple[str, ...]]]:
     """One frame of all cameras: boxes to ground points, duplicates merged.
 
@@ -89,6 +90,7 @@ def ground_observations(
         boxes: per camera ``(M_i, >=4)`` boxes in pixels.
         depth_m: see :func:`common.geometry.box_ground_points`.
         merge_radius: points of different cameras closer than this are one vehicle, metres.
+        min_box_px: boxes less tall than this (pixels) are dropped.
 
     Returns:
         ``(K, 2)`` ground points and, for each, the ids of the cameras that saw it.
@@ -100,6 +102,9 @@ def ground_observations(
             continue
         arr = np.atleast_2d(arr)
         arr = arr[~boxes_truncated(arr, view.width, view.height)]
+        # Far away, a pixel of box error is metres on the ground: small boxes are left to a
+        # nearer camera.
+        arr = arr[(arr[:, 3] - arr[:, 1]) >= min_box_px]
         if not len(arr):
             continue
         pts.append(box_ground_points(arr, view.image_to_world, depth_m))

@@ -70,6 +70,7 @@ class Thresholds:
     max_missed_s: float = _f(0.5, "how long a track coasts without detections, s", 0, 10)
     min_hits: int = _f(3, "detections before a track is confirmed", 1, 50)
     ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
+    min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
 
     def tracker(self) -> TrackerConfig:
         """Settings for :class:`common.tracking.Tracker`."""

@@ -122,7 +122,9 @@ class ScenarioRun:
                 noise = rng.normal(0.0, self.opts.noise_px, (int(keep.sum()), 4))
                 boxes.append(cam_boxes[keep, :4] + noise)
                 observable |= {int(v) for v in vidx[keep]}
-            pts, _ = ground_observations(views, boxes, thr.ground_depth_m)
+            pts, _ = ground_observations(
+                views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
+            )
             fusion_ms = (time.perf_counter() - t0) * 1e3
             tick = pipe.step(float(t), pts)
             vi, pose = truth.frame(k)

@@ -140,16 +140,17 @@ def place_cameras(
     n_cameras: int | None = None,
     width: int = 1280,
     height: int = 720,
-    distance: float = 28.0,
-    height_m: float = 25.0,
+    distance: float = 36.0,
+    height_m: float = 32.0,
     hfov_deg: float = 90.0,
 ) -> list[CameraSpec]:
     """Oblique cameras behind their zones, looking over them towards the town centre.
 
     Looking inwards makes each view's far field reach towards its neighbours, so neighbouring
     views overlap a little; the pole stands between the zone's arms (see :func:`_camera_yaw`).
-    25 m up, 28 m back and a 90 degree lens put the zone centre in the image centre and keep
-    about 20 m of the arms on the camera's side in view. With more cameras than zones, camera
+    32 m up, 36 m back and a 90 degree lens put the zone centre in the image centre and keep
+    about 25 m of the arms on the camera's side in view (from 25 m up and 28 m back, the
+    roundabout's side arms were seen too late: 42% of its collisions warned on the twin). With more cameras than zones, camera
     ``k`` watches zone ``k % len(zones)`` from a direction turned further round for each extra
     camera.
     """
