@@ -150,9 +150,9 @@ def place_cameras(
     views overlap a little; the pole stands between the zone's arms (see :func:`_camera_yaw`).
     32 m up, 36 m back and a 90 degree lens put the zone centre in the image centre and keep
     about 25 m of the arms on the camera's side in view (from 25 m up and 28 m back, the
-    roundabout's side arms were seen too late: 42% of its collisions warned on the twin). With more cameras than zones, camera
-    ``k`` watches zone ``k % len(zones)`` from a direction turned further round for each extra
-    camera.
+    roundabout's side arms were seen too late: 42% of its collisions warned on the twin).
+    With more cameras than zones, camera ``k`` watches zone ``k % len(zones)`` from a
+    direction turned further round for each extra camera.
     """
     lo, hi = net.bounds()
     mid = (lo + hi) / 2
