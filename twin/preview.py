@@ -60,21 +60,7 @@ def preview(suite: Path, scenario: str | None, out: Path, frame: int | None = No
         else [p.points for p in world.paths.values()]
     )
     tiles = []
-    vidx, pose = truth.frame(frame)
-    rows = [
-        (
-            int(v),
-            truth.vehicles[int(v)].vtype,
-            truth.vehicles[int(v)].color,
-            p[0],
-            p[1],
-            p[2],
-            truth.vehicles[int(v)].length,
-            truth.vehicles[int(v)].width,
-            truth.vehicles[int(v)].height,
-        )
-        for v, p in zip(vidx, pose, strict=True)
-    ]
+    rows = truth.render_rows(frame)
     for ci, cam in enumerate(world.layout.cameras):
         r = CameraRenderer(
             cam.model, scene, LIGHTINGS[info.get("lighting", "day")], seed=info.get("seed", 0)

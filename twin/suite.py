@@ -138,23 +138,7 @@ def render_scenario(
                 (cam.model.width, cam.model.height),
             )
         for k in range(len(truth.frame_times)):
-            vidx, pose = truth.frame(k)
-            rows = []
-            for vi, p in zip(vidx, pose, strict=True):
-                info = truth.vehicles[int(vi)]
-                rows.append(
-                    (
-                        int(vi),
-                        info.vtype,
-                        info.color,
-                        p[0],
-                        p[1],
-                        p[2],
-                        info.length,
-                        info.width,
-                        info.height,
-                    )
-                )
+            rows = truth.render_rows(k)
             fr = r.render(rows, draw=writer is not None)
             if writer is not None:
                 writer.write(fr.image)

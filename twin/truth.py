@@ -81,6 +81,30 @@ class ScenarioTruth:
         sel = self.pose_frame == k
         return self.pose_vehicle[sel], self.pose[sel]
 
+    def render_rows(
+        self, k: int
+    ) -> list[tuple[int, str, tuple[int, int, int], float, float, float, float, float, float]]:
+        """Frame ``k`` as :meth:`twin.render.CameraRenderer.render` takes it: per vehicle
+        ``(index, type, colour, x, y, heading, length, width, height)``."""
+        vidx, pose = self.frame(k)
+        rows = []
+        for v, p in zip(vidx, pose, strict=True):
+            info = self.vehicles[int(v)]
+            rows.append(
+                (
+                    int(v),
+                    info.vtype,
+                    info.color,
+                    float(p[0]),
+                    float(p[1]),
+                    float(p[2]),
+                    info.length,
+                    info.width,
+                    info.height,
+                )
+            )
+        return rows
+
     def boxes(self, k: int, cam: int) -> tuple[NDArray[np.int32], FloatArray]:
         """Vehicle indices and box rows seen by camera index ``cam`` at frame ``k``."""
         sel = (self.box_frame == k) & (self.box_camera == cam)

@@ -113,26 +113,12 @@ def test_every_rendered_vehicle_pixel_lies_inside_its_truth_box(small_suite: Pat
     no_shadow = Lighting("test", 135.0, 50.0, 0.6, 0.5, (1.0, 1.0, 1.0), 1.0, 0.0)
     truth = ScenarioTruth.load(small_suite / "s001" / "truth.msgpack")
     k = len(truth.frame_times) // 2
-    vi, pose = truth.frame(k)
     checked = 0
     for cam in world.layout.cameras:
         r = CameraRenderer(cam.model, scene, no_shadow)
-        for v, p in zip(vi, pose, strict=True):
-            info = truth.vehicles[int(v)]
+        for row in truth.render_rows(k):
             fr = r.render(
-                [
-                    (
-                        int(v),
-                        info.vtype,
-                        info.color,
-                        p[0],
-                        p[1],
-                        p[2],
-                        info.length,
-                        info.width,
-                        info.height,
-                    )
-                ],
+                [row],
                 noise=False,
             )
             if not len(fr.vehicle):
