@@ -58,6 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
     suite.add_argument("--no-video", action="store_true", help="ground truth only, no videos")
     suite.add_argument("--size", default="1280x720", help="image size WxH (e.g. 2048x2048)")
     suite.add_argument("--workers", type=int, default=1, help="parallel processes")
+    suite.add_argument(
+        "--cameras-file",
+        type=Path,
+        default=None,
+        help="a site YAML whose cameras (intrinsics + pose) to use instead of automatic placement",
+    )
     prev = twin_sub.add_parser("preview", help="a PNG mosaic of all cameras at one frame")
     prev.add_argument("dir", type=Path, help="suite folder")
     prev.add_argument("--scenario", default=None, help="scenario id (default: first collision)")
@@ -223,6 +229,7 @@ def _twin(args: argparse.Namespace) -> int:
             width=width,
             height=height,
             workers=args.workers,
+            cameras_file=args.cameras_file,
         )
         manifest = generate_suite(opts)
         n_col = sum(len(s["collisions"]) for s in manifest["scenarios"])

@@ -29,6 +29,7 @@ __all__ = [
     "default_zones",
     "manoeuvres",
     "place_cameras",
+    "zone_at",
 ]
 
 
@@ -72,6 +73,11 @@ def default_zones(net: Network) -> list[Zone]:
         ("D", (0.0, 150.0), 30.0),  # curved merge
     ]
     return [_zone(net, zid, c, r) for zid, c, r in spec]
+
+
+def zone_at(net: Network, zid: str, center: tuple[float, float], radius: float) -> Zone:
+    """A zone around ``center`` holding the junctions within ``radius``."""
+    return _zone(net, zid, center, radius)
 
 
 def _zone(net: Network, zid: str, center: tuple[float, float], radius: float) -> Zone:

@@ -26,7 +26,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from twin.layout import TwinLayout, auto_zones, default_zones, manoeuvres, place_cameras
+from common.geometry import apply_homography
+from common.site import SiteConfig
+from twin.layout import (
+    CameraSpec,
+    TwinLayout,
+    Zone,
+    auto_zones,
+    default_zones,
+    manoeuvres,
+    place_cameras,
+    zone_at,
+)
 from twin.network import Network, build_default_network
 from twin.render import LIGHTINGS, CameraRenderer, StaticScene
 from twin.scenario import TwinWorld, simulate_scenario
@@ -54,6 +65,7 @@ class SuiteOptions:
     height: int = 720
     workers: int = 1
     progress: bool = True
+    cameras_file: Path | None = None
 
     def __post_init__(self) -> None:
         if self.cameras < 1:
@@ -70,14 +82,37 @@ class SuiteOptions:
             raise ValueError(f"image size must be 16..4096 px, got {self.width}x{self.height}")
 
 
+def cameras_from_file(file: Path, net: Network) -> tuple[list[Zone], list[CameraSpec]]:
+    """Cameras given by the user: a site file (``common/site.py`` format) whose cameras have
+    ``intrinsics`` and ``pose``. Each camera's zone is centred where its optical axis meets
+    the ground, 30 m across the junctions there."""
+    site = SiteConfig.load(file)
+    zones, cams = [], []
+    for k, cam in enumerate(site.cameras):
+        model = cam.model()
+        if model is None:
+            raise ValueError(f"{file}: cameras[{k}] needs 'intrinsics' and 'pose' for the twin")
+        centre = apply_homography(model.image_to_world(), [[model.cx, model.cy]])[0]
+        if not np.all(np.isfinite(centre)) or model.pitch_deg <= 1.0:
+            raise ValueError(f"{file}: cameras[{k}] does not look at the ground")
+        zone = zone_at(net, f"Z{k + 1}", (float(centre[0]), float(centre[1])), 30.0)
+        zones.append(zone)
+        cams.append(CameraSpec(cam.id, zone.id, model))
+    return zones, cams
+
+
 def build_site(
     out: Path,
     net_file: Path | None = None,
     n_cameras: int = 4,
     width: int = 1280,
     height: int = 720,
+    cameras_file: Path | None = None,
 ) -> TwinLayout:
-    """Network, zones, cameras and manoeuvres; writes ``site.yaml`` and ``layout.json``."""
+    """Network, zones, cameras and manoeuvres; writes ``site.yaml`` and ``layout.json``.
+
+    Cameras come from ``cameras_file`` when given, else they are placed automatically.
+    """
     out.mkdir(parents=True, exist_ok=True)
     net_dir = out / "net"
     if net_file is None:
@@ -91,10 +126,14 @@ def build_site(
             shutil.copyfile(net_file, net_path)
         net = Network.load(net_path)
         zones = auto_zones(net, n_cameras)
+    if cameras_file is not None:
+        zones, cams = cameras_from_file(cameras_file, net)
+    else:
+        cams = place_cameras(zones, net, n_cameras, width, height)
     layout = TwinLayout(
         net_file=str(net_path.relative_to(out)),
         zones=tuple(zones),
-        cameras=tuple(place_cameras(zones, net, n_cameras, width, height)),
+        cameras=tuple(cams),
         manoeuvres=tuple(m for z in zones for m in manoeuvres(net, z)),
     )
     if not layout.manoeuvres:
@@ -213,7 +252,7 @@ def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
 def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
     """Build the site and every scenario; returns the manifest (also written to disk)."""
     out = opts.out
-    build_site(out, opts.net, opts.cameras, opts.width, opts.height)
+    build_site(out, opts.net, opts.cameras, opts.width, opts.height, opts.cameras_file)
     labels = _labels(opts.scenarios, opts.collision_share)
     jobs = [
         (

@@ -294,3 +294,65 @@ def test_eval_from_truth_prints_the_documented_metrics(small_suite: Path) -> Non
     assert 0.0 <= out["collision_recall"] <= 1.0
     assert out["mota"] > 0.5  # noised truth boxes: tracking must mostly work
     assert {s["label"] for s in out["per_scenario"]} == {"collision", "safe"}
+
+
+def test_cameras_can_be_read_from_a_camera_list(tmp_path: Path) -> None:
+    """--cameras-file: the user's cameras, each zone where its optical axis meets the ground."""
+    import yaml
+
+    net = tmp_path / "grid.net.xml"
+    subprocess.run(
+        [
+            sumo_binary("netgenerate"),
+            "--grid",
+            "--grid.number",
+            "3",
+            "--grid.length",
+            "120",
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(net),
+            "--no-warnings",
+            "true",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    cams = []
+    for k, (x, y) in enumerate([(120.0, 120.0), (240.0, 120.0)]):
+        cams.append(
+            {
+                "id": f"pole{k}",
+                "image_size": [640, 360],
+                "intrinsics": {"fx": 320.0, "fy": 320.0, "cx": 320.0, "cy": 180.0},
+                "pose": {
+                    "position": [x - 21.2132, y - 21.2132, 30.0],
+                    "yaw_deg": 45.0,
+                    "pitch_deg": 45.0,
+                },
+            }
+        )
+    file = tmp_path / "cams.yaml"
+    file.write_text(yaml.safe_dump({"cameras": cams}))
+    out = tmp_path / "suite"
+    manifest = generate_suite(
+        SuiteOptions(
+            out=out,
+            net=net,
+            scenarios=1,
+            seed=3,
+            duration=8.0,
+            fps=10.0,
+            video=False,
+            progress=False,
+            cameras_file=file,
+            collision_share=1.0,
+        )
+    )
+    site = SiteConfig.load(out / "site.yaml")
+    assert [c.id for c in site.cameras] == ["pole0", "pole1"]
+    world, _ = load_world(out)
+    centres = [world.zone(c.zone).center for c in world.layout.cameras]
+    np.testing.assert_allclose(centres, [(120.0, 120.0), (240.0, 120.0)], atol=1.0)
+    assert manifest["scenarios"][0]["collisions"]
