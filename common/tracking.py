@@ -43,7 +43,8 @@ class TrackerConfig:
         dup_length: two confirmed tracks less than this apart along their direction of travel
             (m) and less than ``dup_width`` apart across it, moving alike (within ``dup_speed``
             m/s), for ``dup_ticks`` ticks in a row are one vehicle: the younger is dropped.
-            Real vehicles cannot overlap like that (a follower keeps a car length plus a gap);
+            Real moving vehicles are not that close (a follower keeps a car length plus a gap:
+            6.5 m centre to centre in SUMO at a standstill, more when moving);
             overlapping cameras that project one vehicle to points further apart than the
             fusion radius (far-field boxes err metres along the viewing ray) otherwise leave a
             twin track that "collides" with it.
@@ -59,9 +60,9 @@ class TrackerConfig:
     accel_sigma: float = 3.0
     meas_sigma: float = 0.3
     init_speed_sigma: float = 8.0
-    dup_length: float = 4.5
-    dup_width: float = 1.2
-    dup_speed: float = 2.0
+    dup_length: float = 6.0
+    dup_width: float = 1.8
+    dup_speed: float = 3.0
     dup_ticks: int = 4
 
     def __post_init__(self) -> None:

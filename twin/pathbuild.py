@@ -146,8 +146,11 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
                 boxes, frac = observe_boxes(
                     cam.model, xy, pose[:, 3], car.length, car.width, car.height
                 )
-                seen = (frac >= opts.min_visible) & ~boxes_truncated(
-                    boxes, cam.model.width, cam.model.height
+                # The same boxes the runtime fusion keeps (common.fusion.ground_observations).
+                seen = (
+                    (frac >= opts.min_visible)
+                    & ~boxes_truncated(boxes, cam.model.width, cam.model.height)
+                    & (boxes[:, 3] - boxes[:, 1] >= site.thresholds.min_box_px)
                 )
                 if not seen.any():
                     continue
