@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -48,3 +49,52 @@ def line(start: ArrayLike, velocity: ArrayLike, times: ArrayLike) -> np.ndarray:
         np.asarray(start, float)[None, :]
         + np.asarray(times, float)[:, None] * np.asarray(velocity, float)[None, :]
     )
+
+
+# The options of the session's small twin suite (tests/integration/conftest.py); a test that
+# regenerates it to compare bytes uses the same ones.
+SMALL_SUITE = {
+    "scenarios": 2,
+    "seed": 5,
+    "duration": 8.0,
+    "fps": 10.0,
+    "width": 640,
+    "height": 360,
+    "progress": False,
+}
+
+NETGENERATE_ARGS = {
+    "grid": ["--grid", "--grid.number", "3", "--grid.length", "120"],
+    "spider": [
+        "--spider",
+        "--spider.arm-number",
+        "5",
+        "--spider.circle-number",
+        "3",
+        "--spider.space-radius",
+        "80",
+    ],
+}
+
+
+def netgenerate(kind: str, out: Path) -> Path:
+    """A SUMO network made by netgenerate ("grid" or "spider"), written to ``out``."""
+    import subprocess
+
+    from twin.network import sumo_binary
+
+    subprocess.run(
+        [
+            sumo_binary("netgenerate"),
+            *NETGENERATE_ARGS[kind],
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(out),
+            "--no-warnings",
+            "true",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    return out

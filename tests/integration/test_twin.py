@@ -15,7 +15,8 @@ from scipy.spatial import cKDTree
 from common.geometry import apply_homography
 from common.paths import PathMap
 from common.site import SiteConfig
-from twin.network import Network, sumo_binary
+from tests.helpers import SMALL_SUITE, netgenerate
+from twin.network import Network
 from twin.render import CameraRenderer, Lighting
 from twin.suite import SuiteOptions, generate_suite, load_world
 from twin.truth import ScenarioTruth, footprint, footprints_overlap
@@ -43,19 +44,7 @@ def test_suite_has_the_documented_layout(small_suite: Path) -> None:
 def test_generation_is_deterministic(small_suite: Path, tmp_path: Path) -> None:
     """Same seed, same manifest and truth, byte for byte (videos skipped here)."""
     again = tmp_path / "again"
-    generate_suite(
-        SuiteOptions(
-            out=again,
-            scenarios=2,
-            seed=5,
-            duration=8.0,
-            fps=10.0,
-            width=640,
-            height=360,
-            video=False,
-            progress=False,
-        )
-    )
+    generate_suite(SuiteOptions(out=again, **{**SMALL_SUITE, "video": False}))
     assert (again / "manifest.json").read_bytes() == (small_suite / "manifest.json").read_bytes()
     for sid in ("s000", "s001"):
         assert (again / sid / "truth.msgpack").read_bytes() == (
@@ -215,33 +204,7 @@ def test_paths_from_video_says_what_is_missing(small_suite: Path) -> None:
 
 @pytest.mark.parametrize("kind", ["grid", "spider"])
 def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_path: Path) -> None:
-    net = tmp_path / f"{kind}.net.xml"
-    args = {
-        "grid": ["--grid", "--grid.number", "3", "--grid.length", "120"],
-        "spider": [
-            "--spider",
-            "--spider.arm-number",
-            "5",
-            "--spider.circle-number",
-            "3",
-            "--spider.space-radius",
-            "80",
-        ],
-    }[kind]
-    subprocess.run(
-        [
-            sumo_binary("netgenerate"),
-            *args,
-            "--no-turnarounds",
-            "true",
-            "-o",
-            str(net),
-            "--no-warnings",
-            "true",
-        ],
-        check=True,
-        capture_output=True,
-    )
+    net = netgenerate(kind, tmp_path / f"{kind}.net.xml")
     out = tmp_path / "suite"
     manifest = generate_suite(
         SuiteOptions(
@@ -300,25 +263,7 @@ def test_cameras_can_be_read_from_a_camera_list(tmp_path: Path) -> None:
     """--cameras-file: the user's cameras, each zone where its optical axis meets the ground."""
     import yaml
 
-    net = tmp_path / "grid.net.xml"
-    subprocess.run(
-        [
-            sumo_binary("netgenerate"),
-            "--grid",
-            "--grid.number",
-            "3",
-            "--grid.length",
-            "120",
-            "--no-turnarounds",
-            "true",
-            "-o",
-            str(net),
-            "--no-warnings",
-            "true",
-        ],
-        check=True,
-        capture_output=True,
-    )
+    net = netgenerate("grid", tmp_path / "grid.net.xml")
     cams = []
     for k, (x, y) in enumerate([(120.0, 120.0), (240.0, 120.0)]):
         cams.append(
