@@ -140,6 +140,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    try:
+        return _run(args)
+    except (ValueError, NotImplementedError, RuntimeError, OSError) as exc:
+        # Bad input (a malformed site, paths or network file, a missing folder, an option
+        # that needs a part not built yet): say what and where, no traceback.
+        if args.verbose:
+            raise
+        print(f"vtwin {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "demo":
         from services.demo import run_demo
 

@@ -72,3 +72,32 @@ def test_bench_core_prints_the_documented_json() -> None:
     assert set(out["tick_ms"]) == {"10", "50", "200"}
     assert all(v > 0 for v in out["tick_ms"].values())
     assert out["kdtree_speedup"] > 0 and out["reference_speedup_50"] > 0
+
+
+@pytest.mark.parametrize(
+    ("files", "args", "message"),
+    [
+        ({}, ["eval", "{dir}"], "site.yaml: cannot read site file"),
+        ({"site.yaml": "site: x\ncameras: {}\n"}, ["eval", "{dir}"], "cameras: must be a list"),
+        (
+            {"site.yaml": "site: x\nthresholds: {dtt: 1}\n"},
+            ["eval", "{dir}"],
+            "thresholds.dtt: unknown key",
+        ),
+        (
+            {"net.xml": "<nope/>"},
+            ["twin", "suite", "--out", "{dir}/out", "--net", "{dir}/net.xml", "--no-video"],
+            "not a SUMO network",
+        ),
+    ],
+)
+def test_bad_input_is_one_clear_line_and_a_nonzero_exit(
+    tmp_path: Path, files: dict, args: list, message: str
+) -> None:
+    """Regression: a malformed file ended in a Python traceback instead of a message."""
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    res = _vtwin(*[a.format(dir=tmp_path) for a in args])
+    assert res.returncode == 1
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
