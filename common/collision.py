@@ -173,14 +173,19 @@ def _avoidable_by_braking(
         b = pred.future[h, np.clip(i + 1, 0, n - 1)]
         d = b - a
         norm = np.hypot(d[:, 0], d[:, 1])
-        return np.asarray(d / np.maximum(norm, 1e-9)[:, None]), norm > 1e-3
+        # Moving or standing is a property of the whole forecast, not of the meeting index
+        # (which depends on which vehicle is listed first when several point pairs tie).
+        extent = pred.future[h, -1] - pred.future[h, 0]
+        moving = np.hypot(extent[:, 0], extent[:, 1]) > 0.5
+        return np.asarray(d / np.maximum(norm, 1e-9)[:, None]), moving & (norm > 1e-9)
 
     u1, moving1 = heading(h1, k)
     u2, moving2 = heading(h2, l_)
     # A standing vehicle is an obstacle ahead: the question is whether the other can stop.
     u1 = np.where(moving1[:, None], u1, u2)
     u2 = np.where(moving2[:, None], u2, u1)
-    same_way = np.einsum("ij,ij->i", u1, u2) > np.cos(np.radians(30.0))
+    # Neither moving: nothing closes in, whatever order the pair was listed in.
+    same_way = (np.einsum("ij,ij->i", u1, u2) > np.cos(np.radians(30.0))) | ~(moving1 | moving2)
     u = u1 + u2
     u /= np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-9)[:, None]
     ahead = np.einsum("ij,ij->i", pred.future[h2, 0] - pred.future[h1, 0], u)  # >0: 2 leads

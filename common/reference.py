@@ -20,6 +20,7 @@ from scipy.spatial import KDTree
 from common.collision import CollisionRisk
 
 __all__ = [
+    "ReferencePipeline",
     "ReferenceTracker",
     "associate_linear",
     "associate_reference",
@@ -227,3 +228,49 @@ def collision_reference(
                 )
             )
     return summary
+
+
+class ReferencePipeline:
+    """Algorithms 2-5 as written, chained per frame like :class:`common.pipeline.SitePipeline`.
+
+    The paper's tracker recycles IDs; here a vehicle's association history is cleared when its
+    ID leaves the active set, so a recycled ID starts clean (kinder than literal, which would
+    splice two vehicles' histories). Future point ``n`` lies ``n * K`` frames ahead, so the
+    horizon ``T`` over which Alg. 5 spreads the ``N`` points is ``(N - 1) * K / fps``.
+    """
+
+    def __init__(
+        self,
+        paths: Mapping[str, ArrayLike],
+        d_trk: float,
+        d_path: float,
+        l_samples: int,
+        k_stride: int,
+        n_future: int,
+        d: float,
+        dt: float,
+        fps: float,
+    ) -> None:
+        self.tracker = ReferenceTracker(d_trk)
+        self.paths = {p: np.asarray(r, dtype=np.float64) for p, r in paths.items()}
+        self.trees = build_reference_trees(self.paths)
+        self.d_path, self.l_samples, self.k_stride = d_path, l_samples, k_stride
+        self.n_future, self.d, self.dt = n_future, d, dt
+        self.horizon_s = (n_future - 1) * k_stride / fps
+        self.span = (l_samples - 1) * k_stride + 1
+        self.history: dict[int, list[dict[str, int]]] = {}
+
+    def step(self, centroids: ArrayLike) -> tuple[dict[int, FloatArray], list[CollisionRisk]]:
+        """One frame: the active tracks ``{id: centroid}`` and the collision summary."""
+        active = self.tracker.step(centroids)
+        for v in [v for v in self.history if v not in active]:
+            del self.history[v]
+        futures = {}
+        for v, c in active.items():
+            h = self.history.setdefault(v, [])
+            h.append(dict(associate_reference(self.trees, c, self.d_path)))
+            del h[: -self.span]
+            futures[v] = predict_reference(
+                h, self.paths, self.l_samples, self.k_stride, self.n_future
+            )
+        return active, collision_reference(futures, self.d, self.dt, self.horizon_s)

@@ -115,6 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="alarm threshold (default: the site's thresholds.alarm_p)",
     )
+    ev.add_argument(
+        "--method",
+        choices=("ours", "paper"),
+        default="ours",
+        help="our tracker/prediction/collision, or the paper's Alg. 2-5 as written",
+    )
+    ev.add_argument(
+        "--scenarios",
+        type=int,
+        default=None,
+        help="only the first N scenarios (the paper's method is slow)",
+    )
     ev.add_argument("--json", action="store_true", help="print only the JSON object")
 
     bench = sub.add_parser("bench", help="benchmarks that print JSON")
@@ -180,6 +192,8 @@ def _run(args: argparse.Namespace) -> int:
                 noise_px=args.noise_px,
                 alarm_p=args.alarm_p,
                 progress=not args.json,
+                method=args.method,
+                scenarios=args.scenarios,
             )
         )
         if args.json:

@@ -1,9 +1,10 @@
 """``vtwin eval``: the pipeline's code, in process, over every scenario of a twin suite.
 
-``--from truth`` feeds each camera's ground-truth boxes (vehicles at least ``min_visible``
-visible, plus Gaussian pixel noise) through the same fusion, tracking, association, prediction
-and collision code the services run. ``--from video`` (the committed detector on the suite's
-videos) needs the detector, which does not exist yet.
+``--method paper`` runs the paper's Algorithms 2-5 as written instead of ours, on the same
+observations. ``--from truth`` feeds each camera's ground-truth boxes (vehicles at least
+``min_visible`` visible, plus Gaussian pixel noise) through the same fusion, tracking,
+association, prediction and collision code the services run. ``--from video`` (the committed
+detector on the suite's videos) needs the detector, which does not exist yet.
 
 A warning is a tick where a pair's ``p`` is at least the alarm threshold. Tracks are mapped to
 true vehicles frame by frame (Hungarian, within 3 m), so a warning names a true pair. A true
@@ -28,7 +29,10 @@ from common.evaluation import CollisionOutcome, TrackingScorer, assign_frame, su
 from common.fusion import CameraView, ground_observations
 from common.paths import PathMap
 from common.pipeline import SitePipeline, TickResult
-from common.site import SiteConfig
+from common.prediction import Predictions
+from common.reference import ReferencePipeline
+from common.site import SiteConfig, Thresholds
+from common.tracking import TrackSnapshot
 from twin.truth import ScenarioTruth
 
 __all__ = ["EvalOptions", "FrameResult", "ScenarioRun", "evaluate_suite", "load_paths"]
@@ -48,10 +52,14 @@ class EvalOptions:
     alarm_p: float | None = None
     seed: int = 0
     progress: bool = True
+    method: str = "ours"
+    scenarios: int | None = None
 
     def __post_init__(self) -> None:
         if self.source not in ("truth", "video"):
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
+        if self.method not in ("ours", "paper"):
+            raise ValueError(f"method must be 'ours' or 'paper', got {self.method!r}")
 
 
 def _views(site: SiteConfig) -> list[CameraView]:
@@ -69,6 +77,50 @@ def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
         if 0 <= uv[0] < c.image_size[0] and 0 <= uv[1] < c.image_size[1]:
             return True
     return False
+
+
+class PaperPipeline:
+    """The paper's Algorithms 2-5 as written (:class:`common.reference.ReferencePipeline`)
+    behind the same ``step`` as :class:`common.pipeline.SitePipeline`, for ``--method paper``:
+    same fusion, same thresholds, same scoring."""
+
+    def __init__(self, path_map: PathMap, thr: Thresholds, fps: float) -> None:
+        self.ref = ReferencePipeline(
+            {p.id: p.points for p in path_map.paths},
+            thr.d_trk,
+            thr.d_path,
+            thr.history_l,
+            thr.history_k,
+            thr.n_future,
+            thr.d,
+            thr.dt,
+            fps,
+        )
+        self._times = np.linspace(0.0, self.ref.horizon_s, thr.n_future)
+        self._path_ids = path_map.ids
+
+    def step(self, t: float, centroids: np.ndarray) -> TickResult:
+        t0 = time.perf_counter()
+        active, risks = self.ref.step(centroids)
+        ms = (time.perf_counter() - t0) * 1e3
+        ids = np.array(sorted(active), dtype=np.int64)
+        xy = np.array([active[int(i)] for i in ids], dtype=np.float64).reshape(-1, 2)
+        n = len(ids)
+        snap = TrackSnapshot(
+            ids=ids,
+            xy=xy,
+            velocity=np.zeros((n, 2)),
+            confirmed=np.ones(n, dtype=bool),
+            det=np.full(n, -1),
+            last_hit=np.full(n, t),
+        )
+        return TickResult(
+            t=t,
+            tracks=snap,
+            predictions=Predictions.empty(self._times, self._path_ids),
+            risks=risks,
+            stage_ms={"tracking": 0.0, "association_prediction": 0.0, "collision": ms},
+        )
 
 
 @dataclass
@@ -112,7 +164,11 @@ class ScenarioRun:
         views = _views(self.site)
         truth, out, alarm = self.truth, self.outcome, self.alarm_p
         rng = np.random.default_rng(self.opts.seed * 7919 + int(self.info.get("seed", 0)))
-        pipe = SitePipeline(self.path_map, thr.tracker(), thr.prediction(), thr.collision())
+        pipe: SitePipeline | PaperPipeline
+        if self.opts.method == "paper":
+            pipe = PaperPipeline(self.path_map, thr, truth.fps)
+        else:
+            pipe = SitePipeline(self.path_map, thr.tracker(), thr.prediction(), thr.collision())
         for k, t in enumerate(truth.frame_times):
             t0 = time.perf_counter()
             boxes, observable = [], set()
@@ -206,9 +262,8 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     }
     per_scenario = []
     alarm = site.thresholds.alarm_p
-    for info in tqdm(
-        manifest["scenarios"], desc="eval", disable=not opts.progress, file=sys.stderr
-    ):
+    chosen = manifest["scenarios"][: opts.scenarios] if opts.scenarios else manifest["scenarios"]
+    for info in tqdm(chosen, desc="eval", disable=not opts.progress, file=sys.stderr):
         truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
         run = ScenarioRun(site, path_map, info, truth, opts)
         alarm = run.alarm_p
@@ -221,6 +276,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
         per_scenario.append(run.report())
     summary: dict[str, Any] = {
         "source": opts.source,
+        "method": opts.method,
         "alarm_p": alarm,
         "noise_px": opts.noise_px,
         "scenarios": len(outcomes),

@@ -84,6 +84,7 @@ EXPECTED = {
     "common.pipeline": ["SitePipeline", "TickResult"],
     "common.prediction": ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor"],
     "common.reference": [
+        "ReferencePipeline",
         "ReferenceTracker",
         "associate_linear",
         "associate_reference",

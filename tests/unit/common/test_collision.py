@@ -188,3 +188,14 @@ def test_a_follower_closing_too_fast_to_brake_is_still_a_risk() -> None:
     scene = dataclasses.replace(scene, speed=np.array([14.0, 2.0]))
     (risk,) = assess_collisions(scene, CollisionConfig(comfortable_decel=3.0))
     assert risk.p == 1.0
+
+
+def test_two_standing_vehicles_give_the_same_answer_in_either_order() -> None:
+    """Regression (found by the symmetry property): with one vehicle standing and one creeping
+    1 mm per step, the braking test took the creeping one's heading in one order and no heading
+    in the other, so the pair collided or not depending on which was listed first."""
+    still = line((0.0, 0.0), (0.0, 0.0), TIMES[::3])
+    creep = line((0.0, 0.0), (0.0, 0.006), TIMES[::3])
+    one = assess_collisions(predictions({1: {"a": still}, 2: {"b": creep}}, TIMES[::3]), CFG)
+    two = assess_collisions(predictions({1: {"b": creep}, 2: {"a": still}}, TIMES[::3]), CFG)
+    assert [r.p for r in one] == [r.p for r in two] == []
