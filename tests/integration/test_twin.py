@@ -301,3 +301,28 @@ def test_cameras_can_be_read_from_a_camera_list(tmp_path: Path) -> None:
     centres = [world.zone(c.zone).center for c in world.layout.cameras]
     np.testing.assert_allclose(centres, [(120.0, 120.0), (240.0, 120.0)], atol=1.0)
     assert manifest["scenarios"][0]["collisions"]
+
+
+def test_eval_runs_the_papers_method_on_the_same_observations(small_suite: Path) -> None:
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "eval",
+            str(small_suite),
+            "--method",
+            "paper",
+            "--scenarios",
+            "1",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["method"] == "paper" and out["scenarios"] == 1
+    assert 0.0 <= out["mota"] <= 1.0 and 0.0 <= out["idf1"] <= 1.0
