@@ -52,11 +52,10 @@ class TopDownView:
         img = self._base.copy()
         pred = tick.predictions
         rows = pred.by_track()
-        for tid, hyps in rows.items():
+        for hyps in rows.values():
             for n, h in enumerate(hyps):
                 colour = HYP_COLOURS[n % len(HYP_COLOURS)]
                 cv2.polylines(img, [self.to_px(pred.future[h])], False, colour, 2, cv2.LINE_AA)
-            _ = tid
         snap = tick.tracks
         for k in range(len(snap)):
             if not snap.confirmed[k]:
