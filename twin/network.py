@@ -113,6 +113,8 @@ class Network:
     file: Path
     edges: dict[str, Edge] = field(default_factory=dict)
     internal_lanes: dict[str, Lane] = field(default_factory=dict)
+    # Internal lanes chain through <connection from=":J_0" ... via=":J_1_0"> entries.
+    internal_next: dict[str, str] = field(default_factory=dict)
     junctions: dict[str, Junction] = field(default_factory=dict)
     connections: list[Connection] = field(default_factory=list)
 
@@ -165,6 +167,9 @@ class Network:
             )
         for c in root.iter("connection"):
             fe, te = c.get("from", ""), c.get("to", "")
+            via = c.get("via")
+            if fe.startswith(":") and via:
+                net.internal_next[f"{fe}_{c.get('fromLane', '0')}"] = via
             if fe in net.edges and te in net.edges:
                 net.connections.append(
                     Connection(
@@ -215,30 +220,13 @@ class Network:
                     seen = 0
                     while via and via in self.internal_lanes and seen < 8:
                         parts.append(self.internal_lanes[via].shape)
-                        via = self._next_internal(via)
+                        via = self.internal_next.get(via)
                         seen += 1
                     continue
             parts.append(lane.shape)
         pts = np.vstack(parts)
         keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
         return np.asarray(pts[keep], dtype=np.float64)
-
-    def _next_internal(self, lane_id: str) -> str | None:
-        # Internal lanes chain through <connection from=":J_0" ... via=":J_1_0"> entries.
-        return self._internal_chain.get(lane_id)
-
-    @property
-    def _internal_chain(self) -> dict[str, str]:
-        cached: dict[str, str] | None = getattr(self, "_chain_cache", None)
-        if cached is None:
-            cached = {}
-            root = ET.parse(self.file).getroot()
-            for c in root.iter("connection"):
-                fe, via = c.get("from", ""), c.get("via")
-                if fe.startswith(":") and via:
-                    cached[f"{fe}_{c.get('fromLane', '0')}"] = via
-            self._chain_cache = cached
-        return cached
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Lower-left and upper-right corners of all lanes."""
