@@ -25,7 +25,6 @@ and ``n_col`` on the same input; tested):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +37,6 @@ __all__ = [
     "CollisionConfig",
     "CollisionRisk",
     "assess_collisions",
-    "risks_by_pair",
     "time_band",
 ]
 
@@ -309,8 +307,3 @@ def assess_collisions(
         )
     risks.sort(key=lambda r: r.ids)
     return risks
-
-
-def risks_by_pair(risks: Sequence[CollisionRisk]) -> dict[tuple[int, int], CollisionRisk]:
-    """Index risks by their id pair."""
-    return {r.ids: r for r in risks}

@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 from numpy.typing import ArrayLike
 
 from common.collision import CollisionConfig, CollisionRisk, assess_collisions
@@ -62,12 +61,3 @@ class SitePipeline:
             "collision": (t3 - t2) * 1e3,
         }
         return TickResult(t=t, tracks=snap, predictions=pred, risks=risks, stage_ms=stage_ms)
-
-    @property
-    def horizon_s(self) -> float:
-        """Prediction horizon, seconds."""
-        return float(self.predictor.config.horizon_s)
-
-    def future_times(self) -> np.ndarray:
-        """Seconds ahead of each future point."""
-        return self.predictor.config.future_times()

@@ -32,7 +32,6 @@ EXPECTED = {
         "CollisionConfig",
         "CollisionRisk",
         "assess_collisions",
-        "risks_by_pair",
         "time_band",
     ],
     "common.evaluation": [
