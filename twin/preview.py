@@ -10,7 +10,7 @@ import numpy as np
 
 from common.paths import PathMap
 from twin.render import LIGHTINGS, CameraRenderer, Image
-from twin.suite import load_world
+from twin.suite import load_world, renderer_seed
 from twin.truth import ScenarioTruth
 
 __all__ = ["draw_polyline_3d", "preview"]
@@ -62,9 +62,8 @@ def preview(suite: Path, scenario: str | None, out: Path, frame: int | None = No
     tiles = []
     rows = truth.render_rows(frame)
     for ci, cam in enumerate(world.layout.cameras):
-        r = CameraRenderer(
-            cam.model, scene, LIGHTINGS[info.get("lighting", "day")], seed=info.get("seed", 0)
-        )
+        lighting = info.get("lighting", "day")
+        r = CameraRenderer(cam.model, scene, LIGHTINGS[lighting], seed=renderer_seed(ci, lighting))
         img = r.render(rows).image
         for k, line in enumerate(path_lines):
             draw_polyline_3d(img, r, line, PATH_COLOURS[k % len(PATH_COLOURS)])

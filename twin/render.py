@@ -248,6 +248,10 @@ class CameraRenderer:
         self._noise_bias = np.full((h, w, 3), 16, dtype=np.uint8)
         self._frame_no = 0
 
+    def restart(self) -> None:
+        """Start the noise sequence over, as for a new video."""
+        self._frame_no = 0
+
     # ---- projection ----------------------------------------------------------------------------
 
     def to_cam(self, pts3: FloatArray) -> FloatArray:

@@ -43,7 +43,14 @@ from twin.render import LIGHTINGS, CameraRenderer, StaticScene
 from twin.scenario import TwinWorld, simulate_scenario
 from twin.truth import ScenarioTruth
 
-__all__ = ["SuiteOptions", "build_site", "generate_suite", "load_world", "render_scenario"]
+__all__ = [
+    "SuiteOptions",
+    "build_site",
+    "generate_suite",
+    "load_world",
+    "render_scenario",
+    "renderer_seed",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -149,25 +156,36 @@ def _labels(n: int, share: float) -> list[str]:
     return ["collision" if (k + 1) * n_col // n > k * n_col // n else "safe" for k in range(n)]
 
 
+def renderer_seed(camera_index: int, lighting: str) -> int:
+    """Seed of a camera's sensor noise under one lighting (the same in every scenario)."""
+    return 1000 * camera_index + sorted(LIGHTINGS).index(lighting)
+
+
 def render_scenario(
     world: TwinWorld,
     scene: StaticScene,
     truth: ScenarioTruth,
     out_dir: Path | None,
     lighting: str,
-    seed: int,
     video: bool,
     renderers: dict[tuple[str, str], CameraRenderer],
 ) -> None:
-    """Fill the truth's per-camera boxes; write one video per camera when ``video``."""
+    """Fill the truth's per-camera boxes; write one video per camera when ``video``.
+
+    Renderers are cached per camera and lighting; each is seeded by those alone and restarted
+    per scenario, so a video does not depend on which scenarios a worker process ran before.
+    """
     cams = world.layout.cameras
     truth.cameras = [c.id for c in cams]
     bf, bv, bc, bb = [], [], [], []
     for ci, cam in enumerate(cams):
         key = (cam.id, lighting)
         if key not in renderers:
-            renderers[key] = CameraRenderer(cam.model, scene, LIGHTINGS[lighting], seed=seed)
+            renderers[key] = CameraRenderer(
+                cam.model, scene, LIGHTINGS[lighting], seed=renderer_seed(ci, lighting)
+            )
         r = renderers[key]
+        r.restart()
         writer = None
         if video and out_dir is not None:
             writer = cv2.VideoWriter(
@@ -221,7 +239,7 @@ def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
     lighting = sorted(LIGHTINGS)[seed % len(LIGHTINGS)]
     sdir = Path(out) / sid
     sdir.mkdir(parents=True, exist_ok=True)
-    render_scenario(_WORLD, _SCENE, truth, sdir, lighting, seed, video, _RENDERERS)
+    render_scenario(_WORLD, _SCENE, truth, sdir, lighting, video, _RENDERERS)
     truth.save(sdir / "truth.msgpack")
     return {
         "id": sid,
