@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.geometry import box_ground_points, boxes_truncated
+from common.geometry import PinholeCamera, box_ground_points, boxes_truncated
 from common.paths import PathMap, build_path
 from common.site import SiteConfig
 from twin.suite import load_world
@@ -53,7 +53,12 @@ _BODY = [(0.0, 1.0, 1.0, 0.0, 1.0)]
 
 
 def observe_boxes(
-    model: object, xy: np.ndarray, heading: np.ndarray, length: float, width: float, height: float
+    model: PinholeCamera,
+    xy: np.ndarray,
+    heading: np.ndarray,
+    length: float,
+    width: float,
+    height: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes of one vehicle body over many frames in one camera, without occlusion.
 
@@ -61,9 +66,6 @@ def observe_boxes(
         ``(F, 4)`` boxes in pixels clipped to the image and ``(F,)`` in-image fraction
         (0 where any corner is behind the camera).
     """
-    from common.geometry import PinholeCamera
-
-    assert isinstance(model, PinholeCamera)
     c, s = np.cos(heading), np.sin(heading)
     f = np.stack([c, s], axis=1)
     r = np.stack([s, -c], axis=1)
