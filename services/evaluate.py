@@ -119,7 +119,8 @@ class PaperPipeline:
             tracks=snap,
             predictions=Predictions.empty(self._times, self._path_ids),
             risks=risks,
-            stage_ms={"tracking": 0.0, "association_prediction": 0.0, "collision": ms},
+            # Alg. 2-5 run interleaved per vehicle: one figure for all of them, not a split.
+            stage_ms={"paper_alg2_to_5": ms},
         )
 
 
@@ -254,12 +255,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     manifest = json.loads((suite / "manifest.json").read_text())
     scorer = TrackingScorer(max_dist=MATCH_M)
     outcomes: list[CollisionOutcome] = []
-    stage_ms: dict[str, list[float]] = {
-        "fusion": [],
-        "tracking": [],
-        "association_prediction": [],
-        "collision": [],
-    }
+    stage_ms: dict[str, list[float]] = {"fusion": []}
     per_scenario = []
     alarm = site.thresholds.alarm_p
     chosen = manifest["scenarios"][: opts.scenarios] if opts.scenarios else manifest["scenarios"]
@@ -270,7 +266,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
         for fr in run.frames():
             stage_ms["fusion"].append(fr.fusion_ms)
             for name, ms in fr.tick.stage_ms.items():
-                stage_ms[name].append(ms)
+                stage_ms.setdefault(name, []).append(ms)
         scorer.absorb(run.scorer)
         outcomes.append(run.outcome)
         per_scenario.append(run.report())
