@@ -10,6 +10,11 @@ Tracking metrics use centre distance on the ground plane, not box overlap:
 * **HOTA** (Luiten et al. 2021), with similarity ``max(0, 1 - d / max_dist)``: geometric mean of
   detection and association accuracy, averaged over the localisation thresholds
   0.05, 0.10, ..., 0.95, matching with the global alignment score as in the reference code.
+
+Detection metrics follow COCO: per class, detections of all images sorted by score are matched
+greedily to the unmatched true box of highest IoU; a detection whose best match is an *ignored*
+box (too little visible or too small to count) is neither right nor wrong; AP is the area under
+the interpolated precision envelope sampled at 101 recall points.
 """
 
 from __future__ import annotations
@@ -24,6 +29,9 @@ from scipy.optimize import linear_sum_assignment
 
 __all__ = [
     "CollisionOutcome",
+    "DetectionScorer",
+    "average_precision",
+    "box_iou",
     "TrackingScorer",
     "assign_frame",
     "summarise_collisions",
@@ -31,6 +39,7 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 ALPHAS = np.arange(0.05, 0.96, 0.05)
 
 
@@ -282,3 +291,147 @@ def summarise_collisions(outcomes: Sequence[CollisionOutcome]) -> dict[str, floa
         "median_lead_s": float(np.median(leads)) if leads else float("nan"),
         "p10_lead_s": float(np.percentile(leads, 10)) if leads else float("nan"),
     }
+
+
+# ---- detection -----------------------------------------------------------------------------------
+
+
+def box_iou(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """IoU matrix ``(len(a), len(b))`` of boxes ``x1, y1, x2, y2``."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.clip(rb - lt, 0, None).prod(axis=2)
+    area_a = np.clip(a[:, 2:] - a[:, :2], 0, None).prod(axis=1)
+    area_b = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(axis=1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.asarray(np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0), dtype=np.float64)
+
+
+def average_precision(scores: ArrayLike, correct: ArrayLike, n_truth: int) -> float:
+    """COCO 101-point interpolated AP of detections with ``scores`` and right/wrong flags."""
+    if n_truth == 0:
+        return float("nan")
+    s = np.asarray(scores, dtype=np.float64)
+    c = np.asarray(correct, dtype=bool)
+    if len(s) == 0:
+        return 0.0
+    order = np.argsort(-s, kind="stable")
+    tp = np.cumsum(c[order])
+    fp = np.cumsum(~c[order])
+    recall = tp / n_truth
+    precision = tp / np.maximum(tp + fp, 1)
+    # Precision envelope: best precision at this recall or any higher one.
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]
+    points = np.linspace(0.0, 1.0, 101)
+    idx = np.searchsorted(recall, points, side="left")
+    vals = np.where(idx < len(envelope), envelope[np.minimum(idx, len(envelope) - 1)], 0.0)
+    return float(vals.mean())
+
+
+IOU_THRESHOLDS = tuple(round(0.5 + 0.05 * k, 2) for k in range(10))
+
+
+@dataclass
+class DetectionScorer:
+    """Collects detections and true boxes image by image; reports mAP and recall.
+
+    ``class_agnostic`` scores every box as one class, ``vehicle``.
+    """
+
+    class_agnostic: bool = False
+    _images: list[tuple[FloatArray, FloatArray, IntArray, FloatArray, IntArray, BoolArray]] = field(
+        default_factory=list
+    )
+
+    def add(
+        self,
+        boxes: ArrayLike,
+        scores: ArrayLike,
+        classes: ArrayLike,
+        true_boxes: ArrayLike,
+        true_classes: ArrayLike,
+        ignore: ArrayLike | None = None,
+    ) -> None:
+        """One image: detections and true boxes; ``ignore`` marks true boxes that do not count."""
+        tb = np.asarray(true_boxes, dtype=np.float64).reshape(-1, 4)
+        ig = np.zeros(len(tb), bool) if ignore is None else np.asarray(ignore, dtype=bool)
+        self._images.append(
+            (
+                np.asarray(boxes, dtype=np.float64).reshape(-1, 4),
+                np.asarray(scores, dtype=np.float64).reshape(-1),
+                np.asarray(classes, dtype=np.int64).reshape(-1),
+                tb,
+                np.asarray(true_classes, dtype=np.int64).reshape(-1),
+                ig,
+            )
+        )
+
+    def _match(self, cls: int | None, thr: float) -> tuple[FloatArray, BoolArray, BoolArray, int]:
+        """Scores, right flags, counted flags of every detection of ``cls``, and the truths."""
+        all_s, all_c, all_k = [], [], []
+        n_truth = 0
+        for boxes, scores, classes, tb, tc, ig in self._images:
+            d_sel = np.ones(len(boxes), bool) if cls is None else classes == cls
+            t_sel = np.ones(len(tb), bool) if cls is None else tc == cls
+            db, ds = boxes[d_sel], scores[d_sel]
+            gb, gi = tb[t_sel], ig[t_sel]
+            n_truth += int((~gi).sum())
+            # Counted truths first, so a detection prefers them over ignored ones (as COCO).
+            g_order = np.argsort(gi, kind="stable")
+            gb, gi = gb[g_order], gi[g_order]
+            iou = box_iou(db, gb)
+            used = np.zeros(len(gb), bool)
+            right = np.zeros(len(db), bool)
+            counted = np.ones(len(db), bool)
+            for d in np.argsort(-ds, kind="stable"):
+                best, best_iou = -1, thr
+                for g in range(len(gb)):
+                    if used[g] and not gi[g]:
+                        continue
+                    if best >= 0 and not gi[best] and gi[g]:
+                        break  # a counted match beats any ignored one
+                    if iou[d, g] >= best_iou:
+                        best, best_iou = g, float(iou[d, g])
+                if best < 0:
+                    continue
+                if gi[best]:
+                    counted[d] = False
+                else:
+                    used[best] = True
+                    right[d] = True
+            all_s.append(ds)
+            all_c.append(right)
+            all_k.append(counted)
+        if not all_s:
+            return np.zeros(0), np.zeros(0, bool), np.zeros(0, bool), 0
+        return np.concatenate(all_s), np.concatenate(all_c), np.concatenate(all_k), n_truth
+
+    def absorb(self, other: DetectionScorer) -> None:
+        """Add another scorer's images (e.g. one scenario's) to this one."""
+        self._images.extend(other._images)
+
+    def classes(self) -> list[int]:
+        found: set[int] = set()
+        for _, _, _, _, tc, ig in self._images:
+            found.update(int(c) for c in tc[~ig])
+        return sorted(found)
+
+    def ap(self, thr: float, cls: int | None = None) -> float:
+        s, right, counted, n = self._match(cls, thr)
+        return average_precision(s[counted], right[counted], n)
+
+    def summary(self, score_threshold: float = 0.0) -> dict[str, float]:
+        """``map50``, ``map50_95`` (mean over classes, or one class if agnostic) and ``recall``
+        at IoU 0.5 of detections scoring at least ``score_threshold``."""
+        groups: list[int | None] = [None] if self.class_agnostic else list(self.classes())
+        map50 = float(np.nanmean([self.ap(0.5, c) for c in groups])) if groups else float("nan")
+        map_all = (
+            float(np.nanmean([[self.ap(t, c) for t in IOU_THRESHOLDS] for c in groups]))
+            if groups
+            else float("nan")
+        )
+        s, right, _, n = self._match(None, 0.5)
+        recall = float(right[s >= score_threshold].sum() / n) if n else float("nan")
+        return {"map50": map50, "map50_95": map_all, "recall": recall, "truths": float(n)}

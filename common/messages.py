@@ -27,10 +27,12 @@ __all__ = [
     "DetectionsMessage",
     "HypothesisMessage",
     "MessageError",
+    "StatusMessage",
     "TrackMessage",
     "TracksMessage",
     "decode_collision",
     "decode_detections",
+    "decode_status",
     "decode_tracks",
     "encode",
 ]
@@ -97,11 +99,13 @@ class DetectionsMessage:
 
 @dataclass(frozen=True)
 class HypothesisMessage:
-    """One path hypothesis of a track: the path, the index on it now, future points ``(N, 2)``."""
+    """One path hypothesis of a track: the path, the index on it now, future points ``(N, 2)``
+    and its weight ``w`` (share of its vehicle; the hypotheses of a track sum to 1)."""
 
     path: str
     index: int
     future: FloatArray
+    w: float = 1.0
 
     def __post_init__(self) -> None:
         f = np.asarray(self.future, dtype=np.float64)
@@ -112,7 +116,7 @@ class HypothesisMessage:
         object.__setattr__(self, "future", f)
 
     def to_wire(self) -> dict[str, Any]:
-        return {"path": self.path, "index": self.index, "future": self.future.tolist()}
+        return {"path": self.path, "index": self.index, "w": self.w, "future": self.future.tolist()}
 
 
 @dataclass(frozen=True)
@@ -196,7 +200,39 @@ class CollisionMessage:
         }
 
 
-Message = DetectionsMessage | TracksMessage | CollisionMessage
+@dataclass(frozen=True)
+class StatusMessage:
+    """``vtwin/<site>/status``: a service's health, published about once a second.
+
+    Attributes:
+        t: wall time, seconds.
+        service: ``tracker``, ``collision``, ``logger`` ...
+        instance: which process of that service.
+        cams: per camera id, ``"up"`` or ``"down"`` (the tracker's view; empty elsewhere).
+        counts: counters (received, dropped, late, rejected, published, stored, ...).
+        info: short free-form facts (last error, version).
+    """
+
+    t: float
+    service: str
+    instance: str
+    cams: dict[str, str] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+    info: dict[str, str] = field(default_factory=dict)
+
+    def to_wire(self) -> dict[str, Any]:
+        return {
+            "v": WIRE_VERSION,
+            "t": self.t,
+            "service": self.service,
+            "instance": self.instance,
+            "cams": dict(self.cams),
+            "counts": dict(self.counts),
+            "info": dict(self.info),
+        }
+
+
+Message = DetectionsMessage | TracksMessage | CollisionMessage | StatusMessage
 
 
 def encode(msg: Message) -> bytes:
@@ -319,6 +355,8 @@ def _build_hyp(h: Any, where: str) -> HypothesisMessage:
         path=_str(_get(h, "path", f"{where}."), f"{where}.path"),
         index=_int(_get(h, "index", f"{where}."), f"{where}.index"),
         future=_matrix(_get(h, "future", f"{where}."), f"{where}.future", 2, MAX_FUTURE),
+        # Optional (added within v1): a hypothesis without a weight has weight 1, shared out.
+        w=_num(h.get("w", 1.0), f"{where}.w", 0.0, 1.0),
     )
 
 
@@ -369,4 +407,26 @@ def _build_collision(d: Mapping[str, Any]) -> CollisionMessage:
 
 decode_detections = _decoder("detections", _build_detections)
 decode_tracks = _decoder("tracks", _build_tracks)
+
+
+def _str_map(v: Any, name: str, value: Callable[[Any, str], T]) -> dict[str, T]:
+    if not isinstance(v, dict):
+        raise MessageError(name, "must be a map")
+    if len(v) > 4096:
+        raise MessageError(name, f"has {len(v)} entries, at most 4096 allowed")
+    return {_str(k, f"{name} key"): value(x, f"{name}[{k!r}]") for k, x in v.items()}
+
+
+def _build_status(d: Mapping[str, Any]) -> StatusMessage:
+    return StatusMessage(
+        t=_num(_get(d, "t", ""), "t", 0.0),
+        service=_str(_get(d, "service", ""), "service"),
+        instance=_str(_get(d, "instance", ""), "instance"),
+        cams=_str_map(d.get("cams", {}), "cams", _str),
+        counts=_str_map(d.get("counts", {}), "counts", lambda x, n: _int(x, n, 0)),
+        info=_str_map(d.get("info", {}), "info", _str),
+    )
+
+
 decode_collision = _decoder("collision", _build_collision)
+decode_status = _decoder("status", _build_status)

@@ -7,16 +7,36 @@ them here, so every path through vtwin shares one implementation.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from common.collision import CollisionConfig, CollisionRisk, assess_collisions
+from common.fusion import CameraView, ground_observations
+from common.messages import (
+    CollisionMessage,
+    DetectionsMessage,
+    HypothesisMessage,
+    TrackMessage,
+    TracksMessage,
+)
 from common.paths import PathMap
 from common.prediction import PredictionConfig, Predictions, Predictor
+from common.site import SiteConfig
 from common.tracking import Tracker, TrackerConfig, TrackSnapshot
 
-__all__ = ["SitePipeline", "TickResult"]
+__all__ = [
+    "CollisionStage",
+    "FusionStage",
+    "SitePipeline",
+    "TickResult",
+    "camera_views",
+    "predictions_from_tracks",
+    "tick_from_messages",
+    "tracks_message",
+]
 
 
 @dataclass(frozen=True)
@@ -44,8 +64,11 @@ class SitePipeline:
         self.predictor = Predictor(path_map, prediction)
         self.collision = collision or CollisionConfig()
 
-    def step(self, t: float, centroids: ArrayLike) -> TickResult:
-        """One tick on this frame's ground-plane centroids ``(M, 2)`` metres."""
+    def step(self, t: float, centroids: ArrayLike, collisions: bool = True) -> TickResult:
+        """One tick on this frame's ground-plane centroids ``(M, 2)`` metres.
+
+        ``collisions=False`` stops after prediction (the tracker service leaves the collision
+        test to the collision service)."""
         t0 = time.perf_counter()
         snap = self.tracker.update(t, centroids)
         t1 = time.perf_counter()
@@ -53,7 +76,7 @@ class SitePipeline:
         live = snap.confirmed & (t - snap.last_hit <= self.predictor.config.max_coast_s + 1e-9)
         pred = self.predictor.predict(t, snap.ids[live], snap.xy[live], snap.velocity[live])
         t2 = time.perf_counter()
-        risks = assess_collisions(pred, self.collision)
+        risks = assess_collisions(pred, self.collision) if collisions else []
         t3 = time.perf_counter()
         stage_ms = {
             "tracking": (t1 - t0) * 1e3,
@@ -61,3 +84,192 @@ class SitePipeline:
             "collision": (t3 - t2) * 1e3,
         }
         return TickResult(t=t, tracks=snap, predictions=pred, risks=risks, stage_ms=stage_ms)
+
+
+# ---- the stages as the services run them --------------------------------------------------------
+
+
+def camera_views(site: SiteConfig) -> list[CameraView]:
+    """Fusion's view of every camera of the site, in site order."""
+    return [
+        CameraView(c.id, c.image_to_world(), c.image_size[0], c.image_size[1]) for c in site.cameras
+    ]
+
+
+def tracks_message(
+    seq: int, tick: TickResult, seen_by: Sequence[tuple[str, ...]], horizon_s: float
+) -> TracksMessage:
+    """The tracks message of one tick: confirmed tracks, their cameras and hypotheses."""
+    snap, pred = tick.tracks, tick.predictions
+    weight = pred.weight if pred.weight is not None else np.ones(len(pred))
+    hyps: dict[int, list[HypothesisMessage]] = {}
+    for h in range(len(pred)):
+        hyps.setdefault(int(pred.owner[h]), []).append(
+            HypothesisMessage(
+                path=pred.path_ids[int(pred.path[h])],
+                index=int(pred.index[h]),
+                future=pred.future[h],
+                w=float(weight[h]),
+            )
+        )
+    tracks = []
+    for k in np.flatnonzero(snap.confirmed):
+        tid = int(snap.ids[k])
+        vx, vy = (float(v) for v in snap.velocity[k])
+        det = int(snap.det[k])
+        cams = seen_by[det] if 0 <= det < len(seen_by) else ()
+        tracks.append(
+            TrackMessage(
+                id=tid,
+                xy=(float(snap.xy[k, 0]), float(snap.xy[k, 1])),
+                speed=float(np.hypot(vx, vy)),
+                heading=float(np.arctan2(vy, vx)),
+                cams=tuple(cams),
+                hyps=tuple(hyps.get(tid, ())),
+            )
+        )
+    return TracksMessage(seq=seq, t=tick.t, horizon_s=horizon_s, tracks=tuple(tracks))
+
+
+def predictions_from_tracks(msg: TracksMessage) -> Predictions:
+    """The hypotheses a tracks message carries, as the collision test takes them.
+
+    Tracks without hypotheses (not on any path) take no part. Future points are evenly spaced
+    over ``horizon_s``; all hypotheses must have the same number of points.
+    """
+    rows = [(tr.id, h) for tr in msg.tracks for h in tr.hyps]
+    n = len(rows[0][1].future) if rows else 0
+    times = msg.horizon_s * np.arange(1, n + 1) / max(n, 1)
+    path_ids = tuple(sorted({h.path for _, h in rows}))
+    if not rows:
+        return Predictions.empty(np.zeros(0), ())
+    if any(len(h.future) != n for _, h in rows):
+        raise ValueError("hypotheses of one tracks message must have the same number of points")
+    index_of = {p: k for k, p in enumerate(path_ids)}
+    owner = np.array([tid for tid, _ in rows], dtype=np.int64)
+    w = np.array([h.w for _, h in rows], dtype=np.float64)
+    # Weights sum to 1 per vehicle; a sender that gave none (all 1) gets a uniform share.
+    sums = np.zeros(len(rows))
+    for tid in np.unique(owner):
+        sel = owner == tid
+        sums[sel] = w[sel].sum()
+    w = np.where(sums > 0, w / np.where(sums > 0, sums, 1.0), 0.0)
+    return Predictions(
+        owner=owner,
+        path=np.array([index_of[h.path] for _, h in rows], dtype=np.int64),
+        index=np.array([h.index for _, h in rows], dtype=np.int64),
+        s=np.zeros(len(rows)),
+        speed=np.zeros(len(rows)),
+        future=np.stack([h.future for _, h in rows]).astype(np.float64),
+        times=times,
+        path_ids=path_ids,
+        weight=w,
+    )
+
+
+class FusionStage:
+    """The tracker service's work per tick: detections of all cameras -> tracks message."""
+
+    def __init__(self, site: SiteConfig, path_map: PathMap) -> None:
+        thr = site.thresholds
+        self.site = site
+        self.views = camera_views(site)
+        self._index = {v.id: k for k, v in enumerate(self.views)}
+        self.pipeline = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
+        self.seq = 0
+
+    def step(
+        self, t: float, frames: Mapping[str, DetectionsMessage]
+    ) -> tuple[TracksMessage, TickResult]:
+        """One tick from the detections of the cameras that sent a frame for it."""
+        thr = self.site.thresholds
+        boxes: list[np.ndarray] = [np.zeros((0, 6)) for _ in self.views]
+        for cam, msg in frames.items():
+            k = self._index.get(cam)
+            if k is not None:
+                boxes[k] = msg.boxes
+        pts, seen_by = ground_observations(
+            self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
+        )
+        tick = self.pipeline.step(t, pts, collisions=False)
+        out = tracks_message(self.seq, tick, seen_by, thr.horizon_s)
+        self.seq += 1
+        return out, tick
+
+
+class CollisionStage:
+    """The collision service's work per tracks message: risks -> collision messages.
+
+    A pair is published every tick while ``p > 0`` and once with ``p = 0`` when its risk clears.
+    """
+
+    def __init__(self, config: CollisionConfig, zone_of: Callable[[tuple[float, float]], str]):
+        self.config = config
+        self.zone_of = zone_of
+        self._active: dict[tuple[int, int], CollisionMessage] = {}
+
+    def step(self, msg: TracksMessage) -> tuple[list[CollisionMessage], list[CollisionRisk]]:
+        risks = assess_collisions(predictions_from_tracks(msg), self.config)
+        out: list[CollisionMessage] = []
+        now: dict[tuple[int, int], CollisionMessage] = {}
+        for r in risks:
+            at = (float(r.at[0]), float(r.at[1]))
+            m = CollisionMessage(
+                t=msg.t,
+                ids=r.ids,
+                p=float(r.p),
+                n_comb=int(r.n_comb),
+                n_col=int(r.n_col),
+                paths=r.paths,
+                at=at,
+                in_s=max(0.0, float(r.in_s)),
+                zone=self.zone_of(at),
+            )
+            now[r.ids] = m
+            out.append(m)
+        for ids, last in self._active.items():
+            if ids not in now:
+                out.append(
+                    CollisionMessage(
+                        t=msg.t,
+                        ids=ids,
+                        p=0.0,
+                        n_comb=last.n_comb,
+                        n_col=0,
+                        paths=last.paths,
+                        at=last.at,
+                        in_s=0.0,
+                        zone=last.zone,
+                    )
+                )
+        self._active = now
+        return out, risks
+
+
+def tick_from_messages(
+    tracks: TracksMessage, collisions: Sequence[CollisionMessage], t: float | None = None
+) -> TickResult:
+    """What a subscriber to tracks and collisions knows of one tick, as a :class:`TickResult`
+    (for annotation and scoring); ``t`` overrides the tick time (e.g. scenario-relative)."""
+    n = len(tracks.tracks)
+    ids = np.array([tr.id for tr in tracks.tracks], dtype=np.int64)
+    xy = np.array([tr.xy for tr in tracks.tracks], dtype=np.float64).reshape(n, 2)
+    vel = np.array(
+        [(tr.speed * np.cos(tr.heading), tr.speed * np.sin(tr.heading)) for tr in tracks.tracks],
+        dtype=np.float64,
+    ).reshape(n, 2)
+    when = tracks.t if t is None else t
+    snap = TrackSnapshot(
+        ids=ids,
+        xy=xy,
+        velocity=vel,
+        confirmed=np.ones(n, dtype=bool),
+        det=np.full(n, -1, dtype=np.int64),
+        last_hit=np.full(n, when),
+    )
+    risks = [
+        CollisionRisk(m.ids, m.p, m.n_comb, m.n_col, m.paths, m.at, m.in_s)
+        for m in collisions
+        if m.p > 0
+    ]
+    return TickResult(t=when, tracks=snap, predictions=predictions_from_tracks(tracks), risks=risks)

@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 __all__ = ["build_parser", "main"]
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "vtwin-detector.onnx"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="run the whole method on a collision and a safe scenario, write videos and PNGs",
+        help="the distributed pipeline on a collision and a safe scenario; videos and PNGs",
         description="Build path maps, run a collision and a safe near-miss scenario through "
         "tracking, prediction and collision assessment, and write annotated videos, PNGs and "
         "summary.json.",
@@ -31,6 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=Path("vtwin-demo"), help="output folder")
     demo.add_argument("--seed", type=int, default=7, help="random seed")
     demo.add_argument("--quiet", action="store_true", help="no progress bars or live warnings")
+    demo.add_argument(
+        "--listen",
+        default="tcp/127.0.0.1:7447",
+        help="the router's endpoint (clients connect here)",
+    )
+    demo.add_argument("--model", type=Path, default=None, help="ONNX detector (default: ours)")
 
     twin = sub.add_parser("twin", help="the SUMO digital twin: scenario suites and previews")
     twin_sub = twin.add_subparsers(dest="twin", metavar="TWIN", required=True)
@@ -103,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="noised ground-truth boxes, or the detector on the suite's videos",
     )
     ev.add_argument(
+        "--model", type=Path, default=None, help="--from video: ONNX detector (default: ours)"
+    )
+    ev.add_argument(
         "--paths",
         type=Path,
         default=None,
@@ -142,7 +155,249 @@ def build_parser() -> argparse.ArgumentParser:
     rbench.add_argument("--size", default="1280x720", help="image size WxH")
     rbench.add_argument("--vehicles", type=int, default=30, help="vehicles placed in view")
     rbench.add_argument("--frames", type=int, default=100, help="frames to time")
+    dbench = bench_sub.add_parser(
+        "detector",
+        help="our detector vs a YOLO11n-shaped network on one onnxruntime thread; held-out mAP",
+    )
+    dbench.add_argument("--json", action="store_true", help="print only the JSON object")
+    dbench.add_argument("--model", type=Path, default=None, help="ONNX model (default: ours)")
+    dbench.add_argument("--frames", type=int, default=100, help="frames to time per model")
+    dbench.add_argument(
+        "--quick", action="store_true", help="a small held-out set and fewer frames (for tests)"
+    )
+
+    _service_parsers(sub)
+
+    train = sub.add_parser("train", help="train models (needs the 'train' extra: torch, onnx)")
+    train_sub = train.add_subparsers(dest="train", metavar="MODEL", required=True)
+    tdet = train_sub.add_parser(
+        "detector",
+        help="render twin data, train the vehicle detector, export ONNX and its model card",
+    )
+    tdet.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="ONNX file to write")
+    tdet.add_argument("--steps", type=int, default=3000, help="training steps of 16 images")
+    tdet.add_argument("--seed", type=int, default=0, help="random seed")
+    tdet.add_argument("--workers", type=int, default=2, help="render processes")
+    tdet.add_argument(
+        "--cache", type=Path, default=None, help="rendered data cache (~/.cache/vtwin/detector)"
+    )
     return parser
+
+
+def _site_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument(
+        "--site",
+        type=Path,
+        default=os.environ.get("VTWIN_SITE") or None,
+        required=required and not os.environ.get("VTWIN_SITE"),
+        help="site.yaml ($VTWIN_SITE)",
+    )
+
+
+def _service_parsers(sub: Any) -> None:
+    from services.bus import DEFAULT_ROUTER, add_zenoh_arguments
+
+    r = sub.add_parser("router", help="a Zenoh router for the services to connect to")
+    add_zenoh_arguments(r)
+
+    d = sub.add_parser("detector", help="one camera: frames -> detections on the bus")
+    _site_arg(d)
+    d.add_argument(
+        "--camera",
+        default=os.environ.get("VTWIN_CAMERA", "auto"),
+        help="camera id of the site, or 'auto' to claim a free one ($VTWIN_CAMERA)",
+    )
+    d.add_argument(
+        "--source",
+        default=os.environ.get("VTWIN_SOURCE") or None,
+        required=not os.environ.get("VTWIN_SOURCE"),
+        help="video file, RTSP URL or device number ($VTWIN_SOURCE)",
+    )
+    d.add_argument(
+        "--model",
+        type=Path,
+        default=os.environ.get("VTWIN_MODEL") or None,
+        help="ONNX detect model, ours or a YOLO11/YOLOv8 export ($VTWIN_MODEL; default ours)",
+    )
+    d.add_argument(
+        "--as-fast-as-possible",
+        action="store_true",
+        help="replay files without real-time pacing and without dropping frames",
+    )
+    d.add_argument("--start-at", type=float, default=None, help="epoch time of frame 0 (files)")
+    d.add_argument("--fps", type=float, default=None, help="override the source's frame rate")
+    d.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    d.add_argument("--score", type=float, default=0.35, help="detection score threshold")
+    d.add_argument("--queue", type=int, default=2, help="frames buffered before the oldest drop")
+    add_zenoh_arguments(d)
+
+    t = sub.add_parser("tracker", help="fuse all cameras, track, associate, predict")
+    _site_arg(t)
+    t.add_argument("--paths", type=Path, default=None, help="path map (default: the site's)")
+    t.add_argument("--tick-s", type=float, default=0.1, help="tick length, seconds")
+    t.add_argument(
+        "--max-wait-ms", type=float, default=100.0, help="longest wait for a slow camera"
+    )
+    add_zenoh_arguments(t)
+
+    c = sub.add_parser("collision", help="collision probabilities from tracks")
+    _site_arg(c)
+    add_zenoh_arguments(c)
+
+    lg = sub.add_parser("logger", help="store collision messages in SQLite; serve history")
+    lg.add_argument(
+        "--db",
+        type=Path,
+        default=Path(os.environ.get("VTWIN_DB", "vtwin-collisions.sqlite")),
+        help="SQLite file ($VTWIN_DB)",
+    )
+    _site_arg(lg, required=False)
+    add_zenoh_arguments(lg)
+
+    up = sub.add_parser("up", help="start router, detectors, tracker, collision and logger")
+    _site_arg(up)
+    up.add_argument(
+        "--sources",
+        nargs="+",
+        required=True,
+        help="one source per camera, or a folder of <camera>.mp4 files",
+    )
+    up.add_argument("--cameras", type=int, default=None, help="use the first N cameras")
+    up.add_argument("--listen", default=DEFAULT_ROUTER, help="router endpoint")
+    up.add_argument("--db", type=Path, default=Path("vtwin-collisions.sqlite"))
+    up.add_argument("--model", type=Path, default=None, help="ONNX detect model")
+    up.add_argument("--as-fast-as-possible", action="store_true", help="replay files unpaced")
+    up.add_argument("--exit-when-done", action="store_true", help="stop when every source ends")
+    up.add_argument("--log-dir", type=Path, default=None, help="one log file per service")
+    up.add_argument("--quiet", action="store_true", help="no status lines")
+
+    w = sub.add_parser("watch", help="print collision messages as they come")
+    w.add_argument("keyexpr", nargs="?", default="vtwin/**/collision")
+    w.add_argument("--limit", type=int, default=0, help="stop after N messages")
+    add_zenoh_arguments(w)
+
+    h = sub.add_parser("history", help="query the logger's stored collision messages")
+    h.add_argument("--site-name", default="twin", help="site name (the 'name' in site.yaml)")
+    h.add_argument("--since", type=float, default=None, help="from this capture time (epoch s)")
+    h.add_argument("--until", type=float, default=None, help="up to this capture time")
+    h.add_argument("--pair", default=None, help="only this pair of track ids, A,B")
+    h.add_argument("--limit", type=int, default=None, help="at most N rows")
+    h.add_argument("--json", action="store_true", help="print one JSON object per row")
+    add_zenoh_arguments(h)
+
+
+def _services(args: argparse.Namespace) -> int:
+    from services.bus import StopFlag, ZenohOptions
+
+    cmd = args.command
+    stop = StopFlag().install()
+    if cmd == "router":
+        from services.router import run_router
+
+        return run_router(ZenohOptions.from_args(args, mode="router"), stop)
+    if cmd in ("up",):
+        from services.up import UpOptions, run_up
+
+        return run_up(
+            UpOptions(
+                site=args.site,
+                sources=tuple(args.sources),
+                cameras=args.cameras,
+                listen=args.listen,
+                db=args.db,
+                model=args.model,
+                realtime=not args.as_fast_as_possible,
+                exit_when_done=args.exit_when_done,
+                log_dir=args.log_dir,
+                quiet=args.quiet,
+            ),
+            stop,
+        )
+    zopts = ZenohOptions.from_args(args)
+    if cmd == "detector":
+        from services.detector import DetectorOptions, default_model, run_detector
+
+        return run_detector(
+            DetectorOptions(
+                site=args.site,
+                camera=args.camera,
+                source=args.source,
+                model=args.model or default_model(),
+                zenoh=zopts,
+                realtime=not args.as_fast_as_possible,
+                start_at=args.start_at,
+                fps=args.fps,
+                threads=args.threads,
+                score=args.score,
+                queue=args.queue,
+            ),
+            stop,
+        )
+    if cmd == "tracker":
+        from services.tracker import TrackerOptions, run_tracker
+
+        return run_tracker(
+            TrackerOptions(
+                site=args.site,
+                zenoh=zopts,
+                paths=args.paths,
+                tick_s=args.tick_s,
+                max_wait_s=args.max_wait_ms / 1000.0,
+            ),
+            stop,
+        )
+    if cmd == "collision":
+        from services.collision import CollisionOptions, run_collision
+
+        return run_collision(CollisionOptions(site=args.site, zenoh=zopts), stop)
+    if cmd == "logger":
+        from common.site import SiteConfig
+        from services.logger import LoggerOptions, run_logger
+
+        name = SiteConfig.load(args.site).site if args.site else "_all"
+        return run_logger(LoggerOptions(db=args.db, zenoh=zopts, site=name), stop)
+    if cmd == "watch":
+        from services.watch import watch
+
+        return watch(args.keyexpr, zopts, stop, limit=args.limit)
+    if cmd == "history":
+        from services.watch import query_history
+
+        params = {
+            k: str(v)
+            for k, v in (
+                ("since", args.since),
+                ("until", args.until),
+                ("pair", args.pair),
+                ("limit", args.limit),
+            )
+            if v is not None
+        }
+        rows = query_history(args.site_name, zopts, params)
+        for r in rows:
+            if args.json:
+                print(json.dumps(r))
+            else:
+                print(
+                    f"{r['t']:15.2f} {r['zone']:>8} {r['ids'][0]:>5}-{r['ids'][1]:<5} "
+                    f"p {r['p']:.2f} in {r['in_s']:.2f} s"
+                )
+        if not args.json:
+            print(f"{len(rows)} row(s)", file=sys.stderr)
+        return 0
+    raise AssertionError(cmd)  # pragma: no cover
+
+
+SERVICE_COMMANDS = (
+    "router",
+    "detector",
+    "tracker",
+    "collision",
+    "logger",
+    "up",
+    "watch",
+    "history",
+)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -164,10 +419,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.command in SERVICE_COMMANDS:
+        return _services(args)
     if args.command == "demo":
         from services.demo import run_demo
 
-        summary = run_demo(args.out, seed=args.seed, quiet=args.quiet)
+        summary = run_demo(
+            args.out, seed=args.seed, quiet=args.quiet, listen=args.listen, model=args.model
+        )
         print(f"wrote {args.out}/summary.json")
         for sc in summary["scenarios"]:
             warned = sum(c["warned_before"] for c in sc["collisions"])
@@ -194,6 +453,7 @@ def _run(args: argparse.Namespace) -> int:
                 progress=not args.json,
                 method=args.method,
                 scenarios=args.scenarios,
+                model=args.model,
             )
         )
         if args.json:
@@ -229,6 +489,21 @@ def _run(args: argparse.Namespace) -> int:
 
         result = run(quick=args.quick)
         print(json.dumps(result, indent=None if args.json else 2))
+        return 0
+    if args.command == "bench" and args.bench == "detector":
+        from benchmarks.detector import run as run_detector
+
+        result = run_detector(args.model or DEFAULT_MODEL, frames=args.frames, quick=args.quick)
+        print(json.dumps(result, indent=None if args.json else 2))
+        return 0
+    if args.command == "train":
+        from training.run import train_detector
+
+        card = train_detector(
+            args.out, steps=args.steps, seed=args.seed, cache=args.cache, workers=args.workers
+        )
+        print(f"wrote {args.out} and its model card {args.out.with_suffix('.md')}")
+        print(json.dumps(card["held_out"] | {"spec": None}))
         return 0
     raise AssertionError(f"unhandled command {args.command!r}")  # pragma: no cover
 

@@ -1,37 +1,119 @@
-"""``vtwin demo``: what exists so far, end to end on the SUMO twin, with pictures.
+"""``vtwin demo``: the whole distributed pipeline on a collision and a safe scenario, with pictures.
 
 1. Builds (or reuses) our town and a two-scenario suite: one collision, one near miss, with
-   four rendered camera videos each (``vtwin twin suite``).
-2. Builds (or reuses) the path maps from traversals observed through the cameras (Alg. 1).
-3. Runs every frame through the same fusion, tracking, association, prediction and collision
-   code the services will run, in this process (the distributed pipeline over Zenoh and the
-   ONNX detector replace the in-process loop and the noised truth boxes as they land), printing
-   warnings as they happen.
+   four rendered camera videos each (``vtwin twin suite``), and the path maps (Alg. 1).
+2. Starts the services as separate processes, as ``vtwin up`` does: a Zenoh router (listening
+   on ``--listen``, default ``tcp/127.0.0.1:7447``, so outside clients can watch), the logger,
+   the collision service and the tracker; then per scenario one detector per camera running
+   the committed ONNX model on that camera's video in real time.
+3. Subscribes to the tracks and to ``vtwin/**/collision`` like any client, printing warnings
+   as they arrive, and afterwards asks the logger for the stored history.
 4. Writes per scenario an annotated video — the four cameras with tracks and IDs, predicted
-   paths coloured per hypothesis, collision probabilities, and a map — a Fig. 2-style PNG of the
-   frames leading to the conflict, and ``summary.json``.
+   paths coloured per hypothesis, collision probabilities, and a map — a Fig. 2-style PNG of
+   the frames leading to the conflict, and ``summary.json`` (per scenario: true collisions,
+   warned before contact or not, lead time, latency, messages stored).
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+import zenoh
 from tqdm import tqdm
 
+from common.messages import (
+    CollisionMessage,
+    MessageError,
+    TracksMessage,
+    decode_collision,
+    decode_tracks,
+)
+from common.pipeline import TickResult, tick_from_messages
 from common.site import SiteConfig
 from services.annotate import CameraOverlay, TopDownView, mosaic
+from services.bus import DEFAULT_ROUTER, Keys, ZenohOptions, liveliness_names, open_session
 from services.evaluate import EvalOptions, ScenarioRun, load_paths
+from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
 from twin.suite import SuiteOptions, generate_suite
 from twin.truth import ScenarioTruth
 
-__all__ = ["run_demo"]
+__all__ = ["Recorder", "run_demo"]
 
 TILE = (640, 360)
+FPS = 10.0
+DURATION_S = 12.0
+
+
+class Recorder:
+    """A client that keeps every tracks and collision message of a site, with arrival times."""
+
+    def __init__(self, site: str, connect: str) -> None:
+        self.keys = Keys(site)
+        self.opts = ZenohOptions("client", (connect,))
+        self.tracks: list[tuple[float, TracksMessage]] = []
+        self.collisions: list[tuple[float, CollisionMessage]] = []
+        self.rejected = 0
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+
+    def __enter__(self) -> Recorder:
+        self._session = open_session(self.opts)
+        self._session.declare_subscriber(self.keys.tracks, self._on_tracks)
+        self._session.declare_subscriber(self.keys.collision("*"), self._on_collision)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        if self._session is not None:
+            self._session.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        assert self._session is not None
+        return self._session
+
+    def _on_tracks(self, sample: zenoh.Sample) -> None:
+        # Decoding is quick next to the 100 ms between ticks; a demo client may do it here.
+        try:
+            m = decode_tracks(sample.payload.to_bytes())
+        except MessageError:
+            self.rejected += 1
+            return
+        with self._lock:
+            self.tracks.append((time.time(), m))
+
+    def _on_collision(self, sample: zenoh.Sample) -> None:
+        try:
+            m = decode_collision(sample.payload.to_bytes())
+        except MessageError:
+            self.rejected += 1
+            return
+        with self._lock:
+            self.collisions.append((time.time(), m))
+
+    def take(
+        self,
+    ) -> tuple[list[tuple[float, TracksMessage]], list[tuple[float, CollisionMessage]]]:
+        with self._lock:
+            out = (self.tracks, self.collisions)
+            self.tracks, self.collisions = [], []
+            return out
+
+    def wait_for_services(self, services: tuple[str, ...], timeout: float = 30.0) -> None:
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            names = liveliness_names(self.session, self.keys.alive("*", "**"))
+            have = {n.split("/")[3] for n in names if len(n.split("/")) > 3}
+            if all(s in have for s in services):
+                return
+            time.sleep(0.2)
+        raise RuntimeError(f"services {services} did not come up within {timeout:.0f} s")
 
 
 def _suite(out: Path, seed: int, quiet: bool) -> Path:
@@ -40,13 +122,13 @@ def _suite(out: Path, seed: int, quiet: bool) -> Path:
         out=suite,
         scenarios=2,
         seed=seed,
-        duration=12.0,
-        fps=20.0,
+        duration=DURATION_S,
+        fps=FPS,
         collision_share=0.5,
         progress=not quiet,
     )
     stamp = suite / "demo-options.json"
-    wanted = {"seed": seed, "scenarios": 2, "duration": 12.0, "fps": 20.0}
+    wanted = {"seed": seed, "scenarios": 2, "duration": DURATION_S, "fps": FPS}
     if not (
         stamp.exists()
         and json.loads(stamp.read_text()) == wanted
@@ -57,33 +139,127 @@ def _suite(out: Path, seed: int, quiet: bool) -> Path:
     return suite
 
 
-def run_demo(out: Path, seed: int = 7, quiet: bool = False) -> dict[str, Any]:
-    """Suite, paths, the per-frame loop, annotated videos and PNGs, ``summary.json``."""
+def _bus_run(
+    out: Path,
+    suite: Path,
+    manifest: dict[str, Any],
+    listen: str,
+    model: Path | None,
+    quiet: bool,
+    alarm_p: float,
+) -> tuple[dict[str, tuple[float, list[Any], list[Any]]], list[dict[str, Any]]]:
+    """Run every scenario through the services; the messages each got, and the history."""
+    from services.watch import query_history
+
+    site = SiteConfig.load(suite / "site.yaml")
+    db = out / "collisions.sqlite"
+    for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
+        f.unlink(missing_ok=True)
+    opts = UpOptions(site=suite / "site.yaml", listen=listen, db=db, model=model)
+    group = ProcessGroup(child_env(listen), out / "logs")
+    recorded: dict[str, tuple[float, list[Any], list[Any]]] = {}
+    first_start = time.time()
+    try:
+        start_services(group, opts)
+        with Recorder(site.site, listen) as rec:
+            rec.wait_for_services(("tracker", "collision", "logger"))
+            for info in manifest["scenarios"]:
+                sid, label = info["id"], info["label"]
+                pairs = [(c.id, str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
+                start_at = time.time() + 3.0  # detectors load the model meanwhile
+                first_start = min(first_start, start_at)
+                start_detectors(group, opts, pairs, start_at)
+                n = int(round(info["duration_s"] * info["fps"]))
+                bar = tqdm(total=n, desc=f"{label} scenario (live)", disable=quiet, file=sys.stderr)
+                warned: set[tuple[int, int]] = set()
+                seen = 0
+                while group.running("detector"):
+                    time.sleep(0.1)
+                    with rec._lock:
+                        new_cols = rec.collisions[seen:]
+                        seen = len(rec.collisions)
+                        done = len(rec.tracks)
+                    bar.update(max(0, min(n, done) - bar.n))
+                    for _, m in new_cols:
+                        if m.p >= alarm_p and m.ids not in warned:
+                            warned.add(m.ids)
+                            if not quiet:
+                                tqdm.write(
+                                    f"  WARNING {label} t={m.t - start_at:5.2f}s: tracks "
+                                    f"{m.ids[0]} and {m.ids[1]} p={m.p:.0%}, meeting in "
+                                    f"{m.in_s:.1f}s in zone {m.zone}",
+                                    file=sys.stderr,
+                                )
+                bar.close()
+                bad = [c for c in group.children if c.role == "detector" and c.proc.returncode]
+                if bad:
+                    names = ", ".join(c.name for c in bad)
+                    raise RuntimeError(f"detector(s) {names} failed; see {out / 'logs'}")
+                group.stop(["detector"])
+                time.sleep(0.5)  # the last tick reaches the collision service and back
+                tracks, cols = rec.take()
+                recorded[sid] = (start_at, tracks, cols)
+            time.sleep(0.5)  # the logger commits every 100 ms
+            history = query_history(
+                site.site, ZenohOptions("client", (listen,)), {"since": f"{first_start - 1:.3f}"}
+            )
+    finally:
+        group.stop_all()
+    return recorded, history
+
+
+def run_demo(
+    out: Path,
+    seed: int = 7,
+    quiet: bool = False,
+    listen: str = DEFAULT_ROUTER,
+    model: Path | None = None,
+) -> dict[str, Any]:
+    """Suite, paths, the distributed run, annotated videos and PNGs, ``summary.json``."""
     out.mkdir(parents=True, exist_ok=True)
     suite = _suite(out, seed, quiet)
     site = SiteConfig.load(suite / "site.yaml")
     opts = EvalOptions(suite=suite, progress=not quiet)
     path_map = load_paths(opts)
     manifest = json.loads((suite / "manifest.json").read_text())
+    alarm = site.thresholds.alarm_p
+    recorded, history = _bus_run(out, suite, manifest, listen, model, quiet, alarm)
+
     overlays = [CameraOverlay(c.image_to_world(), *c.image_size) for c in site.cameras]
     view = TopDownView(path_map, px_per_m=2.0)
     map_w = int(round(view.width * (2 * TILE[1]) / view.height))
-
     reports = []
     for info in manifest["scenarios"]:
         sid, label = info["id"], info["label"]
         truth = ScenarioTruth.load(suite / sid / "truth.msgpack")
         run = ScenarioRun(site, path_map, info, truth, opts)
+        start_at, tracks, cols = recorded[sid]
+        by_t: dict[float, list[CollisionMessage]] = {}
+        for _, m in cols:
+            by_t.setdefault(m.t, []).append(m)
+        ticks: dict[int, TickResult] = {}
+        for _, tm in tracks:
+            k = int(round((tm.t - start_at) * truth.fps))
+            if 0 <= k < len(truth.frame_times):
+                # Scenario time of the frame, exactly (not the float difference of epochs).
+                t_rel = float(truth.frame_times[k])
+                ticks[k] = tick_from_messages(tm, by_t.get(tm.t, []), t=t_rel)
         caps = [cv2.VideoCapture(str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
         video = out / f"{label}.mp4"
         size = (2 * TILE[0] + map_w, 2 * TILE[1])
         writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"mp4v"), truth.fps, size)
         frames: list[np.ndarray] = []
-        warned: set[tuple[int, int]] = set()
-        bar = tqdm(
-            total=len(truth.frame_times), desc=f"{label} scenario", disable=quiet, file=sys.stderr
-        )
-        for fr in run.frames():
+        empty = tick_from_messages(TracksMessage(0, 0.0, 1.0), [])
+        for k in tqdm(
+            range(len(truth.frame_times)),
+            desc=f"{label} video",
+            disable=quiet,
+            file=sys.stderr,
+        ):
+            tick = ticks.get(k)
+            if tick is not None:
+                run.score(k, float(tick.t), tick)
+            shown = tick or TickResult(float(k / truth.fps), empty.tracks, empty.predictions)
             tiles = []
             for cap, ov in zip(caps, overlays, strict=True):
                 ok, read = cap.read()
@@ -93,27 +269,13 @@ def run_demo(out: Path, seed: int = 7, quiet: bool = False) -> dict[str, Any]:
                     else np.zeros((ov.height, ov.width, 3), dtype=np.uint8)
                 )
                 tiles.append(
-                    np.asarray(cv2.resize(ov.draw(img, fr.tick, run.alarm_p), TILE), dtype=np.uint8)
+                    np.asarray(cv2.resize(ov.draw(img, shown, alarm), TILE), dtype=np.uint8)
                 )
             cams = mosaic(tiles, cols=2)
-            top = cv2.resize(
-                view.draw(fr.tick, run.alarm_p, title=f"{label} {sid}"), (map_w, 2 * TILE[1])
-            )
+            top = cv2.resize(view.draw(shown, alarm, title=f"{label} {sid}"), (map_w, 2 * TILE[1]))
             frame = np.hstack([cams, top])
             writer.write(frame)
             frames.append(frame)
-            for risk in fr.tick.risks:
-                if risk.p >= run.alarm_p and risk.ids not in warned:
-                    warned.add(risk.ids)
-                    if not quiet:
-                        tqdm.write(
-                            f"  WARNING {label} t={fr.t:5.2f}s: tracks {risk.ids[0]} and "
-                            f"{risk.ids[1]} p={risk.p:.0%}, meeting in {risk.in_s:.1f}s "
-                            f"at ({risk.at[0]:.0f}, {risk.at[1]:.0f})",
-                            file=sys.stderr,
-                        )
-            bar.update()
-        bar.close()
         writer.release()
         for cap in caps:
             cap.release()
@@ -129,26 +291,37 @@ def run_demo(out: Path, seed: int = 7, quiet: bool = False) -> dict[str, Any]:
             np.asarray(cv2.resize(frames[i], (size[0] // 2, size[1] // 2)), dtype=np.uint8)
             for i in idx
         ]
-        strip = mosaic(small, 2)
         picture = out / f"{label}.png"
-        cv2.imwrite(str(picture), strip)
+        cv2.imwrite(str(picture), mosaic(small, 2))
+        lat = np.array([arrived - m.t for arrived, m in cols]) * 1e3
+        end_t = start_at + info["duration_s"] + 1.0
+        stored = sum(1 for r in history if start_at - 0.5 <= r["t"] <= end_t)
         rep = run.report()
         rep.update(
             {
                 "video": str(video),
                 "picture": str(picture),
-                "warned_pairs": [list(p) for p in sorted(warned)],
+                "ticks": len(tracks),
+                "frames": len(truth.frame_times),
+                "collision_messages": len(cols),
+                "stored_in_logger": stored,
+                "warned_track_pairs": sorted({tuple(m.ids) for _, m in cols if m.p >= alarm}),
+                "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
+                "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
             }
         )
         reports.append(rep)
 
     summary = {
-        "twin": "SUMO town (zones A-D), 4 cameras; boxes: ground truth + 2 px noise (the "
-        "detector is not wired in yet); pipeline in process (the Zenoh services are "
-        "not wired in yet)",
-        "alarm_p": site.thresholds.alarm_p,
+        "twin": "SUMO town (zones A-D), 4 cameras at 10 fps; detections: the committed ONNX "
+        "detector on the rendered videos; pipeline: router, detectors, tracker, collision and "
+        "logger as separate processes over Zenoh",
+        "alarm_p": alarm,
+        "router": listen,
         "suite": str(suite),
         "paths": str(suite / "paths.json"),
+        "database": str(out / "collisions.sqlite"),
+        "logs": str(out / "logs"),
         "scenarios": reports,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -3,8 +3,11 @@
 ``--method paper`` runs the paper's Algorithms 2-5 as written instead of ours, on the same
 observations. ``--from truth`` feeds each camera's ground-truth boxes (vehicles at least
 ``min_visible`` visible, plus Gaussian pixel noise) through the same fusion, tracking,
-association, prediction and collision code the services run. ``--from video`` (the committed
-detector on the suite's videos) needs the detector, which does not exist yet.
+association, prediction and collision code the services run. ``--from video`` runs the
+committed ONNX detector (or ``--model``) on the suite's videos and then the tracker and
+collision services' stages (:mod:`services.replay`); it adds detection mAP@0.5 and recall
+against the truth boxes (vehicles at least half visible and ``min_box_px`` tall count; the
+others are ignored).
 
 A warning is a tick where a pair's ``p`` is at least the alarm threshold. Tracks are mapped to
 true vehicles frame by frame (Hungarian, within 3 m), so a warning names a true pair. A true
@@ -25,10 +28,17 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common.evaluation import CollisionOutcome, TrackingScorer, assign_frame, summarise_collisions
-from common.fusion import CameraView, ground_observations
+from common.detection import Detector, DetectorConfig
+from common.evaluation import (
+    CollisionOutcome,
+    DetectionScorer,
+    TrackingScorer,
+    assign_frame,
+    summarise_collisions,
+)
+from common.fusion import ground_observations
 from common.paths import PathMap
-from common.pipeline import SitePipeline, TickResult
+from common.pipeline import SitePipeline, TickResult, camera_views
 from common.prediction import Predictions
 from common.reference import ReferencePipeline
 from common.site import SiteConfig, Thresholds
@@ -54,18 +64,13 @@ class EvalOptions:
     progress: bool = True
     method: str = "ours"
     scenarios: int | None = None
+    model: Path | None = None  # --from video: the ONNX detector (default: ours)
 
     def __post_init__(self) -> None:
         if self.source not in ("truth", "video"):
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
         if self.method not in ("ours", "paper"):
             raise ValueError(f"method must be 'ours' or 'paper', got {self.method!r}")
-
-
-def _views(site: SiteConfig) -> list[CameraView]:
-    return [
-        CameraView(c.id, c.image_to_world(), c.image_size[0], c.image_size[1]) for c in site.cameras
-    ]
 
 
 def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
@@ -133,6 +138,7 @@ class FrameResult:
     tick: TickResult
     to_truth: dict[int, int]
     fusion_ms: float
+    stage_ms: dict[str, float] | None = None  # video source: detection and the later stages
 
 
 @dataclass
@@ -145,6 +151,7 @@ class ScenarioRun:
     truth: ScenarioTruth
     opts: EvalOptions
     scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
+    det_scorer: DetectionScorer = field(default_factory=lambda: DetectionScorer(True))
     outcome: CollisionOutcome = field(init=False)
 
     def __post_init__(self) -> None:
@@ -160,10 +167,49 @@ class ScenarioRun:
     def alarm_p(self) -> float:
         return self.site.thresholds.alarm_p if self.opts.alarm_p is None else self.opts.alarm_p
 
-    def frames(self) -> Iterator[FrameResult]:
-        thr = self.site.thresholds
-        views = _views(self.site)
+    def observable(self, k: int) -> set[int]:
+        """Truth vehicles at least ``min_visible`` visible in some camera at frame ``k``."""
+        seen: set[int] = set()
+        for ci in range(len(self.site.cameras)):
+            vidx, cam_boxes = self.truth.boxes(k, ci)
+            seen |= {int(v) for v in vidx[cam_boxes[:, 4] >= self.opts.min_visible]}
+        return seen
+
+    def score(self, k: int, t: float, tick: TickResult) -> dict[int, int]:
+        """Score one tick against frame ``k`` of the truth; returns track id -> truth index."""
         truth, out, alarm = self.truth, self.outcome, self.alarm_p
+        observable = self.observable(k)
+        vi, pose = truth.frame(k)
+        obs = np.array([int(v) in observable for v in vi], dtype=bool)
+        g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
+        live = tick.tracks.confirmed
+        t_ids, t_xy = tick.tracks.ids[live], tick.tracks.xy[live]
+        self.scorer.update(g_ids, g_xy, t_ids, t_xy)
+        out.vehicle_minutes += len(g_ids) / truth.fps / 60.0
+        r, c = assign_frame(g_xy, t_xy, MATCH_M)
+        to_truth = {int(t_ids[cc]): int(g_ids[rr]) for rr, cc in zip(r, c, strict=True)}
+        for risk in tick.risks:
+            # An unmatched track stands for no true vehicle: name it by a negative id.
+            ta = to_truth.get(risk.ids[0], -risk.ids[0])
+            tb = to_truth.get(risk.ids[1], -risk.ids[1])
+            pair = (min(ta, tb), max(ta, tb))
+            out.first_any.setdefault(pair, float(t))
+            if risk.p >= alarm:
+                out.first_warning.setdefault(pair, float(t))
+                out.warnings += 1
+                if pair not in out.contacts:
+                    out.false_warnings += 1
+                    out.false_pairs.add(pair)
+        return to_truth
+
+    def frames(self) -> Iterator[FrameResult]:
+        """Run the scenario from its source (noised truth boxes, or the detector on video)."""
+        if self.opts.source == "video":
+            yield from self._video_frames()
+            return
+        thr = self.site.thresholds
+        views = camera_views(self.site)
+        truth = self.truth
         rng = np.random.default_rng(self.opts.seed * 7919 + int(self.info.get("seed", 0)))
         pipe: SitePipeline | PaperPipeline
         if self.opts.method == "paper":
@@ -172,40 +218,48 @@ class ScenarioRun:
             pipe = SitePipeline(self.path_map, thr.tracker(), thr.prediction(), thr.collision())
         for k, t in enumerate(truth.frame_times):
             t0 = time.perf_counter()
-            boxes, observable = [], set()
+            boxes = []
             for ci in range(len(views)):
-                vidx, cam_boxes = truth.boxes(k, ci)
+                _, cam_boxes = truth.boxes(k, ci)
                 keep = cam_boxes[:, 4] >= self.opts.min_visible
                 noise = rng.normal(0.0, self.opts.noise_px, (int(keep.sum()), 4))
                 boxes.append(cam_boxes[keep, :4] + noise)
-                observable |= {int(v) for v in vidx[keep]}
             pts, _ = ground_observations(
                 views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
             )
             fusion_ms = (time.perf_counter() - t0) * 1e3
             tick = pipe.step(float(t), pts)
-            vi, pose = truth.frame(k)
-            obs = np.array([int(v) in observable for v in vi], dtype=bool)
-            g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
-            live = tick.tracks.confirmed
-            t_ids, t_xy = tick.tracks.ids[live], tick.tracks.xy[live]
-            self.scorer.update(g_ids, g_xy, t_ids, t_xy)
-            out.vehicle_minutes += len(g_ids) / truth.fps / 60.0
-            r, c = assign_frame(g_xy, t_xy, MATCH_M)
-            to_truth = {int(t_ids[cc]): int(g_ids[rr]) for rr, cc in zip(r, c, strict=True)}
-            for risk in tick.risks:
-                # An unmatched track stands for no true vehicle: name it by a negative id.
-                ta = to_truth.get(risk.ids[0], -risk.ids[0])
-                tb = to_truth.get(risk.ids[1], -risk.ids[1])
-                pair = (min(ta, tb), max(ta, tb))
-                out.first_any.setdefault(pair, float(t))
-                if risk.p >= alarm:
-                    out.first_warning.setdefault(pair, float(t))
-                    out.warnings += 1
-                    if pair not in out.contacts:
-                        out.false_warnings += 1
-                        out.false_pairs.add(pair)
+            to_truth = self.score(k, float(t), tick)
             yield FrameResult(k, float(t), tick, to_truth, fusion_ms)
+
+    def _video_frames(self) -> Iterator[FrameResult]:
+        from services.replay import replay_videos
+
+        if self.opts.method != "ours":
+            raise ValueError(
+                "--from video runs our pipeline only (use --from truth for --method paper)"
+            )
+        det = self.detector()
+        sdir = self.opts.suite / self.info["id"]
+        for fr in replay_videos(self.site, self.path_map, sdir, det, self.truth.fps):
+            if fr.k >= len(self.truth.frame_times):
+                break
+            to_truth = self.score(fr.k, fr.t, fr.tick)
+            for ci, cam in enumerate(self.site.cameras):
+                msg = fr.detections.get(cam.id)
+                if msg is None:
+                    continue
+                _, tb = self.truth.boxes(fr.k, ci)
+                b = msg.boxes
+                self.det_scorer.add(
+                    b[:, :4], b[:, 4], b[:, 5], tb[:, :4], np.zeros(len(tb)), tb[:, 4] < 0.5
+                )
+            yield FrameResult(fr.k, fr.t, fr.tick, to_truth, fr.stage_ms["detection"], fr.stage_ms)
+
+    def detector(self) -> Detector:
+        from services.detector import default_model
+
+        return Detector(self.opts.model or default_model(), DetectorConfig(threads=1))
 
     def report(self) -> dict[str, Any]:
         s = self.scorer.summary()
@@ -230,6 +284,11 @@ class ScenarioRun:
         }
 
 
+def _det_summary(scorer: DetectionScorer) -> dict[str, float]:
+    s = scorer.summary(DetectorConfig().score_threshold)
+    return {"det_map50": s["map50"], "det_map50_95": s["map50_95"], "det_recall": s["recall"]}
+
+
 def load_paths(opts: EvalOptions) -> PathMap:
     """The suite's path map; built from truth (and saved) when missing."""
     paths_file = opts.paths or opts.suite / "paths.json"
@@ -244,16 +303,12 @@ def load_paths(opts: EvalOptions) -> PathMap:
 
 def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     """Run every scenario and return the metrics (per scenario and overall)."""
-    if opts.source == "video":
-        raise NotImplementedError(
-            "--from video needs the vehicle detector (models/ and common/detection.py), which "
-            "does not exist yet; use --from truth"
-        )
     suite = opts.suite
     site = SiteConfig.load(suite / "site.yaml")
     path_map = load_paths(opts)
     manifest = json.loads((suite / "manifest.json").read_text())
     scorer = TrackingScorer(max_dist=MATCH_M)
+    det_scorer = DetectionScorer(class_agnostic=True)
     outcomes: list[CollisionOutcome] = []
     stage_ms: dict[str, list[float]] = {"fusion": []}
     per_scenario = []
@@ -264,10 +319,15 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
         run = ScenarioRun(site, path_map, info, truth, opts)
         alarm = run.alarm_p
         for fr in run.frames():
+            if fr.stage_ms is not None:
+                for name, ms in fr.stage_ms.items():
+                    stage_ms.setdefault(name, []).append(ms)
+                continue
             stage_ms["fusion"].append(fr.fusion_ms)
             for name, ms in fr.tick.stage_ms.items():
                 stage_ms.setdefault(name, []).append(ms)
         scorer.absorb(run.scorer)
+        det_scorer.absorb(run.det_scorer)
         outcomes.append(run.outcome)
         per_scenario.append(run.report())
     summary: dict[str, Any] = {
@@ -278,7 +338,8 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
         "scenarios": len(outcomes),
         **summarise_collisions(outcomes),
         **scorer.summary(),
-        "stage_ms_p50": {k: float(np.median(v)) if v else 0.0 for k, v in stage_ms.items()},
+        **(_det_summary(det_scorer) if opts.source == "video" else {}),
+        "stage_ms_p50": {k: float(np.median(v)) for k, v in stage_ms.items() if v},
         "per_scenario": per_scenario,
     }
     return summary

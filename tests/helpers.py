@@ -63,38 +63,9 @@ SMALL_SUITE = {
     "progress": False,
 }
 
-NETGENERATE_ARGS = {
-    "grid": ["--grid", "--grid.number", "3", "--grid.length", "120"],
-    "spider": [
-        "--spider",
-        "--spider.arm-number",
-        "5",
-        "--spider.circle-number",
-        "3",
-        "--spider.space-radius",
-        "80",
-    ],
-}
-
 
 def netgenerate(kind: str, out: Path) -> Path:
     """A SUMO network made by netgenerate ("grid" or "spider"), written to ``out``."""
-    import subprocess
+    from twin.network import generate_network
 
-    from twin.network import sumo_binary
-
-    subprocess.run(
-        [
-            sumo_binary("netgenerate"),
-            *NETGENERATE_ARGS[kind],
-            "--no-turnarounds",
-            "true",
-            "-o",
-            str(out),
-            "--no-warnings",
-            "true",
-        ],
-        check=True,
-        capture_output=True,
-    )
-    return out
+    return generate_network(kind, out)

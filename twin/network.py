@@ -17,6 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "NETGENERATE_ARGS",
+    "generate_network",
     "Connection",
     "Edge",
     "Junction",
@@ -346,3 +348,55 @@ def build_default_network(out_dir: Path) -> Path:
         text = text[:a] + text[b:]
     net.write_text(text)
     return net
+
+
+# netgenerate arguments of the generated networks we test and train on ("rand" takes a seed).
+NETGENERATE_ARGS: dict[str, list[str]] = {
+    "grid": ["--grid", "--grid.number", "3", "--grid.length", "120"],
+    "spider": [
+        "--spider",
+        "--spider.arm-number",
+        "5",
+        "--spider.circle-number",
+        "3",
+        "--spider.space-radius",
+        "80",
+    ],
+    "rand": [
+        "--rand",
+        "--rand.iterations",
+        "40",
+        "--rand.min-distance",
+        "90",
+        "--rand.max-distance",
+        "160",
+        "--rand.min-angle",
+        "60",
+    ],
+}
+
+
+def generate_network(kind: str, out: Path, seed: int = 0) -> Path:
+    """A SUMO network made by netgenerate (``grid``, ``spider`` or ``rand``), written to ``out``."""
+    if kind not in NETGENERATE_ARGS:
+        raise ValueError(
+            f"unknown network kind {kind!r}; expected one of {sorted(NETGENERATE_ARGS)}"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run(
+        [
+            sumo_binary("netgenerate"),
+            *NETGENERATE_ARGS[kind],
+            "--seed",
+            str(seed),
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(out),
+            "--no-warnings",
+            "true",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    return out

@@ -28,19 +28,42 @@ EXPECTED = {
         "assess_collisions",
         "build_path",
     ],
+    "common.alignment": [
+        "AlignConfig",
+        "FrameAligner",
+        "Tick",
+    ],
     "common.collision": [
         "CollisionConfig",
         "CollisionRisk",
         "assess_collisions",
         "time_band",
     ],
+    "common.detection": [
+        "COCO_VEHICLE_CLASSES",
+        "Detections",
+        "Detector",
+        "DetectorConfig",
+        "DetectorError",
+        "Letterbox",
+        "decode",
+        "letterbox",
+        "nms",
+    ],
     "common.evaluation": [
         "CollisionOutcome",
+        "DetectionScorer",
         "TrackingScorer",
         "assign_frame",
+        "average_precision",
+        "box_iou",
         "summarise_collisions",
     ],
-    "common.fusion": ["CameraView", "ground_observations", "merge_observations"],
+    "common.fusion": [
+        "CameraView",
+        "ground_observations",
+        "merge_observations",
+    ],
     "common.geometry": [
         "PinholeCamera",
         "apply_homography",
@@ -55,19 +78,21 @@ EXPECTED = {
         "tangent_at_arc",
     ],
     "common.messages": [
+        "CollisionMessage",
+        "DetectionsMessage",
+        "HypothesisMessage",
         "MAX_BOXES",
         "MAX_FUTURE",
         "MAX_HYPS",
         "MAX_TRACKS",
-        "WIRE_VERSION",
-        "CollisionMessage",
-        "DetectionsMessage",
-        "HypothesisMessage",
         "MessageError",
+        "StatusMessage",
         "TrackMessage",
         "TracksMessage",
+        "WIRE_VERSION",
         "decode_collision",
         "decode_detections",
+        "decode_status",
         "decode_tracks",
         "encode",
     ],
@@ -80,8 +105,22 @@ EXPECTED = {
         "RoutePath",
         "build_path",
     ],
-    "common.pipeline": ["SitePipeline", "TickResult"],
-    "common.prediction": ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor"],
+    "common.pipeline": [
+        "CollisionStage",
+        "FusionStage",
+        "SitePipeline",
+        "TickResult",
+        "camera_views",
+        "predictions_from_tracks",
+        "tick_from_messages",
+        "tracks_message",
+    ],
+    "common.prediction": [
+        "AssociationHistory",
+        "PredictionConfig",
+        "Predictions",
+        "Predictor",
+    ],
     "common.reference": [
         "ReferencePipeline",
         "ReferenceTracker",
@@ -101,7 +140,12 @@ EXPECTED = {
         "Thresholds",
         "ZoneConfig",
     ],
-    "common.tracking": ["Track", "Tracker", "TrackerConfig", "TrackSnapshot"],
+    "common.tracking": [
+        "Track",
+        "Tracker",
+        "TrackerConfig",
+        "TrackSnapshot",
+    ],
 }
 
 
@@ -133,7 +177,10 @@ ALLOWED_IN_COMMON = {
 
 
 def test_common_imports_only_pure_libraries() -> None:
-    """common/ stays pure: no Zenoh, OpenCV, onnxruntime, processes or sockets."""
+    """common/ stays pure: no Zenoh, OpenCV, onnxruntime, processes or sockets.
+
+    One exception, as design.md and the detector issue place it: common/detection.py holds the
+    onnxruntime session and letterboxes with OpenCV (its decode and NMS are pure numpy)."""
     import ast
     from pathlib import Path
 
@@ -145,4 +192,7 @@ def test_common_imports_only_pure_libraries() -> None:
                 names = {node.module.split(".")[0]}
             else:
                 continue
-            assert names <= ALLOWED_IN_COMMON, f"{file.name} imports {names - ALLOWED_IN_COMMON}"
+            allowed = ALLOWED_IN_COMMON | (
+                {"cv2", "onnxruntime", "ast"} if file.name == "detection.py" else set()
+            )
+            assert names <= allowed, f"{file.name} imports {names - allowed}"

@@ -103,3 +103,33 @@ def test_absorbed_scenarios_keep_their_ids_apart() -> None:
         pooled.absorb(sc)
     s = pooled.summary()
     assert s["idf1"] == 1.0 and s["mota"] == 1.0 and s["gt_frames"] == 20
+
+
+def test_average_precision_of_a_hand_checked_case() -> None:
+    from common.evaluation import average_precision
+
+    # Sorted: right, wrong, right, right of 3 truths. Precision envelope is 1.0 up to recall 1/3
+    # (34 of the 101 recall points 0.00..0.33) and 0.75 above (67 points).
+    ap = average_precision([0.9, 0.8, 0.7, 0.6], [True, False, True, True], n_truth=3)
+    assert ap == pytest.approx((34 * 1.0 + 67 * 0.75) / 101)
+    assert average_precision([], [], n_truth=2) == 0.0
+
+
+def test_detection_scorer_matches_greedily_and_ignores_what_it_should() -> None:
+    from common.evaluation import DetectionScorer
+
+    sc = DetectionScorer(class_agnostic=True)
+    truth = [[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10]]
+    ignore = [False, False, True]  # the third is too little visible to count
+    # Two detections on the first truth (one is a duplicate: wrong), one on the ignored
+    # box (neither right nor wrong), one on the second truth at IoU 0.6 and one on nothing.
+    boxes = [[0, 0, 10, 10], [0, 0, 10, 9], [40, 0, 50, 10], [22, 0, 30, 10], [60, 0, 70, 10]]
+    scores = [0.9, 0.8, 0.95, 0.7, 0.6]
+    sc.add(boxes, scores, [0] * 5, truth, [0, 0, 0], ignore)
+    # Counted, by score: 0.9 right, 0.8 wrong, 0.7 right (IoU 0.8), 0.6 wrong.
+    # Precision 1, 1/2, 2/3, 1/2 at recall 1/2, 1/2, 1, 1; envelope 1 up to 0.5, 2/3 above.
+    s = sc.summary()
+    assert s["map50"] == pytest.approx((51 * 1.0 + 50 * (2 / 3)) / 101)
+    assert s["recall"] == 1.0 and s["truths"] == 2
+    # At IoU >= 0.85 the 0.7 detection (IoU 0.8) no longer matches: recall 1/2.
+    assert sc.ap(0.85) == pytest.approx(51 / 101)

@@ -1,0 +1,77 @@
+"""``vtwin bench detector``: frames per second of our detector and of a YOLO11n-shaped network
+at the same input size, both on onnxruntime with one intra-op thread, measured in one run on
+the same rendered 1280x720 frames (letterbox + inference + decode + NMS); and our model's
+mAP@0.5 on held-out renders."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.detection import Detector, DetectorConfig
+
+__all__ = ["run"]
+
+
+def _fps(det: Detector, frames: list[np.ndarray], n: int) -> tuple[float, float]:
+    for f in frames[:3]:
+        det(f)
+    t0 = time.perf_counter()
+    for k in range(n):
+        det(frames[k % len(frames)])
+    full = (time.perf_counter() - t0) / n
+    x, _ = det.preprocess(frames[0])
+    t0 = time.perf_counter()
+    for _ in range(n):
+        det.session.run(None, {det.input_name: x})
+    infer = (time.perf_counter() - t0) / n
+    return 1.0 / full, 1000.0 * infer
+
+
+def run(model: Path, frames: int = 100, quick: bool = False) -> dict[str, Any]:
+    import dataclasses
+
+    from benchmarks.yolo11n import build_yolo11n
+    from training.dataset import HELD_OUT, build_dataset
+    from training.heldout import score_detector
+
+    cfg = DetectorConfig(threads=1)
+    ours = Detector(model, cfg)
+    spec = HELD_OUT
+    if quick:
+        spec = dataclasses.replace(HELD_OUT, sites=(("rand", 7),), scenes_per_site=2)
+        frames = min(frames, 20)
+    held = build_dataset(spec, Path.home() / ".cache" / "vtwin" / "detector", progress=False)
+    # Source-size frames for timing: held-out renders back at 1280x720, as a camera sends them.
+    import cv2
+
+    src_h, src_w = spec.source_hw
+    pick = np.linspace(0, len(held.images) - 1, min(10, len(held.images))).astype(int)
+    imgs = [
+        cv2.resize(
+            held.images[k], (src_w, int(src_w * held.images.shape[1] / held.images.shape[2]))
+        )
+        for k in pick
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        ref = Detector(build_yolo11n(Path(tmp) / "yolo11n.onnx", ours.height, ours.width), cfg)
+        fps, ms = _fps(ours, imgs, frames)
+        ref_fps, ref_ms = _fps(ref, imgs, frames)
+    scores = score_detector(model, held)
+    return {
+        "fps_1thread": round(fps, 1),
+        "yolo11n_fps_1thread": round(ref_fps, 1),
+        "speedup_vs_yolo11n": round(fps / ref_fps, 2),
+        "input": [ours.height, ours.width],
+        "map50": scores["map50"],
+        "map50_95": scores["map50_95"],
+        "recall": scores["recall"],
+        "inference_ms": round(ms, 2),
+        "yolo11n_inference_ms": round(ref_ms, 2),
+        "held_out_images": scores["images"],
+        "held_out_truths": scores["truths"],
+    }

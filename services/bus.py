@@ -1,0 +1,281 @@
+"""Zenoh plumbing shared by every service: session options, key space, bounded queues, stop
+signals and liveliness.
+
+Every service takes ``--connect``, ``--listen``, ``--mode`` and ``--zenoh-config`` (and the
+same from ``VTWIN_ZENOH_CONNECT``, ``VTWIN_ZENOH_LISTEN``, ``VTWIN_ZENOH_MODE``,
+``VTWIN_ZENOH_CONFIG``), read in ``main()``, never at import. Callbacks only put samples into a
+:class:`BoundedQueue` (drop-oldest, counted); the work happens on the service's own thread, so a
+slow step never blocks Zenoh's threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import os
+import signal
+import threading
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_ROUTER",
+    "BoundedQueue",
+    "Keys",
+    "StopFlag",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "instance_id",
+    "open_session",
+]
+
+log = logging.getLogger("vtwin.bus")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+ENV = {
+    "connect": "VTWIN_ZENOH_CONNECT",
+    "listen": "VTWIN_ZENOH_LISTEN",
+    "mode": "VTWIN_ZENOH_MODE",
+    "config": "VTWIN_ZENOH_CONFIG",
+}
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a service joins the Zenoh network."""
+
+    mode: str = "client"
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = ()
+    config_file: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("client", "peer", "router"):
+            raise ValueError(f"zenoh mode must be client, peer or router, got {self.mode!r}")
+        for ep in (*self.connect, *self.listen):
+            if "/" not in ep:
+                raise ValueError(f"zenoh endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+
+    @classmethod
+    def from_args(
+        cls, args: argparse.Namespace, env: Mapping[str, str] | None = None, mode: str = "client"
+    ) -> ZenohOptions:
+        """Command-line options first, then environment variables, then defaults."""
+        env = os.environ if env is None else env
+
+        def pick(name: str) -> str | None:
+            v = getattr(args, f"zenoh_{name}", None)
+            return v if v is not None else env.get(ENV[name]) or None
+
+        def endpoints(v: str | None) -> tuple[str, ...] | None:
+            if v is None:
+                return None
+            return tuple(e.strip() for e in v.split(",") if e.strip())
+
+        m = pick("mode") or mode
+        connect = endpoints(pick("connect"))
+        listen = endpoints(pick("listen"))
+        cfg = pick("config")
+        return cls(
+            mode=m,
+            connect=connect
+            if connect is not None
+            else (() if m == "router" else (DEFAULT_ROUTER,)),
+            listen=listen if listen is not None else (),
+            config_file=Path(cfg) if cfg else None,
+        )
+
+    def to_config(self) -> zenoh.Config:
+        if self.config_file is not None:
+            if not self.config_file.is_file():
+                raise ValueError(f"{self.config_file}: zenoh config file not found")
+            try:
+                cfg = zenoh.Config.from_file(str(self.config_file))
+            except Exception as e:  # zenoh raises ZError with the parser's message
+                raise ValueError(f"{self.config_file}: not a valid zenoh config ({e})") from None
+        else:
+            cfg = zenoh.Config()
+            # Docker networks have no multicast; every deployment names its router.
+            cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.listen:
+            cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.mode != "router":
+            # Retry the router forever instead of failing when it is not up yet.
+            cfg.insert_json5("connect/timeout_ms", "-1")
+            cfg.insert_json5("connect/exit_on_failure", "false")
+        # Advanced publishers' caches and the logger's natural key need timestamps.
+        cfg.insert_json5("timestamping/enabled", "true")
+        return cfg
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--connect``, ``--listen``, ``--mode``, ``--zenoh-config`` (env vars as fallbacks)."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument(
+        "--connect",
+        dest="zenoh_connect",
+        default=None,
+        help=f"router endpoints, comma separated (${ENV['connect']}; default {DEFAULT_ROUTER})",
+    )
+    g.add_argument(
+        "--listen",
+        dest="zenoh_listen",
+        default=None,
+        help=f"endpoints to listen on, comma separated (${ENV['listen']})",
+    )
+    g.add_argument(
+        "--mode",
+        dest="zenoh_mode",
+        default=None,
+        choices=("client", "peer", "router"),
+        help=f"zenoh session mode (${ENV['mode']}; default client)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        dest="zenoh_config",
+        default=None,
+        help=f"a zenoh JSON5 config file, for TLS, auth and the rest (${ENV['config']})",
+    )
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session (close it, or use it in ``with``: an unclosed session hangs at exit)."""
+    zenoh.try_init_log_from_env()
+    return zenoh.open(opts.to_config())
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key space of one site (see design.md)."""
+
+    site: str
+
+    def detections(self, cam: str = "*") -> str:
+        return f"vtwin/{self.site}/cam/{cam}/detections"
+
+    @property
+    def tracks(self) -> str:
+        return f"vtwin/{self.site}/tracks"
+
+    def collision(self, zone: str = "*") -> str:
+        return f"vtwin/{self.site}/zone/{zone}/collision"
+
+    @property
+    def status(self) -> str:
+        return f"vtwin/{self.site}/status"
+
+    def status_of(self, service: str, instance: str) -> str:
+        return f"vtwin/{self.site}/status/{service}/{instance}"
+
+    def alive(self, service: str = "*", instance: str = "**") -> str:
+        return f"vtwin/{self.site}/alive/{service}/{instance}"
+
+    @property
+    def log(self) -> str:
+        return f"vtwin/{self.site}/log/collision"
+
+
+def instance_id() -> str:
+    """A short id for this process, unique enough among a site's services."""
+    return f"{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+class BoundedQueue(Generic[T]):
+    """A thread-safe FIFO of at most ``capacity`` items that drops the *oldest* when full.
+
+    ``put`` never blocks (it runs on Zenoh's callback threads); ``dropped`` counts what fell out.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self._items: collections.deque[T] = collections.deque()
+        self._cond = threading.Condition()
+        self.put_count = 0
+        self.dropped = 0
+
+    def put(self, item: T) -> None:
+        with self._cond:
+            if len(self._items) >= self.capacity:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self.put_count += 1
+            self._cond.notify()
+
+    def get(self, timeout: float | None = None) -> T | None:
+        """The oldest item, waiting up to ``timeout`` seconds; None if there was none."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            if not self._items:
+                return None
+            return self._items.popleft()
+
+    def drain(self) -> list[T]:
+        with self._cond:
+            out = list(self._items)
+            self._items.clear()
+            return out
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+@dataclass
+class StopFlag:
+    """Set by SIGTERM/SIGINT (installed in the main thread), checked by service loops."""
+
+    event: threading.Event = field(default_factory=threading.Event)
+
+    def install(self) -> StopFlag:
+        def handler(signum: int, _frame: Any) -> None:
+            log.info("signal %s: stopping", signal.Signals(signum).name)
+            self.event.set()
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+        return self
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def set(self) -> None:
+        self.event.set()
+
+    def wait(self, timeout: float) -> bool:
+        return self.event.wait(timeout)
+
+
+def liveliness_names(session: zenoh.Session, key: str, timeout: float = 1.0) -> list[str]:
+    """Key expressions of the liveliness tokens alive now under ``key``."""
+    out = []
+    for reply in session.liveliness().get(key, timeout=timeout):
+        if reply.ok is not None:
+            out.append(str(reply.ok.key_expr))
+    return sorted(out)
+
+
+def now() -> float:
+    return time.time()
+
+
+def split_csv(values: Sequence[str] | None) -> list[str]:
+    out: list[str] = []
+    for v in values or ():
+        out.extend(x.strip() for x in v.split(",") if x.strip())
+    return out

@@ -1,0 +1,118 @@
+"""``vtwin collision``: tracks -> collision probabilities on ``vtwin/<site>/zone/<zone>/collision``.
+
+Each zone's messages go through a Zenoh AdvancedPublisher (cache, heartbeat miss detection,
+publisher detection) so a logger that restarts, or misses samples while the router restarts,
+recovers them. Capture-to-publish latency (now minus the tick's capture time) is measured for
+every message and reported in status (p50, p99 over the last 1000).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+import zenoh.ext as zext
+
+from common.messages import MessageError, StatusMessage, TracksMessage, decode_tracks, encode
+from common.pipeline import CollisionStage
+from common.site import SiteConfig
+from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+
+__all__ = ["CollisionOptions", "collision_publisher", "run_collision"]
+
+log = logging.getLogger("vtwin.collision")
+
+CACHE_SAMPLES = 10_000  # per zone: what a restarted logger can recover
+
+
+@dataclass(frozen=True)
+class CollisionOptions:
+    site: Path
+    zenoh: ZenohOptions
+    queue: int = 64
+    status_period_s: float = 1.0
+
+
+def collision_publisher(session: zenoh.Session, key: str) -> Any:
+    """The AdvancedPublisher collision messages go through (see design.md)."""
+    return zext.declare_advanced_publisher(
+        session,
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        cache=zext.CacheConfig(max_samples=CACHE_SAMPLES),
+        sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
+        publisher_detection=True,
+    )
+
+
+def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
+    stop = stop or StopFlag()
+    site = SiteConfig.load(opts.site)
+    keys = Keys(site.site)
+    stage = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+    inbox: BoundedQueue[bytes] = BoundedQueue(opts.queue)
+    rejected: Counter[str] = Counter()
+    latency: deque[float] = deque(maxlen=1000)
+    instance = instance_id()
+
+    def on_tracks(sample: zenoh.Sample) -> None:
+        inbox.put(sample.payload.to_bytes())
+
+    with open_session(opts.zenoh) as session:
+        token = session.liveliness().declare_token(keys.alive("collision", instance))
+        pubs: dict[str, Any] = {}
+        status_pub = session.declare_publisher(keys.status_of("collision", instance))
+        sub = session.declare_subscriber(keys.tracks, on_tracks)
+        log.info("collision service for site %s", site.site)
+        published, ticks, last_status = 0, 0, 0.0
+        while not stop.is_set():
+            payload = inbox.get(timeout=0.1)
+            if payload is not None:
+                try:
+                    msg: TracksMessage = decode_tracks(payload)
+                    out, _ = stage.step(msg)
+                except (MessageError, ValueError) as e:
+                    field = getattr(e, "field", "tracks")
+                    rejected[field.split("[")[0].split(".")[0] or "payload"] += 1
+                    log.warning("rejected a tracks message: %s", e)
+                    continue
+                ticks += 1
+                for m in out:
+                    pub = pubs.get(m.zone)
+                    if pub is None:
+                        pub = pubs[m.zone] = collision_publisher(session, keys.collision(m.zone))
+                    pub.put(encode(m))
+                    published += 1
+                    latency.append(time.time() - m.t)
+            if time.time() - last_status >= opts.status_period_s:
+                last_status = time.time()
+                lat = np.asarray(latency) * 1e3 if latency else np.zeros(1)
+                status_pub.put(
+                    encode(
+                        StatusMessage(
+                            t=last_status,
+                            service="collision",
+                            instance=instance,
+                            counts={
+                                "ticks": ticks,
+                                "published": published,
+                                "dropped": inbox.dropped,
+                                "rejected": sum(rejected.values()),
+                                "latency_ms_p50": max(0, int(np.percentile(lat, 50))),
+                                "latency_ms_p99": max(0, int(np.percentile(lat, 99))),
+                            },
+                        )
+                    )
+                )
+        sub.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+        token.undeclare()
+    return 0

@@ -1,0 +1,212 @@
+"""``vtwin detector``: one camera -> ONNX detector -> ``vtwin/<site>/cam/<cam>/detections``.
+
+A reader thread opens the source with OpenCV (a file, an RTSP URL or a device number; never a
+shell) and puts frames into a queue of ``--queue`` frames that drops the *oldest* when
+inference falls behind, so latency stays bounded; drops are counted and reported in status.
+Files are replayed at their frame rate (``--as-fast-as-possible`` for evaluation), frame ``k``
+stamped ``start + k / fps``; live sources are stamped with the wall clock when grabbed.
+
+``--camera auto`` claims the first camera of the site that no other detector holds, through
+liveliness tokens ``vtwin/<site>/alive/detector/<cam>/<instance>``; two detectors that claim
+the same camera at once keep the one with the smaller instance id, the other moves on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import zenoh
+
+from common.detection import Detector, DetectorConfig
+from common.messages import DetectionsMessage, StatusMessage, encode
+from common.site import SiteConfig
+from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+
+__all__ = ["DetectorOptions", "claim_camera", "default_model", "run_detector"]
+
+log = logging.getLogger("vtwin.detector")
+
+
+def default_model() -> Path:
+    """The committed model: next to the sources in a checkout or an editable install."""
+    return Path(__file__).resolve().parent.parent / "models" / "vtwin-detector.onnx"
+
+
+@dataclass(frozen=True)
+class DetectorOptions:
+    site: Path
+    camera: str  # a camera id of the site, or "auto"
+    source: str
+    model: Path
+    zenoh: ZenohOptions
+    realtime: bool = True
+    start_at: float | None = None  # epoch of frame 0 for file replays; default: now
+    fps: float | None = None  # override the source's frame rate
+    threads: int = 1
+    score: float = 0.35
+    queue: int = 2
+    instance: str = ""
+    status_period_s: float = 1.0
+
+
+def _open_source(source: str) -> tuple[cv2.VideoCapture, bool]:
+    """The capture and whether it is a file (replayed) rather than a live stream."""
+    is_device = source.isdigit()
+    is_url = "://" in source
+    if not (is_device or is_url) and not Path(source).is_file():
+        raise ValueError(f"source {source!r}: file not found")
+    cap = cv2.VideoCapture(int(source) if is_device else source)
+    if not cap.isOpened():
+        raise ValueError(f"source {source!r}: OpenCV cannot open it")
+    return cap, not (is_device or is_url)
+
+
+def claim_camera(
+    session: zenoh.Session, keys: Keys, cameras: list[str], instance: str, settle_s: float = 0.3
+) -> tuple[str, zenoh.LivelinessToken]:
+    """Claim the first camera no other live detector holds; returns it and the held token."""
+    from services.bus import liveliness_names
+
+    skip: set[str] = set()
+    while True:
+        held = {_cam_of(k) for k in liveliness_names(session, keys.alive("detector", "**"))}
+        free = [c for c in cameras if c not in held and c not in skip]
+        if not free:
+            raise RuntimeError(f"every camera of the site is claimed ({', '.join(cameras)})")
+        cam = free[0]
+        token = session.liveliness().declare_token(keys.alive("detector", f"{cam}/{instance}"))
+        time.sleep(settle_s)
+        rivals = [
+            k.rsplit("/", 1)[-1]
+            for k in liveliness_names(session, keys.alive("detector", f"{cam}/*"))
+        ]
+        if min(rivals + [instance]) == instance:
+            return cam, token
+        token.undeclare()  # a rival with a smaller id wins this camera; try the next
+        skip.add(cam)
+
+
+def _cam_of(key: str) -> str:
+    # vtwin/<site>/alive/detector/<cam>/<instance>
+    parts = key.split("/")
+    return parts[4] if len(parts) >= 6 else ""
+
+
+def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
+    """Run until the source ends or ``stop``; returns the exit status."""
+    stop = stop or StopFlag()
+    site = SiteConfig.load(opts.site)
+    cams = [c.id for c in site.cameras]
+    if opts.camera != "auto" and opts.camera not in cams:
+        raise ValueError(f"{opts.site}: no camera {opts.camera!r}; the site has {', '.join(cams)}")
+    det = Detector(opts.model, DetectorConfig(threads=opts.threads, score_threshold=opts.score))
+    cap, is_file = _open_source(opts.source)
+    instance = opts.instance or instance_id()
+    keys = Keys(site.site)
+    with open_session(opts.zenoh) as session:
+        if opts.camera == "auto":
+            cam, token = claim_camera(session, keys, cams, instance)
+        else:
+            cam = opts.camera
+            token = session.liveliness().declare_token(keys.alive("detector", f"{cam}/{instance}"))
+        log.info("camera %s: source %s, model %s", cam, opts.source, opts.model.name)
+        pub = session.declare_publisher(
+            keys.detections(cam),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        status_pub = session.declare_publisher(keys.status_of("detector", cam))
+        frames: BoundedQueue[tuple[int, float, np.ndarray]] = BoundedQueue(opts.queue)
+        fps = opts.fps or float(cap.get(cv2.CAP_PROP_FPS) or 0.0) or 10.0
+        start = opts.start_at if opts.start_at is not None else time.time()
+        ended = threading.Event()
+        read_error: list[str] = []
+
+        def reader() -> None:
+            seq = 0
+            try:
+                while not stop.is_set():
+                    if is_file and opts.realtime:
+                        wait = start + seq / fps - time.time()
+                        if wait > 0 and stop.wait(wait):
+                            break
+                    ok, frame = cap.read()
+                    if not ok:
+                        break
+                    t = start + seq / fps if is_file else time.time()
+                    frames.put((seq, t, frame))
+                    seq += 1
+                    if is_file and not opts.realtime:
+                        # Evaluation replay: never drop, wait for inference to catch up.
+                        while len(frames) >= opts.queue and not stop.is_set():
+                            time.sleep(0.001)
+            except Exception as e:  # a broken stream: report it, end this camera only
+                read_error.append(f"{type(e).__name__}: {e}")
+            finally:
+                ended.set()
+
+        th = threading.Thread(target=reader, name=f"read-{cam}", daemon=True)
+        th.start()
+        published, infer_ms, last_status = 0, 0.0, 0.0
+        while not stop.is_set():
+            item = frames.get(timeout=0.1)
+            if item is None:
+                if ended.is_set() and not len(frames):
+                    break
+                continue
+            seq, t, frame = item
+            t0 = time.perf_counter()
+            d = det(frame)
+            infer_ms = (
+                0.9 * infer_ms + 0.1 * (time.perf_counter() - t0) * 1e3
+                if published
+                else (time.perf_counter() - t0) * 1e3
+            )
+            h, w = frame.shape[:2]
+            msg = DetectionsMessage(
+                cam=cam,
+                seq=seq,
+                t=t,
+                size=(w, h),
+                boxes=np.column_stack([d.boxes, d.scores, d.classes]).astype(np.float64),
+            )
+            pub.put(encode(msg))
+            published += 1
+            if time.time() - last_status >= opts.status_period_s:
+                last_status = time.time()
+                status_pub.put(
+                    encode(
+                        StatusMessage(
+                            t=last_status,
+                            service="detector",
+                            instance=instance,
+                            cams={cam: "up"},
+                            counts={
+                                "frames": frames.put_count,
+                                "dropped": frames.dropped,
+                                "published": published,
+                                "infer_us": int(infer_ms * 1000),
+                            },
+                        )
+                    )
+                )
+        stop.set()
+        th.join(timeout=2.0)
+        cap.release()
+        if read_error:
+            log.error("camera %s: source %s failed: %s", cam, opts.source, read_error[0])
+        log.info(
+            "camera %s: %d frames read, %d published, %d dropped (inference behind)",
+            cam,
+            frames.put_count,
+            published,
+            frames.dropped,
+        )
+        token.undeclare()
+        return 1 if read_error else 0

@@ -1,0 +1,296 @@
+"""``vtwin logger --db FILE``: every collision message, stored once, and a history queryable.
+
+An AdvancedSubscriber on ``vtwin/**/collision`` with history (late-joining publishers'
+caches are read) and recovery (heartbeat miss detection) gets every message even across a
+logger or router restart; the callback only enqueues. A writer thread commits in batches to
+SQLite in WAL mode; the natural key ``(site, zone, t, a, b)`` drops duplicates, which
+recovery produces by design. Only this process writes the database.
+
+History: ``vtwin/<site>/log/collision?since=T;until=T;pair=A,B;limit=N`` answers one reply,
+a msgpack map ``{v: 1, rows: [collision message maps + "site"], truncated: bool}``, in time
+order.
+"""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+import zenoh.ext as zext
+
+from common.messages import CollisionMessage, MessageError, StatusMessage, decode_collision, encode
+from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+
+__all__ = ["CollisionLog", "LoggerOptions", "parse_history_parameters", "run_logger"]
+
+log = logging.getLogger("vtwin.logger")
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS collision (
+    site TEXT NOT NULL, zone TEXT NOT NULL, t REAL NOT NULL, a INTEGER NOT NULL,
+    b INTEGER NOT NULL, p REAL NOT NULL, n_comb INTEGER NOT NULL, n_col INTEGER NOT NULL,
+    path_a TEXT NOT NULL, path_b TEXT NOT NULL, x REAL NOT NULL, y REAL NOT NULL,
+    in_s REAL NOT NULL, received REAL NOT NULL,
+    UNIQUE (site, zone, t, a, b)
+);
+CREATE INDEX IF NOT EXISTS collision_time ON collision (site, t);
+"""
+HISTORY_LIMIT = 100_000
+
+
+@dataclass(frozen=True)
+class LoggerOptions:
+    db: Path
+    zenoh: ZenohOptions
+    site: str = "_all"  # where its status and token go; it stores every site's collisions
+    batch: int = 500
+    flush_s: float = 0.1
+    queue: int = 200_000
+    status_period_s: float = 1.0
+
+
+class CollisionLog:
+    """The SQLite file: schema, batched idempotent inserts, history queries."""
+
+    def __init__(self, file: Path) -> None:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        self.file = file
+        self.db = sqlite3.connect(str(file), check_same_thread=False)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=NORMAL")
+        self.db.executescript(SCHEMA)
+        self.db.commit()
+        self._lock = threading.Lock()
+
+    def insert(self, rows: list[tuple[str, CollisionMessage, float]]) -> int:
+        """Store ``(site, message, received)`` rows; returns how many were new."""
+        with self._lock:
+            before = self.db.total_changes
+            self.db.executemany(
+                "INSERT OR IGNORE INTO collision VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                [
+                    (
+                        site,
+                        m.zone,
+                        m.t,
+                        m.ids[0],
+                        m.ids[1],
+                        m.p,
+                        m.n_comb,
+                        m.n_col,
+                        m.paths[0],
+                        m.paths[1],
+                        m.at[0],
+                        m.at[1],
+                        m.in_s,
+                        received,
+                    )
+                    for site, m, received in rows
+                ],
+            )
+            self.db.commit()
+            return self.db.total_changes - before
+
+    def history(
+        self,
+        site: str,
+        since: float | None = None,
+        until: float | None = None,
+        pair: tuple[int, int] | None = None,
+        limit: int = HISTORY_LIMIT,
+    ) -> tuple[list[dict[str, Any]], bool]:
+        """Rows of ``site`` in time order (as collision message maps), and whether truncated."""
+        sql = "SELECT * FROM collision WHERE site = ?"
+        args: list[Any] = [site]
+        if since is not None:
+            sql += " AND t >= ?"
+            args.append(since)
+        if until is not None:
+            sql += " AND t <= ?"
+            args.append(until)
+        if pair is not None:
+            sql += " AND a = ? AND b = ?"
+            args.extend(sorted(pair))
+        sql += " ORDER BY t, a, b LIMIT ?"
+        args.append(limit + 1)
+        with self._lock:
+            rows = self.db.execute(sql, args).fetchall()
+        out = [
+            {
+                "v": 1,
+                "site": r[0],
+                "zone": r[1],
+                "t": r[2],
+                "ids": [r[3], r[4]],
+                "p": r[5],
+                "n_comb": r[6],
+                "n_col": r[7],
+                "paths": [r[8], r[9]],
+                "at": [r[10], r[11]],
+                "in_s": r[12],
+            }
+            for r in rows[:limit]
+        ]
+        return out, len(rows) > limit
+
+    def count(self) -> int:
+        with self._lock:
+            return int(self.db.execute("SELECT COUNT(*) FROM collision").fetchone()[0])
+
+    def close(self) -> None:
+        with self._lock:
+            self.db.close()
+
+
+def parse_history_parameters(params: dict[str, str]) -> dict[str, Any]:
+    """``since``, ``until`` (epoch seconds), ``pair`` (``A,B``), ``limit``; ValueError names
+    the bad one."""
+    out: dict[str, Any] = {}
+    for name in ("since", "until"):
+        if name in params:
+            try:
+                out[name] = float(params[name])
+            except ValueError:
+                raise ValueError(f"{name}: expected seconds, got {params[name]!r}") from None
+    if "pair" in params:
+        try:
+            a, b = (int(x) for x in params["pair"].split(","))
+        except ValueError:
+            raise ValueError(f"pair: expected A,B track ids, got {params['pair']!r}") from None
+        out["pair"] = (a, b)
+    if "limit" in params:
+        try:
+            out["limit"] = max(1, min(HISTORY_LIMIT, int(params["limit"])))
+        except ValueError:
+            raise ValueError(f"limit: expected an integer, got {params['limit']!r}") from None
+    unknown = set(params) - {"since", "until", "pair", "limit"}
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {sorted(unknown)}; use since, until, pair, limit")
+    return out
+
+
+def selector_parameters(text: str) -> dict[str, str]:
+    """``a=1;b=2`` as a dict (a parameter without ``=`` has the value ``""``)."""
+    out: dict[str, str] = {}
+    for part in text.split(";"):
+        if part:
+            k, _, v = part.partition("=")
+            out[k] = v
+    return out
+
+
+def _site_of(key: str) -> str:
+    # vtwin/<site>/zone/<zone>/collision
+    parts = key.split("/")
+    return parts[1] if len(parts) >= 2 else ""
+
+
+def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
+    stop = stop or StopFlag()
+    store = CollisionLog(opts.db)
+    inbox: BoundedQueue[tuple[str, bytes, float]] = BoundedQueue(opts.queue)
+    queries: BoundedQueue[zenoh.Query] = BoundedQueue(256)
+    rejected: Counter[str] = Counter()
+    instance = instance_id()
+    stored = [0]
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    def on_query(query: zenoh.Query) -> None:
+        queries.put(query)
+
+    def answer_queries() -> None:
+        while not stop.is_set():
+            q = queries.get(timeout=0.2)
+            if q is None:
+                continue
+            with q:  # the query is answered (finalised) when the block ends
+                try:
+                    key = str(q.key_expr)
+                    params = parse_history_parameters(selector_parameters(str(q.parameters)))
+                    rows, truncated = store.history(_site_of(key), **params)
+                    q.reply(key, msgpack.packb({"v": 1, "rows": rows, "truncated": truncated}))
+                except ValueError as e:
+                    q.reply_err(str(e).encode())
+                except Exception as e:  # never let one query stop the answering thread
+                    log.exception("history query failed")
+                    q.reply_err(f"{type(e).__name__}: {e}".encode())
+
+    with open_session(opts.zenoh) as session:
+        keys = Keys(opts.site)
+        token = session.liveliness().declare_token(keys.alive("logger", instance))
+        status_pub = session.declare_publisher(keys.status_of("logger", instance))
+        sub = zext.declare_advanced_subscriber(
+            session,
+            "vtwin/**/collision",
+            on_sample,
+            history=zext.HistoryConfig(detect_late_publishers=True),
+            recovery=zext.RecoveryConfig(heartbeat=True, periodic_queries=None),
+            subscriber_detection=True,
+        )
+        qable = session.declare_queryable("vtwin/*/log/collision", on_query)
+        answerer = threading.Thread(target=answer_queries, name="history", daemon=True)
+        answerer.start()
+        log.info("logger: %s (%d rows already)", opts.db, store.count())
+        last_flush, last_status = time.time(), 0.0
+        batch: list[tuple[str, CollisionMessage, float]] = []
+
+        def flush() -> None:
+            nonlocal batch
+            if batch:
+                stored[0] += store.insert(batch)
+                batch = []
+
+        while True:
+            item = inbox.get(timeout=opts.flush_s)
+            items = ([item] if item is not None else []) + inbox.drain()
+            for key, payload, received in items:
+                try:
+                    batch.append((_site_of(key), decode_collision(payload), received))
+                except MessageError as e:
+                    rejected[e.field.split("[")[0] or "payload"] += 1
+                    log.warning("rejected a collision message on %s: %s", key, e)
+            if len(batch) >= opts.batch or time.time() - last_flush >= opts.flush_s:
+                flush()
+                last_flush = time.time()
+            if stop.is_set():
+                # Take what is still queued, then stop.
+                for key, payload, received in inbox.drain():
+                    try:
+                        batch.append((_site_of(key), decode_collision(payload), received))
+                    except MessageError:
+                        rejected["payload"] += 1
+                flush()
+                break
+            if time.time() - last_status >= opts.status_period_s:
+                last_status = time.time()
+                status_pub.put(
+                    encode(
+                        StatusMessage(
+                            t=last_status,
+                            service="logger",
+                            instance=instance,
+                            counts={
+                                "received": inbox.put_count,
+                                "stored": stored[0],
+                                "dropped": inbox.dropped,
+                                "rejected": sum(rejected.values()),
+                            },
+                        )
+                    )
+                )
+        qable.undeclare()
+        sub.undeclare()
+        token.undeclare()
+    answerer.join(timeout=1.0)
+    store.close()
+    return 0

@@ -1,0 +1,106 @@
+"""The distributed pipeline's stages, run in one process over a scenario's videos.
+
+Frame ``k`` of every camera is detected with the same :class:`common.detection.Detector`,
+stamped ``start + k / fps`` as the detector service stamps file replays, fused and tracked by
+:class:`common.pipeline.FusionStage` and assessed by :class:`common.pipeline.CollisionStage`
+after a msgpack round trip of the tracks message, exactly as the tracker and collision services
+do. With no frame dropped or late, the distributed run gives the same messages; ``vtwin eval
+--from video`` and the equivalence test use this.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common.collision import CollisionRisk
+from common.detection import Detector
+from common.messages import (
+    CollisionMessage,
+    DetectionsMessage,
+    TracksMessage,
+    decode_detections,
+    decode_tracks,
+    encode,
+)
+from common.paths import PathMap
+from common.pipeline import CollisionStage, FusionStage, TickResult
+from common.site import SiteConfig
+
+__all__ = ["ReplayFrame", "replay_videos"]
+
+
+@dataclass(frozen=True)
+class ReplayFrame:
+    k: int
+    t: float
+    detections: dict[str, DetectionsMessage]
+    tracks: TracksMessage
+    tick: TickResult
+    collisions: list[CollisionMessage]
+    risks: list[CollisionRisk]
+    stage_ms: dict[str, float]
+
+
+def replay_videos(
+    site: SiteConfig,
+    path_map: PathMap,
+    scenario_dir: Path,
+    detector: Detector,
+    fps: float,
+    start: float = 0.0,
+) -> Iterator[ReplayFrame]:
+    """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision."""
+    caps = {}
+    for c in site.cameras:
+        f = scenario_dir / f"{c.id}.mp4"
+        if not f.is_file():
+            raise ValueError(f"{scenario_dir}: no video for camera {c.id} ({f.name})")
+        caps[c.id] = cv2.VideoCapture(str(f))
+    fusion = FusionStage(site, path_map)
+    collision = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+    try:
+        k = 0
+        while True:
+            t = start + k / fps
+            frames: dict[str, DetectionsMessage] = {}
+            t0 = time.perf_counter()
+            for cam, cap in caps.items():
+                ok, img = cap.read()
+                if not ok:
+                    continue
+                d = detector(np.asarray(img, dtype=np.uint8))
+                h, w = img.shape[:2]
+                frames[cam] = DetectionsMessage(
+                    cam=cam,
+                    seq=k,
+                    t=t,
+                    size=(w, h),
+                    boxes=np.column_stack([d.boxes, d.scores, d.classes]).astype(np.float64),
+                )
+            if not frames:
+                return
+            t1 = time.perf_counter()
+            # Through the wire format, as between the services.
+            frames = {c: decode_detections(encode(m)) for c, m in frames.items()}
+            tracks, tick = fusion.step(t, frames)
+            t2 = time.perf_counter()
+            received = decode_tracks(encode(tracks))
+            out, risks = collision.step(received)
+            t3 = time.perf_counter()
+            stage_ms = {
+                "detection": (t1 - t0) * 1e3,
+                "fusion_tracking_prediction": (t2 - t1) * 1e3,
+                "collision": (t3 - t2) * 1e3,
+            }
+            tick = replace(tick, risks=risks)
+            yield ReplayFrame(k, t, frames, received, tick, out, risks, stage_ms)
+            k += 1
+    finally:
+        for cap in caps.values():
+            cap.release()

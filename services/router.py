@@ -1,0 +1,45 @@
+"""``vtwin router``: a Zenoh router session the services connect to (default
+``tcp/127.0.0.1:7447``; ``--listen tcp/0.0.0.0:7447`` in a container)."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+
+from services.bus import DEFAULT_ROUTER, StopFlag, ZenohOptions, open_session
+
+__all__ = ["run_router", "wait_for_endpoint"]
+
+log = logging.getLogger("vtwin.router")
+
+
+def run_router(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
+    stop = stop or StopFlag()
+    if not opts.listen:
+        opts = ZenohOptions("router", opts.connect, (DEFAULT_ROUTER,), opts.config_file)
+    with open_session(opts):
+        log.info("zenoh router listening on %s", ", ".join(opts.listen))
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+def wait_for_endpoint(endpoint: str, timeout: float = 10.0) -> bool:
+    """True once a TCP endpoint ``tcp/HOST:PORT`` accepts connections (within ``timeout``)."""
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tcp":
+        time.sleep(0.5)
+        return True
+    host, _, port = addr.rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    if host in ("0.0.0.0", "::"):
+        host = "127.0.0.1"
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            with socket.create_connection((host, int(port.split("#")[0])), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False

@@ -1,0 +1,157 @@
+"""``vtwin tracker``: detections of every camera -> fused tracks with path hypotheses.
+
+Subscribes ``vtwin/<site>/cam/*/detections``; aligns the frames of the live cameras by capture
+time (:class:`common.alignment.FrameAligner`, bounded wait, late frames counted); projects,
+merges, tracks, associates and predicts (:class:`common.pipeline.FusionStage`); publishes
+``vtwin/<site>/tracks``. A camera is live while its detector's liveliness token is; the tracker
+stops waiting for one whose token is gone and reports it down in ``vtwin/<site>/status``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from common.alignment import AlignConfig, FrameAligner
+from common.messages import (
+    DetectionsMessage,
+    MessageError,
+    StatusMessage,
+    decode_detections,
+    encode,
+)
+from common.paths import PathMap
+from common.pipeline import FusionStage
+from common.site import SiteConfig
+from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+
+__all__ = ["TrackerOptions", "run_tracker"]
+
+log = logging.getLogger("vtwin.tracker")
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    site: Path
+    zenoh: ZenohOptions
+    paths: Path | None = None
+    tick_s: float = 0.1
+    max_wait_s: float = 0.1
+    queue: int = 1024
+    status_period_s: float = 1.0
+
+
+def load_site_and_paths(site_file: Path, paths: Path | None) -> tuple[SiteConfig, PathMap]:
+    site = SiteConfig.load(site_file)
+    pfile = paths or site.paths_file
+    if not Path(pfile).is_file():
+        raise ValueError(
+            f"{site_file}: paths file {pfile} not found (build it with 'vtwin paths build')"
+        )
+    return site, PathMap.load(pfile)
+
+
+def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
+    stop = stop or StopFlag()
+    site, path_map = load_site_and_paths(opts.site, opts.paths)
+    keys = Keys(site.site)
+    stage = FusionStage(site, path_map)
+    known = {c.id for c in site.cameras}
+    aligner: FrameAligner[DetectionsMessage] = FrameAligner(
+        AlignConfig(period_s=opts.tick_s, max_wait_s=opts.max_wait_s)
+    )
+    inbox: BoundedQueue[tuple[float, bytes]] = BoundedQueue(opts.queue)
+    rejected: Counter[str] = Counter()
+    live: dict[str, set[str]] = {}  # camera -> instances holding its token
+    live_lock = threading.Lock()
+    instance = instance_id()
+
+    def on_detections(sample: zenoh.Sample) -> None:
+        inbox.put((time.time(), sample.payload.to_bytes()))
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        if len(parts) < 6:
+            return
+        cam, inst = parts[4], parts[5]
+        with live_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                live.setdefault(cam, set()).add(inst)
+            else:
+                live.get(cam, set()).discard(inst)
+
+    with open_session(opts.zenoh) as session:
+        token = session.liveliness().declare_token(keys.alive("tracker", instance))
+        pub = session.declare_publisher(
+            keys.tracks,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        status_pub = session.declare_publisher(keys.status)  # the site's status
+        sub = session.declare_subscriber(keys.detections("*"), on_detections)
+        alive_sub = session.liveliness().declare_subscriber(
+            keys.alive("detector", "**"), on_alive, history=True
+        )
+        log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
+        published, last_status, ever_up = 0, 0.0, set()
+        while not stop.is_set():
+            deadline = aligner.next_deadline()
+            wait = 0.05 if deadline is None else max(0.0, min(0.05, deadline - time.time()))
+            item = inbox.get(timeout=wait)
+            items = ([item] if item is not None else []) + inbox.drain()
+            for arrived, payload in items:
+                try:
+                    msg = decode_detections(payload)
+                except MessageError as e:
+                    rejected[e.field.split("[")[0].split(".")[0] or "payload"] += 1
+                    log.warning("rejected a detections message: %s", e)
+                    continue
+                if msg.cam not in known:
+                    rejected["cam"] += 1
+                    log.warning("rejected detections of unknown camera %r", msg.cam)
+                    continue
+                aligner.add(msg.cam, msg.t, msg, arrived)
+            with live_lock:
+                up = {c for c, inst in live.items() if inst}
+            ever_up |= up
+            aligner.set_live(up)
+            for tick in aligner.ready(time.time()):
+                frames = {cam: m for cam, (_, m) in tick.frames.items()}
+                tracks, _ = stage.step(tick.t, frames)
+                pub.put(encode(tracks))
+                published += 1
+            if time.time() - last_status >= opts.status_period_s:
+                last_status = time.time()
+                cams = {c: ("up" if c in up else "down") for c in sorted(known)}
+                status_pub.put(
+                    encode(
+                        StatusMessage(
+                            t=last_status,
+                            service="tracker",
+                            instance=instance,
+                            cams=cams,
+                            counts={
+                                "received": inbox.put_count,
+                                "dropped": inbox.dropped,
+                                "late": aligner.late,
+                                "timed_out": aligner.timed_out,
+                                "ticks": published,
+                                "rejected": sum(rejected.values()),
+                                **{f"rejected_{k}": v for k, v in rejected.items()},
+                            },
+                        )
+                    )
+                )
+        for tick in aligner.flush():
+            tracks, _ = stage.step(tick.t, {cam: m for cam, (_, m) in tick.frames.items()})
+            pub.put(encode(tracks))
+        sub.undeclare()
+        alive_sub.undeclare()
+        token.undeclare()
+    return 0

@@ -1,0 +1,202 @@
+"""``vtwin up``: router, detectors, tracker, collision service and logger as separate processes.
+
+Children are started with ``subprocess`` (fork and exec at once: no child ever inherits an open
+Zenoh session) running ``python -m services.cli <service> ...``, and connect to the router
+through ``VTWIN_ZENOH_CONNECT``. ``vtwin up`` shows the site's status while they run and on
+Ctrl-C or SIGTERM stops them in order (detectors first, router last): SIGTERM, then SIGKILL
+after a grace period, and waits for every one, so nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.site import SiteConfig
+from services.bus import DEFAULT_ROUTER, StopFlag
+
+__all__ = ["ProcessGroup", "UpOptions", "resolve_sources", "run_up"]
+
+log = logging.getLogger("vtwin.up")
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen[bytes]
+    role: str
+
+
+@dataclass
+class ProcessGroup:
+    """Child processes of one deployment, stopped in reverse start order by role."""
+
+    env: dict[str, str]
+    log_dir: Path | None = None
+    children: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, args: Sequence[str], role: str | None = None) -> Child:
+        argv = [sys.executable, "-m", "services.cli", *args]
+        out = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - child keeps it
+        proc = subprocess.Popen(
+            argv,
+            env=self.env,
+            stdout=out if out is not None else None,
+            stderr=subprocess.STDOUT if out is not None else None,
+            stdin=subprocess.DEVNULL,
+        )
+        if out is not None:
+            out.close()
+        child = Child(name, argv, proc, role or name)
+        self.children.append(child)
+        log.debug("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
+        return child
+
+    def running(self, role: str | None = None) -> list[Child]:
+        return [
+            c for c in self.children if c.proc.poll() is None and (role is None or c.role == role)
+        ]
+
+    def stop(self, roles: Sequence[str] | None = None, grace_s: float = 5.0) -> None:
+        """SIGTERM the children of ``roles`` (all when None), SIGKILL whoever outlives
+        ``grace_s``, and reap them all."""
+        targets = [c for c in self.children if roles is None or c.role in roles]
+        for c in targets:
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+        deadline = time.time() + grace_s
+        for c in targets:
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                log.warning(
+                    "%s (pid %d) did not stop in %.0f s: killed", c.name, c.proc.pid, grace_s
+                )
+                c.proc.kill()
+                c.proc.wait()
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        for roles in (("detector",), ("tracker",), ("collision",), ("logger",), ("router",)):
+            self.stop(roles, grace_s)
+        self.stop(None, grace_s)
+
+
+@dataclass(frozen=True)
+class UpOptions:
+    site: Path
+    sources: tuple[str, ...] = ()
+    cameras: int | None = None
+    listen: str = DEFAULT_ROUTER
+    db: Path = Path("vtwin-collisions.sqlite")
+    model: Path | None = None
+    realtime: bool = True
+    exit_when_done: bool = False
+    log_dir: Path | None = None
+    start_delay_s: float = 2.0
+    quiet: bool = False
+
+
+def resolve_sources(
+    site: SiteConfig, sources: Sequence[str], cameras: int | None
+) -> list[tuple[str, str]]:
+    """``(camera, source)`` per detector: a folder holds ``<camera>.mp4`` files; otherwise one
+    source per camera in site order."""
+    cams = [c.id for c in site.cameras]
+    if cameras is not None:
+        if not 1 <= cameras <= len(cams):
+            raise ValueError(f"--cameras {cameras}: the site has {len(cams)} camera(s)")
+        cams = cams[:cameras]
+    if len(sources) == 1 and Path(sources[0]).is_dir():
+        folder = Path(sources[0])
+        missing = [c for c in cams if not (folder / f"{c}.mp4").is_file()]
+        if missing:
+            raise ValueError(f"{folder}: no video for camera(s) {', '.join(missing)}")
+        return [(c, str(folder / f"{c}.mp4")) for c in cams]
+    if len(sources) != len(cams):
+        raise ValueError(
+            f"{len(sources)} source(s) for {len(cams)} camera(s) ({', '.join(cams)}); "
+            "give one per camera or a folder of <camera>.mp4 files"
+        )
+    return list(zip(cams, sources, strict=True))
+
+
+def child_env(connect: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["VTWIN_ZENOH_CONNECT"] = connect
+    env.pop("VTWIN_ZENOH_LISTEN", None)
+    env.pop("VTWIN_ZENOH_MODE", None)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def start_services(group: ProcessGroup, opts: UpOptions) -> None:
+    """Router, logger, collision service and tracker; returns once the router listens."""
+    from services.router import wait_for_endpoint
+
+    group.start("router", ["router", "--listen", opts.listen])
+    if not wait_for_endpoint(opts.listen, 15.0):
+        raise RuntimeError(f"the router did not start listening on {opts.listen}")
+    site = str(opts.site)
+    group.start("logger", ["logger", "--db", str(opts.db), "--site", site])
+    group.start("collision", ["collision", "--site", site])
+    group.start("tracker", ["tracker", "--site", site])
+
+
+def start_detectors(
+    group: ProcessGroup, opts: UpOptions, pairs: Sequence[tuple[str, str]], start_at: float
+) -> None:
+    for cam, src in pairs:
+        args = ["detector", "--site", str(opts.site), "--camera", cam, "--source", src]
+        args += ["--start-at", f"{start_at:.3f}"]
+        if opts.model is not None:
+            args += ["--model", str(opts.model)]
+        if not opts.realtime:
+            args.append("--as-fast-as-possible")
+        group.start(f"detector-{cam}", args, role="detector")
+
+
+def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
+    from services.watch import StatusBoard
+
+    stop = stop or StopFlag()
+    site = SiteConfig.load(opts.site)
+    if not site.paths_file.is_file():
+        raise ValueError(f"{opts.site}: paths file {site.paths_file} not found")
+    pairs = resolve_sources(site, opts.sources, opts.cameras)
+    group = ProcessGroup(child_env(opts.listen), opts.log_dir)
+    try:
+        start_services(group, opts)
+        start_detectors(group, opts, pairs, time.time() + opts.start_delay_s)
+        print(
+            f"vtwin up: site {site.site}, {len(pairs)} camera(s), router {opts.listen}, "
+            f"database {opts.db}; Ctrl-C stops",
+            flush=True,
+        )
+        with StatusBoard(site.site, opts.listen) as board:
+            while not stop.wait(2.0):
+                if not opts.quiet:
+                    print(board.line(), flush=True)
+                dead = [
+                    c for c in group.children if c.role != "detector" and c.proc.poll() is not None
+                ]
+                if dead:
+                    names = ", ".join(f"{c.name} (exit {c.proc.returncode})" for c in dead)
+                    print(f"vtwin up: {names} stopped; stopping the rest", file=sys.stderr)
+                    return 1
+                if opts.exit_when_done and not group.running("detector"):
+                    time.sleep(1.0)  # the last ticks reach the collision service and logger
+                    break
+        return 0
+    finally:
+        group.stop_all()

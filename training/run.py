@@ -1,0 +1,133 @@
+"""``vtwin train detector``: render the data, train, export ONNX, score on held-out renders,
+write the model card. Needs the ``train`` extra (torch CPU, onnx)."""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from training.dataset import HELD_OUT, TRAINING, build_dataset
+
+__all__ = ["train_detector"]
+
+
+def train_detector(
+    out: Path,
+    steps: int = 3000,
+    seed: int = 0,
+    cache: Path | None = None,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Reproduce the committed model at ``out`` (``.onnx``) with its card (``.md``, ``.json``)."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise RuntimeError(
+            "training needs torch: pip install -e '.[train]' (the pinned CPU build)"
+        ) from None
+    from training.detector import TrainConfig, count_parameters, export_onnx, train
+    from training.heldout import score_detector
+
+    cache = cache or Path.home() / ".cache" / "vtwin" / "detector"
+    t0 = time.perf_counter()
+    data = build_dataset(TRAINING, cache, workers, progress)
+    t_data = time.perf_counter() - t0
+    config = TrainConfig(steps=steps, seed=seed)
+    log: list[dict[str, float]] = []
+    t1 = time.perf_counter()
+    model = train(data, config, progress, log)
+    t_train = time.perf_counter() - t1
+    h, w = data.images.shape[1:3]
+    export_onnx(
+        model,
+        out,
+        h,
+        w,
+        metadata={"train_steps": steps, "seed": seed, "data": TRAINING.key()},
+    )
+    held = build_dataset(HELD_OUT, cache, workers, progress)
+    scores = score_detector(out, held)
+    card = {
+        "model": out.name,
+        "input_hw": [h, w],
+        "classes": ["car", "van", "bus"],
+        "parameters": count_parameters(model),
+        "size_bytes": out.stat().st_size,
+        "train": {
+            **asdict(config),
+            "images": len(data.images),
+            "boxes": len(data.boxes),
+            "spec": {**asdict(TRAINING), "key": TRAINING.key()},
+            "render_s": round(t_data, 1),
+            "train_s": round(t_train, 1),
+            "final_loss": round(log[-1]["loss"], 4) if log else None,
+            "machine": f"{platform.machine()}, torch {torch_version()}",
+        },
+        "held_out": {**scores, "spec": {**asdict(HELD_OUT), "key": HELD_OUT.key()}},
+    }
+    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    out.with_suffix(".md").write_text(model_card(card))
+    return card
+
+
+def torch_version() -> str:
+    import torch
+
+    return str(torch.__version__)
+
+
+def model_card(card: dict[str, Any]) -> str:
+    """The markdown model card of a trained detector."""
+    tr, ho = card["train"], card["held_out"]
+    sites = ", ".join(f"{k} (seed {s})" for k, s in tr["spec"]["sites"])
+    held_sites = ", ".join(f"{k} (seed {s})" for k, s in ho["spec"]["sites"])
+    return f"""# {card["model"]}: vtwin's vehicle detector
+
+A small anchor-free single-stage detector (`training/detector.py`) trained from scratch on
+renders of the vtwin digital twin. Output layout as an Ultralytics YOLO11 detect export:
+`[1, 4 + nc, N]`, `cx, cy, w, h` in input pixels, then one sigmoid score per class.
+
+| | |
+|---|---|
+| input | {card["input_hw"][0]} x {card["input_hw"][1]} (H x W), letterboxed, RGB in [0, 1] |
+| classes | {", ".join(card["classes"])} |
+| parameters | {card["parameters"]:,} |
+| file size | {card["size_bytes"] / 1e6:.2f} MB |
+| training | {tr["steps"]} steps of {tr["batch"]} images, AdamW lr {tr["lr"]}, seed {tr["seed"]}, \
+{tr["train_s"] / 60:.1f} min on {tr["threads"]} CPU threads ({tr["machine"]}) |
+| final training loss | {tr["final_loss"]} |
+
+## Data
+Training: {tr["images"]} frames with {tr["boxes"]} boxes; networks: {sites};
+{tr["spec"]["scenes_per_site"]} SUMO scenes per network, {tr["spec"]["cameras"]} cameras each,
+one frame per camera every {tr["spec"]["frame_step_s"]} s, lighting drawn around day, dusk and
+overcast (sun, ambient light and sensor noise jittered). Vehicles less than
+{tr["spec"]["min_visible"]:.0%} visible are ignore regions, not positives. Augmentation: flips,
+zoom 0.75-1.5 with shifts, colour gain, noise.
+
+Held out (never trained or tuned on): {ho["images"]} frames of networks {held_sites}, other
+scene seeds (spec seed {ho["spec"]["seed"]}), {ho["spec"]["cameras"]} cameras, the three named
+lightings without jitter. The `rand` network kind is not used in training at all.
+
+## Held-out results
+Counted vehicles: at least half visible and at least 14 source pixels on the short side
+({ho["truths"]} boxes); less visible or smaller ones are ignored (neither right nor wrong).
+
+| metric | value |
+|---|---|
+| mAP@0.5 (vehicle, class-agnostic) | {ho["map50"]:.3f} |
+| mAP@0.5:0.95 (vehicle) | {ho["map50_95"]:.3f} |
+| recall@0.5 at score >= {ho["score_threshold"]} | {ho["recall"]:.3f} |
+| mAP@0.5 mean over car/van/bus | {ho["class_map50"]:.3f} |
+| mAP@0.5:0.95 mean over car/van/bus | {ho["class_map50_95"]:.3f} |
+| median time per frame (1 thread, letterbox + inference + decode) | {ho["ms_per_image"]} ms |
+
+Reproduce: `pip install -e '.[train,twin]' && vtwin train detector --out models/{card["model"]}`.
+Limits: trained only on our renders (boxes-and-cabins vehicles, no pedestrians, no weather); on
+real footage use your own YOLO export with `--model`.
+"""
