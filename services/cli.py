@@ -210,8 +210,8 @@ def _service_parsers(sub: Any) -> None:
     d.add_argument(
         "--source",
         default=os.environ.get("VTWIN_SOURCE") or None,
-        required=not os.environ.get("VTWIN_SOURCE"),
-        help="video file, RTSP URL or device number ($VTWIN_SOURCE)",
+        help="video file, RTSP URL or device number; '{camera}' is replaced by the camera id "
+        "($VTWIN_SOURCE; default: the camera's source in the site file)",
     )
     d.add_argument(
         "--model",
@@ -270,6 +270,12 @@ def _service_parsers(sub: Any) -> None:
     up.add_argument("--exit-when-done", action="store_true", help="stop when every source ends")
     up.add_argument("--log-dir", type=Path, default=None, help="one log file per service")
     up.add_argument("--quiet", action="store_true", help="no status lines")
+    up.add_argument(
+        "--start-delay",
+        type=float,
+        default=4.0,
+        help="seconds from start to frame 0 of file sources (detectors load their model)",
+    )
 
     w = sub.add_parser("watch", help="print collision messages as they come")
     w.add_argument("keyexpr", nargs="?", default="vtwin/**/collision")
@@ -310,6 +316,7 @@ def _services(args: argparse.Namespace) -> int:
                 exit_when_done=args.exit_when_done,
                 log_dir=args.log_dir,
                 quiet=args.quiet,
+                start_delay_s=args.start_delay,
             ),
             stop,
         )

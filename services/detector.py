@@ -28,7 +28,7 @@ from common.messages import DetectionsMessage, StatusMessage, encode
 from common.site import SiteConfig
 from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
 
-__all__ = ["DetectorOptions", "claim_camera", "default_model", "run_detector"]
+__all__ = ["DetectorOptions", "camera_source", "claim_camera", "default_model", "run_detector"]
 
 log = logging.getLogger("vtwin.detector")
 
@@ -42,7 +42,7 @@ def default_model() -> Path:
 class DetectorOptions:
     site: Path
     camera: str  # a camera id of the site, or "auto"
-    source: str
+    source: str | None  # may hold "{camera}"; None: the camera's ``source`` in the site file
     model: Path
     zenoh: ZenohOptions
     realtime: bool = True
@@ -92,6 +92,19 @@ def claim_camera(
         skip.add(cam)
 
 
+def camera_source(site: SiteConfig, cam: str, pattern: str | None) -> str:
+    """The source of ``cam``: ``pattern`` with ``{camera}`` filled in, else the site's
+    ``source`` of that camera (a relative file path is relative to the site file)."""
+    if pattern:
+        return pattern.replace("{camera}", cam)
+    src = site.camera(cam).source
+    if not src:
+        raise ValueError(f"camera {cam} has no source in the site file; pass --source")
+    if src.isdigit() or "://" in src or Path(src).is_absolute():
+        return src
+    return str(site.base_dir / src)
+
+
 def _cam_of(key: str) -> str:
     # vtwin/<site>/alive/detector/<cam>/<instance>
     parts = key.split("/")
@@ -106,16 +119,24 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
     if opts.camera != "auto" and opts.camera not in cams:
         raise ValueError(f"{opts.site}: no camera {opts.camera!r}; the site has {', '.join(cams)}")
     det = Detector(opts.model, DetectorConfig(threads=opts.threads, score_threshold=opts.score))
-    cap, is_file = _open_source(opts.source)
+    if opts.camera != "auto":
+        source = camera_source(site, opts.camera, opts.source)
+        cap, is_file = _open_source(source)  # a bad source fails before joining the network
     instance = opts.instance or instance_id()
     keys = Keys(site.site)
     with open_session(opts.zenoh) as session:
         if opts.camera == "auto":
             cam, token = claim_camera(session, keys, cams, instance)
+            try:
+                source = camera_source(site, cam, opts.source)
+                cap, is_file = _open_source(source)
+            except ValueError:
+                token.undeclare()
+                raise
         else:
             cam = opts.camera
             token = session.liveliness().declare_token(keys.alive("detector", f"{cam}/{instance}"))
-        log.info("camera %s: source %s, model %s", cam, opts.source, opts.model.name)
+        log.info("camera %s: source %s, model %s", cam, source, opts.model.name)
         pub = session.declare_publisher(
             keys.detections(cam),
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -200,7 +221,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
         th.join(timeout=2.0)
         cap.release()
         if read_error:
-            log.error("camera %s: source %s failed: %s", cam, opts.source, read_error[0])
+            log.error("camera %s: source %s failed: %s", cam, source, read_error[0])
         log.info(
             "camera %s: %d frames read, %d published, %d dropped (inference behind)",
             cam,

@@ -103,7 +103,7 @@ class UpOptions:
     realtime: bool = True
     exit_when_done: bool = False
     log_dir: Path | None = None
-    start_delay_s: float = 2.0
+    start_delay_s: float = 4.0
     quiet: bool = False
 
 

@@ -1,0 +1,76 @@
+# vtwin on one host: a Zenoh router, N detectors (one camera each, claimed automatically),
+# the fusion tracker, the collision service and the logger.
+#
+#   vtwin twin suite --out deploy/twin-site --scenarios 1 --collision-share 1
+#   vtwin paths build --site deploy/twin-site/site.yaml --out deploy/twin-site/paths.json
+#   docker compose -f deploy/compose.yaml up --build --scale detector=4
+#   vtwin watch            # on the host: subscribes vtwin/**/collision via localhost:7447
+#
+# VTWIN_SITE_DIR (default ./twin-site) is mounted read-only at /site; detectors read
+# /site/$VTWIN_SCENARIO/<camera>.mp4 (set VTWIN_SOURCE to an RTSP pattern for real cameras,
+# e.g. rtsp://cams.local/{camera}). The router image is ours (`vtwin router`), the same
+# eclipse-zenoh version as the services (pinned in pyproject.toml).
+name: vtwin
+
+x-service: &service
+  image: vtwin:latest
+  restart: unless-stopped
+  volumes:
+    - ${VTWIN_SITE_DIR:-./twin-site}:/site:ro
+  depends_on:
+    router:
+      condition: service_healthy
+
+x-env: &env
+  VTWIN_ZENOH_CONNECT: tcp/router:7447
+  VTWIN_SITE: /site/site.yaml
+
+services:
+  router:
+    image: vtwin:latest
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+    restart: unless-stopped
+    command: ["vtwin", "router", "--listen", "tcp/0.0.0.0:7447"]
+    ports:
+      - "7447:7447"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1)"]
+      interval: 5s
+      timeout: 2s
+      retries: 12
+
+  detector:
+    <<: *service
+    command: ["vtwin", "detector", "--camera", "auto"]
+    environment:
+      <<: *env
+      VTWIN_SOURCE: /site/${VTWIN_SCENARIO:-s000}/{camera}.mp4
+    deploy:
+      replicas: 4
+
+  tracker:
+    <<: *service
+    command: ["vtwin", "tracker"]
+    environment:
+      <<: *env
+
+  collision:
+    <<: *service
+    command: ["vtwin", "collision"]
+    environment:
+      <<: *env
+
+  logger:
+    <<: *service
+    command: ["vtwin", "logger"]
+    environment:
+      <<: *env
+      VTWIN_DB: /data/collisions.sqlite
+    volumes:
+      - ${VTWIN_SITE_DIR:-./twin-site}:/site:ro
+      - vtwin-db:/data
+
+volumes:
+  vtwin-db:

@@ -1,0 +1,164 @@
+"""deploy/compose.yaml without a Docker engine: validated against the code, then every service's
+command run as a local process with the compose environment (the router host mapped to
+127.0.0.1, the site volume to a twin suite) until collisions reach the logger."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from tests.integration.conftest import free_endpoint
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+COMPOSE = REPO / "deploy" / "compose.yaml"
+
+
+def _compose() -> dict[str, Any]:
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def _interpolate(value: str, env: dict[str, str]) -> str:
+    return re.sub(
+        r"\$\{(\w+)(?::-([^}]*))?\}", lambda m: env.get(m.group(1), m.group(2) or ""), value
+    )
+
+
+def _env_vars_read_by_the_code() -> set[str]:
+    names: set[str] = set()
+    for f in (REPO / "services").glob("*.py"):
+        names |= set(re.findall(r"\"(VTWIN_[A-Z_]+)\"", f.read_text()))
+    return names
+
+
+def test_compose_is_consistent_with_the_code() -> None:
+    from services.cli import build_parser
+
+    doc = _compose()
+    services = doc["services"]
+    assert {"router", "detector", "tracker", "collision", "logger"} <= set(services)
+    known_env = _env_vars_read_by_the_code()
+    named_volumes = set(doc.get("volumes") or {})
+    router_port = None
+    for name, svc in services.items():
+        cmd = svc["command"]
+        assert cmd[0] == "vtwin", f"{name}: command must run vtwin"
+        env = {k: _interpolate(str(v), {}) for k, v in (svc.get("environment") or {}).items()}
+        unknown = set(env) - known_env
+        assert not unknown, f"{name}: environment variables no service reads: {unknown}"
+        # The command parses, with the service's environment supplying the rest.
+        old = dict(os.environ)
+        try:
+            os.environ.update(env)
+            args = build_parser().parse_args(cmd[1:])
+        finally:
+            os.environ.clear()
+            os.environ.update(old)
+        assert args.command == cmd[1]
+        mounts = []
+        for vol in svc.get("volumes") or []:
+            src, dst = _interpolate(vol, {}).split(":")[:2]
+            mounts.append(dst)
+            if not src.startswith((".", "/")):
+                assert src in named_volumes, f"{name}: volume {src} is not declared"
+        for key in ("VTWIN_SITE", "VTWIN_DB"):
+            if key in env:
+                assert any(env[key].startswith(m + "/") for m in mounts), f"{name}: {key} unmounted"
+        if name == "router":
+            listen = cmd[cmd.index("--listen") + 1]
+            router_port = listen.rsplit(":", 1)[1]
+            assert any(str(p).endswith(f":{router_port}") for p in svc["ports"])
+            assert "healthcheck" in svc
+        else:
+            assert env["VTWIN_ZENOH_CONNECT"] == f"tcp/router:{router_port or 7447}"
+            assert svc.get("restart") == "unless-stopped"
+    assert services["detector"]["deploy"]["replicas"] >= 1
+    assert (REPO / "deploy" / "Dockerfile").is_file()
+    assert "7447" in (router_port or "")
+
+
+@pytest.mark.slow
+def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    import json
+
+    from services.demo import Recorder
+
+    manifest = json.loads((bus_suite / "manifest.json").read_text())
+    sid = next(s["id"] for s in manifest["scenarios"] if s["label"] == "collision")
+    endpoint = free_endpoint()
+    port = endpoint.rsplit(":", 1)[1]
+    (tmp_path / "data").mkdir()
+    interp = {"VTWIN_SITE_DIR": str(bus_suite), "VTWIN_SCENARIO": sid}
+
+    def local(text: str) -> str:
+        text = _interpolate(text, interp)
+        text = text.replace("tcp/router:7447", endpoint).replace("tcp/0.0.0.0:7447", endpoint)
+        return text.replace("/site/", f"{bus_suite}/").replace("/data/", f"{tmp_path}/data/")
+
+    procs: list[subprocess.Popen[bytes]] = []
+    services = _compose()["services"]
+
+    def start(name: str) -> None:
+        svc = services[name]
+        env = dict(os.environ)
+        env.update({k: local(str(v)) for k, v in (svc.get("environment") or {}).items()})
+        argv = [sys.executable, "-m", "services.cli", *[local(c) for c in svc["command"][1:]]]
+        for _ in range((svc.get("deploy") or {}).get("replicas", 1)):
+            with open(tmp_path / f"{name}-{len(procs)}.log", "wb") as log:
+                procs.append(
+                    subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+                )
+
+    try:
+        from services.router import wait_for_endpoint
+
+        start("router")  # first: a client session waits until it reaches the router
+        assert wait_for_endpoint(endpoint, 15)
+        with Recorder("twin", endpoint) as rec:
+            for name in ("logger", "collision", "tracker", "detector"):
+                start(name)
+            deadline = time.time() + 60
+            while time.time() < deadline:
+                detectors = procs[-4:]
+                if all(p.poll() is not None for p in detectors):
+                    break
+                time.sleep(0.2)
+            time.sleep(1.5)
+            _, cols = rec.take()
+        assert [p.returncode for p in procs[-4:]] == [0, 0, 0, 0]
+        claimed = sorted(
+            line.split()[5].rstrip(":")
+            for f in tmp_path.glob("detector-*.log")
+            for line in f.read_text().splitlines()
+            if "vtwin.detector INFO camera" in line and "source" in line
+        )
+        assert claimed == ["cam1", "cam2", "cam3", "cam4"], "each replica claims its own camera"
+        assert cols, "no collision message on vtwin/**/collision"
+        assert all(p.poll() is None for p in procs[:4]), "a core service died"
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    with sqlite3.connect(tmp_path / "data" / "collisions.sqlite") as con:
+        stored = con.execute("SELECT COUNT(*) FROM collision").fetchone()[0]
+    assert stored == len({(m.t, m.ids) for _, m in cols})
+    assert port in endpoint

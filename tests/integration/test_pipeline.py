@@ -1,0 +1,211 @@
+"""The distributed pipeline: real processes, real Zenoh sessions on 127.0.0.1, the committed ONNX
+model on rendered twin videos, a real SQLite file."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[2]
+
+from tests.integration.conftest import free_endpoint  # noqa: E402
+
+
+def descendants(pid: int) -> set[int]:
+    """PIDs of every process below ``pid`` (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(ppid, []).append(int(d.name))
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            if c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _collision_scenario(suite: Path) -> dict:
+    manifest = json.loads((suite / "manifest.json").read_text())
+    return next(s for s in manifest["scenarios"] if s["label"] == "collision")
+
+
+def _truth_pair(suite: Path, info: dict, tracks: list, cols: list, start: float) -> dict:
+    """Per collision message with p >= 0.5: the truth pair it names (or None), by matching
+    tracks to true vehicles within 3 m at the same frame."""
+    from common.evaluation import assign_frame
+    from twin.truth import ScenarioTruth
+
+    truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
+    by_t = {round(m.t, 6): m for _, m in tracks}
+    names: dict[tuple[int, int], tuple[str, str] | None] = {}
+    first: dict[tuple[str, str], float] = {}
+    for _, c in cols:
+        if c.p < 0.5:
+            continue
+        tm = by_t.get(round(c.t, 6))
+        if tm is None:
+            continue
+        k = int(round((c.t - start) * truth.fps))
+        vi, pose = truth.frame(k)
+        ids = np.array([tr.id for tr in tm.tracks])
+        xy = np.array([tr.xy for tr in tm.tracks]).reshape(-1, 2)
+        r, cc = assign_frame(pose[:, :2], xy, 3.0)
+        to_truth = {int(ids[j]): truth.vehicles[int(vi[i])].vid for i, j in zip(r, cc, strict=True)}
+        a, b = to_truth.get(c.ids[0]), to_truth.get(c.ids[1])
+        pair = tuple(sorted((a, b))) if a and b else None
+        names[c.ids] = pair
+        if pair is not None:
+            first.setdefault(pair, float(truth.frame_times[k]))
+    return {"names": names, "first_warning": first}
+
+
+def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_cleanly(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """vtwin up on a twin collision scenario: a warning for the true pair on vtwin/**/collision
+    before first contact, the same messages in the logger's database and history, and on
+    SIGTERM every process it started is gone within a few seconds."""
+    from common.messages import decode_detections
+    from services.bus import ZenohOptions
+    from services.demo import Recorder
+    from services.watch import query_history
+
+    info = _collision_scenario(bus_suite)
+    contact = info["collisions"][0]["t"]
+    endpoint = free_endpoint()
+    db = tmp_path / "log.sqlite"
+    cmd = [
+        sys.executable, "-m", "services.cli", "up", "--site", str(bus_suite / "site.yaml"),
+        "--sources", str(bus_suite / info["id"]), "--listen", endpoint, "--db", str(db),
+        "--log-dir", str(tmp_path / "logs"), "--quiet", "--start-delay", "5",
+    ]  # fmt: skip
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+    starts: list[float] = []
+    try:
+        with Recorder("twin", endpoint) as rec:
+            rec.session.declare_subscriber(
+                "vtwin/twin/cam/*/detections",
+                lambda s: starts.append(decode_detections(s.payload.to_bytes()).t),
+            )
+            n_frames = int(info["duration_s"] * info["fps"])
+            deadline = time.time() + 60
+            procs: set[int] = set()
+            while time.time() < deadline and len(rec.tracks) < n_frames:
+                procs |= descendants(up.pid)
+                time.sleep(0.2)
+            time.sleep(1.0)
+            tracks, cols = rec.take()
+            history = query_history("twin", ZenohOptions("client", (endpoint,)), {})
+            procs |= descendants(up.pid)
+        assert len(tracks) >= n_frames - 2, f"only {len(tracks)} ticks of {n_frames}"
+        start = min(starts)
+        named = _truth_pair(bus_suite, info, tracks, cols, start)
+        first = named["first_warning"].get(("s0", "s1"))
+        assert first is not None, f"no warning for the true pair; warned {named['names']}"
+        assert first < contact, f"first warning at {first:.2f} s, contact at {contact:.2f} s"
+        # Every message the client saw is in the database once, and history returns them.
+        sent = {(round(m.t, 6), m.ids) for _, m in cols}
+        with sqlite3.connect(db) as con:
+            rows = con.execute("SELECT t, a, b FROM collision").fetchall()
+        stored = {(round(t, 6), (a, b)) for t, a, b in rows}
+        assert len(rows) == len(stored)
+        assert sent <= stored
+        assert {(round(r["t"], 6), tuple(r["ids"])) for r in history} == stored
+        pair_hist = query_history(
+            "twin",
+            ZenohOptions("client", (endpoint,)),
+            {"pair": f"{cols[0][1].ids[0]},{cols[0][1].ids[1]}"},
+        )
+        assert pair_hist and all(tuple(r["ids"]) == cols[0][1].ids for r in pair_hist)
+        assert len(procs) >= 8  # router, logger, collision, tracker and 4 detectors
+    finally:
+        t0 = time.time()
+        up.send_signal(signal.SIGTERM)
+        try:
+            up.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            raise
+    took = time.time() - t0
+    assert up.returncode == 0, up.stdout.read().decode() if up.stdout else ""
+    assert took < 10, f"vtwin up took {took:.1f} s to stop"
+    left = [p for p in procs if alive(p)]
+    assert not left, f"processes left after SIGTERM: {left}"
+
+
+def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """Same scenario, same model, same code: the services over Zenoh and services.replay in one
+    process give the same collision messages when no frame was dropped or late."""
+    from common.detection import Detector
+    from common.messages import decode_detections
+    from common.paths import PathMap
+    from common.site import SiteConfig
+    from services.demo import Recorder
+    from services.detector import default_model
+    from services.replay import replay_videos
+
+    info = _collision_scenario(bus_suite)
+    endpoint = free_endpoint()
+    cmd = [
+        sys.executable, "-m", "services.cli", "up", "--site", str(bus_suite / "site.yaml"),
+        "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
+        "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
+        "--exit-when-done", "--start-delay", "5",
+    ]  # fmt: skip
+    starts: list[float] = []
+    with Recorder("twin", endpoint) as rec:
+        rec.session.declare_subscriber(
+            "vtwin/twin/cam/*/detections",
+            lambda s: starts.append(decode_detections(s.payload.to_bytes()).t),
+        )
+        up = subprocess.run(cmd, capture_output=True, text=True, timeout=90, cwd=REPO)
+        assert up.returncode == 0, up.stdout + up.stderr
+        time.sleep(0.5)
+        tracks, cols = rec.take()
+    start = min(starts)
+    logs = "\n".join(p.read_text() for p in (tmp_path / "logs").glob("detector-*.log"))
+    dropped = sum(int(w.split()[0]) for w in logs.split("published, ")[1:])
+    site = SiteConfig.load(bus_suite / "site.yaml")
+    local = []
+    for fr in replay_videos(
+        site, PathMap.load(bus_suite / "paths.json"), bus_suite / info["id"],
+        Detector(default_model()), info["fps"], start=start,
+    ):  # fmt: skip
+        local.extend(fr.collisions)
+    dist = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for _, m in cols)
+    here = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for m in local)
+    if dropped:
+        pytest.fail(f"{dropped} frame(s) dropped by slow inference; runs not comparable:\n{logs}")
+    assert dist == here
+    warned_dist = {m.ids for _, m in cols if m.p >= 0.5}
+    warned_here = {m.ids for m in local if m.p >= 0.5}
+    assert warned_dist == warned_here and warned_here

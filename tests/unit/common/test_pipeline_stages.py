@@ -1,0 +1,63 @@
+"""The stages as the services run them: tracks messages carry what the collision test needs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.collision import CollisionConfig, assess_collisions
+from common.messages import decode_tracks, encode
+from common.pipeline import CollisionStage, TickResult, predictions_from_tracks, tracks_message
+from common.tracking import TrackSnapshot
+from tests.helpers import line, predictions
+
+
+def _tick(pred) -> TickResult:  # type: ignore[no-untyped-def]
+    ids = np.unique(pred.owner)
+    n = len(ids)
+    snap = TrackSnapshot(
+        ids=ids.astype(np.int64),
+        xy=pred.future[[int(np.flatnonzero(pred.owner == i)[0]) for i in ids], 0],
+        velocity=np.zeros((n, 2)),
+        confirmed=np.ones(n, bool),
+        det=np.arange(n, dtype=np.int64),
+        last_hit=np.zeros(n),
+    )
+    return TickResult(t=5.0, tracks=snap, predictions=pred)
+
+
+def _crossing():  # type: ignore[no-untyped-def]
+    t = 3.0 * np.arange(1, 31) / 30
+    return predictions(
+        {
+            1: {"p_east": line([-15, 0], [10, 0], t), "p_north": line([-15, 0], [10, 1], t)},
+            2: {"p_south": line([0, 15], [0, -10], t)},
+            3: {"p_far": line([100, 100], [0, 10], t)},
+        },
+        t,
+    )
+
+
+def test_the_collision_test_on_a_decoded_tracks_message_equals_the_in_process_one() -> None:
+    pred = _crossing()
+    msg = tracks_message(0, _tick(pred), [("cam1",), ("cam2",), ()], horizon_s=3.0)
+    got = predictions_from_tracks(decode_tracks(encode(msg)))
+    cfg = CollisionConfig()
+    assert assess_collisions(got, cfg) == assess_collisions(pred, cfg)
+    assert [tr.cams for tr in msg.tracks] == [("cam1",), ("cam2",), ()]
+
+
+def test_a_risk_is_published_while_it_lasts_and_cleared_once() -> None:
+    pred = _crossing()
+    stage = CollisionStage(CollisionConfig(), lambda xy: "Z1")
+    msg = tracks_message(0, _tick(pred), [(), (), ()], 3.0)
+    first, risks = stage.step(msg)
+    assert [m.ids for m in first] == [(1, 2)] and first[0].p > 0 and first[0].zone == "Z1"
+    again, _ = stage.step(msg)
+    assert [m.p for m in again] == [first[0].p]
+    # The pair is gone: one message with p = 0, then nothing.
+    empty = tracks_message(
+        1, _tick(predictions({3: {"p_far": pred.future[-1]}}, pred.times)), [()], 3.0
+    )
+    cleared, _ = stage.step(empty)
+    assert [(m.ids, m.p) for m in cleared] == [((1, 2), 0.0)]
+    assert stage.step(empty)[0] == []

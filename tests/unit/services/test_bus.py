@@ -1,0 +1,79 @@
+"""Bus plumbing without a network: options, key space, the bounded queue, source lists."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from services.bus import BoundedQueue, Keys, ZenohOptions, add_zenoh_arguments
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    return p.parse_args(argv)
+
+
+def test_options_come_from_arguments_then_environment_then_defaults() -> None:
+    env = {"VTWIN_ZENOH_CONNECT": "tcp/router:7447,tcp/backup:7447"}
+    assert ZenohOptions.from_args(_args(), env).connect == ("tcp/router:7447", "tcp/backup:7447")
+    got = ZenohOptions.from_args(_args("--connect", "tcp/127.0.0.1:9000"), env)
+    assert got.connect == ("tcp/127.0.0.1:9000",)
+    assert ZenohOptions.from_args(_args(), {}).connect == ("tcp/127.0.0.1:7447",)
+    router = ZenohOptions.from_args(_args("--listen", "tcp/127.0.0.1:7000"), {}, mode="router")
+    assert (
+        router.mode == "router"
+        and router.connect == ()
+        and router.listen == ("tcp/127.0.0.1:7000",)
+    )
+    with pytest.raises(ValueError, match="must look like tcp/"):
+        ZenohOptions(connect=("localhost",))
+    with pytest.raises(ValueError, match="zenoh mode"):
+        ZenohOptions(mode="server")
+
+
+def test_a_missing_zenoh_config_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="zenoh config file not found"):
+        ZenohOptions(config_file=tmp_path / "z.json5").to_config()
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ValueError, match="bad.json5: not a valid zenoh config"):
+        ZenohOptions(config_file=bad).to_config()
+
+
+def test_key_space() -> None:
+    k = Keys("town")
+    assert k.detections("cam1") == "vtwin/town/cam/cam1/detections"
+    assert k.collision("Z1") == "vtwin/town/zone/Z1/collision"
+    assert k.alive("detector", "cam1/42") == "vtwin/town/alive/detector/cam1/42"
+    assert k.log == "vtwin/town/log/collision" and k.status == "vtwin/town/status"
+
+
+def test_the_queue_drops_the_oldest_and_counts() -> None:
+    q: BoundedQueue[int] = BoundedQueue(3)
+    for i in range(5):
+        q.put(i)
+    assert q.dropped == 2 and q.put_count == 5
+    assert [q.get(0), q.get(0), q.get(0), q.get(0)] == [2, 3, 4, None]
+
+
+def test_sources_per_camera(tmp_path: Path) -> None:
+    from common.site import SiteConfig
+    from services.detector import camera_source
+    from services.up import resolve_sources
+
+    site = SiteConfig.load(Path(__file__).parents[3] / "deploy" / "example-site" / "site.yaml")
+    (tmp_path / "cam1.mp4").write_bytes(b"")
+    with pytest.raises(ValueError, match="no video for camera"):
+        resolve_sources(site, [str(tmp_path)], None)
+    (tmp_path / "cam2.mp4").write_bytes(b"")
+    assert [c for c, _ in resolve_sources(site, [str(tmp_path)], None)] == ["cam1", "cam2"]
+    assert resolve_sources(site, ["rtsp://x/1"], 1) == [("cam1", "rtsp://x/1")]
+    with pytest.raises(ValueError, match="1 source"):
+        resolve_sources(site, ["a.mp4"], None)
+    with pytest.raises(ValueError, match="--cameras 3"):
+        resolve_sources(site, ["a", "b", "c"], 3)
+    assert camera_source(site, "cam2", "rtsp://h/{camera}") == "rtsp://h/cam2"
+    assert camera_source(site, "cam1", None).endswith("example-site/cam1.mp4")
