@@ -226,6 +226,12 @@ def _service_parsers(sub: Any) -> None:
     )
     d.add_argument("--start-at", type=float, default=None, help="epoch time of frame 0 (files)")
     d.add_argument("--fps", type=float, default=None, help="override the source's frame rate")
+    d.add_argument(
+        "--replay-speed",
+        type=float,
+        default=1.0,
+        help="files: play at this multiple of real time (capture times stay the video's)",
+    )
     d.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
     d.add_argument("--score", type=float, default=0.35, help="detection score threshold")
     d.add_argument("--queue", type=int, default=2, help="frames buffered before the oldest drop")
@@ -234,7 +240,12 @@ def _service_parsers(sub: Any) -> None:
     t = sub.add_parser("tracker", help="fuse all cameras, track, associate, predict")
     _site_arg(t)
     t.add_argument("--paths", type=Path, default=None, help="path map (default: the site's)")
-    t.add_argument("--tick-s", type=float, default=0.1, help="tick length, seconds")
+    t.add_argument(
+        "--tick-s",
+        type=float,
+        default=0.05,
+        help="tick length, seconds: one frame per camera per tick (0.05 suits 20 fps cameras)",
+    )
     t.add_argument(
         "--max-wait-ms", type=float, default=100.0, help="longest wait for a slow camera"
     )
@@ -267,6 +278,7 @@ def _service_parsers(sub: Any) -> None:
     up.add_argument("--db", type=Path, default=Path("vtwin-collisions.sqlite"))
     up.add_argument("--model", type=Path, default=None, help="ONNX detect model")
     up.add_argument("--as-fast-as-possible", action="store_true", help="replay files unpaced")
+    up.add_argument("--replay-speed", type=float, default=1.0, help="files: multiple of real time")
     up.add_argument("--exit-when-done", action="store_true", help="stop when every source ends")
     up.add_argument("--log-dir", type=Path, default=None, help="one log file per service")
     up.add_argument("--quiet", action="store_true", help="no status lines")
@@ -313,6 +325,7 @@ def _services(args: argparse.Namespace) -> int:
                 db=args.db,
                 model=args.model,
                 realtime=not args.as_fast_as_possible,
+                replay_speed=args.replay_speed,
                 exit_when_done=args.exit_when_done,
                 log_dir=args.log_dir,
                 quiet=args.quiet,
@@ -332,6 +345,7 @@ def _services(args: argparse.Namespace) -> int:
                 model=args.model or default_model(),
                 zenoh=zopts,
                 realtime=not args.as_fast_as_possible,
+                replay_speed=args.replay_speed,
                 start_at=args.start_at,
                 fps=args.fps,
                 threads=args.threads,

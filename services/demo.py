@@ -47,7 +47,7 @@ from twin.truth import ScenarioTruth
 __all__ = ["Recorder", "run_demo"]
 
 TILE = (640, 360)
-FPS = 10.0
+FPS = 20.0
 DURATION_S = 12.0
 
 
@@ -313,7 +313,7 @@ def run_demo(
         reports.append(rep)
 
     summary = {
-        "twin": "SUMO town (zones A-D), 4 cameras at 10 fps; detections: the committed ONNX "
+        "twin": "SUMO town (zones A-D), 4 cameras at 20 fps; detections: the committed ONNX "
         "detector on the rendered videos; pipeline: router, detectors, tracker, collision and "
         "logger as separate processes over Zenoh",
         "alarm_p": alarm,

@@ -3,8 +3,9 @@
 A reader thread opens the source with OpenCV (a file, an RTSP URL or a device number; never a
 shell) and puts frames into a queue of ``--queue`` frames that drops the *oldest* when
 inference falls behind, so latency stays bounded; drops are counted and reported in status.
-Files are replayed at their frame rate (``--as-fast-as-possible`` for evaluation), frame ``k``
-stamped ``start + k / fps``; live sources are stamped with the wall clock when grabbed.
+Files are replayed at their frame rate (``--replay-speed`` slows or speeds that up,
+``--as-fast-as-possible`` drops nothing and waits for inference), frame ``k`` stamped
+``start + k / fps``; live sources are stamped with the wall clock when grabbed.
 
 ``--camera auto`` claims the first camera of the site that no other detector holds, through
 liveliness tokens ``vtwin/<site>/alive/detector/<cam>/<instance>``; two detectors that claim
@@ -46,6 +47,7 @@ class DetectorOptions:
     model: Path
     zenoh: ZenohOptions
     realtime: bool = True
+    replay_speed: float = 1.0  # files: multiple of real time; capture times stay the video's
     start_at: float | None = None  # epoch of frame 0 for file replays; default: now
     fps: float | None = None  # override the source's frame rate
     threads: int = 1
@@ -116,6 +118,8 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
     site = SiteConfig.load(opts.site)
     cams = [c.id for c in site.cameras]
+    if not opts.replay_speed > 0:
+        raise ValueError(f"--replay-speed must be > 0, got {opts.replay_speed}")
     if opts.camera != "auto" and opts.camera not in cams:
         raise ValueError(f"{opts.site}: no camera {opts.camera!r}; the site has {', '.join(cams)}")
     det = Detector(opts.model, DetectorConfig(threads=opts.threads, score_threshold=opts.score))
@@ -154,7 +158,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
             try:
                 while not stop.is_set():
                     if is_file and opts.realtime:
-                        wait = start + seq / fps - time.time()
+                        wait = start + seq / (fps * opts.replay_speed) - time.time()
                         if wait > 0 and stop.wait(wait):
                             break
                     ok, frame = cap.read()

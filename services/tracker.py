@@ -41,7 +41,7 @@ class TrackerOptions:
     site: Path
     zenoh: ZenohOptions
     paths: Path | None = None
-    tick_s: float = 0.1
+    tick_s: float = 0.05
     max_wait_s: float = 0.1
     queue: int = 1024
     status_period_s: float = 1.0

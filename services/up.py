@@ -101,6 +101,7 @@ class UpOptions:
     db: Path = Path("vtwin-collisions.sqlite")
     model: Path | None = None
     realtime: bool = True
+    replay_speed: float = 1.0
     exit_when_done: bool = False
     log_dir: Path | None = None
     start_delay_s: float = 4.0
@@ -163,6 +164,8 @@ def start_detectors(
             args += ["--model", str(opts.model)]
         if not opts.realtime:
             args.append("--as-fast-as-possible")
+        if opts.replay_speed != 1.0:
+            args += ["--replay-speed", str(opts.replay_speed)]
         group.start(f"detector-{cam}", args, role="detector")
 
 

@@ -26,14 +26,23 @@ def free_endpoint() -> str:
 
 
 @pytest.fixture(scope="session")
-def bus_suite(small_suite: Path) -> Path:
-    """The small twin suite with its path maps."""
+def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The demo's suite (our town, seed 7: a collision and a near miss, 12 s, 20 fps, four
+    1280x720 cameras) and its path maps: the pipeline's tests run the detector on its videos."""
     from twin.pathbuild import PathBuildOptions, build_paths
+    from twin.suite import SuiteOptions, generate_suite
 
-    if not (small_suite / "paths.json").is_file():
-        build_paths(
-            PathBuildOptions(
-                site=small_suite / "site.yaml", out=small_suite / "paths.json", progress=False
-            )
+    out = tmp_path_factory.mktemp("bus-suite")
+    generate_suite(
+        SuiteOptions(
+            out=out,
+            scenarios=2,
+            seed=7,
+            duration=12.0,
+            fps=20.0,
+            collision_share=0.5,
+            progress=False,
         )
-    return small_suite
+    )
+    build_paths(PathBuildOptions(site=out / "site.yaml", out=out / "paths.json", progress=False))
+    return out

@@ -106,7 +106,8 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint, "--db", str(db),
         "--log-dir", str(tmp_path / "logs"), "--quiet", "--start-delay", "5",
     ]  # fmt: skip
-    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+    with open(tmp_path / "up.log", "wb") as out:
+        up = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
     starts: list[float] = []
     try:
         with Recorder("twin", endpoint) as rec:
@@ -154,7 +155,7 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
             up.kill()
             raise
     took = time.time() - t0
-    assert up.returncode == 0, up.stdout.read().decode() if up.stdout else ""
+    assert up.returncode == 0, (tmp_path / "up.log").read_text()
     assert took < 10, f"vtwin up took {took:.1f} s to stop"
     left = [p for p in procs if alive(p)]
     assert not left, f"processes left after SIGTERM: {left}"
@@ -164,7 +165,8 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     bus_suite: Path, tmp_path: Path
 ) -> None:
     """Same scenario, same model, same code: the services over Zenoh and services.replay in one
-    process give the same collision messages when no frame was dropped or late."""
+    process give the same collision messages when no frame was dropped or late. Replayed at
+    half speed (capture times stay the video's) so a busy 2-core machine drops nothing."""
     from common.detection import Detector
     from common.messages import decode_detections
     from common.paths import PathMap
@@ -179,18 +181,24 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
         sys.executable, "-m", "services.cli", "up", "--site", str(bus_suite / "site.yaml"),
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
-        "--exit-when-done", "--start-delay", "5",
+        "--exit-when-done", "--start-delay", "5", "--replay-speed", "0.5",
     ]  # fmt: skip
     starts: list[float] = []
-    with Recorder("twin", endpoint) as rec:
-        rec.session.declare_subscriber(
-            "vtwin/twin/cam/*/detections",
-            lambda s: starts.append(decode_detections(s.payload.to_bytes()).t),
-        )
-        up = subprocess.run(cmd, capture_output=True, text=True, timeout=90, cwd=REPO)
-        assert up.returncode == 0, up.stdout + up.stderr
-        time.sleep(0.5)
-        tracks, cols = rec.take()
+    # The router first: a client session waits until it reaches one.
+    up = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    try:
+        with Recorder("twin", endpoint) as rec:
+            rec.session.declare_subscriber(
+                "vtwin/twin/cam/*/detections",
+                lambda s: starts.append(decode_detections(s.payload.to_bytes()).t),
+            )
+            assert up.wait(timeout=120) == 0
+            time.sleep(0.5)
+            tracks, cols = rec.take()
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGTERM)
+            up.wait(timeout=20)
     start = min(starts)
     logs = "\n".join(p.read_text() for p in (tmp_path / "logs").glob("detector-*.log"))
     dropped = sum(int(w.split()[0]) for w in logs.split("published, ")[1:])
