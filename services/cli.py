@@ -168,6 +168,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     _service_parsers(sub)
 
+    pbench = bench_sub.add_parser(
+        "pipeline",
+        help="a 4-camera scenario at 20 fps in real time through the distributed pipeline",
+    )
+    pbench.add_argument("--json", action="store_true", help="print only the JSON object")
+    pbench.add_argument("--listen", default="tcp/127.0.0.1:7460", help="the bench's router")
+
     train = sub.add_parser("train", help="train models (needs the 'train' extra: torch, onnx)")
     train_sub = train.add_subparsers(dest="train", metavar="MODEL", required=True)
     tdet = train_sub.add_parser(
@@ -515,6 +522,12 @@ def _run(args: argparse.Namespace) -> int:
         from benchmarks.detector import run as run_detector
 
         result = run_detector(args.model or DEFAULT_MODEL, frames=args.frames, quick=args.quick)
+        print(json.dumps(result, indent=None if args.json else 2))
+        return 0
+    if args.command == "bench" and args.bench == "pipeline":
+        from benchmarks.pipeline import run as run_pipeline
+
+        result = run_pipeline(args.listen)
         print(json.dumps(result, indent=None if args.json else 2))
         return 0
     if args.command == "train":

@@ -3,7 +3,8 @@
 Each zone's messages go through a Zenoh AdvancedPublisher (cache, heartbeat miss detection,
 publisher detection) so a logger that restarts, or misses samples while the router restarts,
 recovers them. Capture-to-publish latency (now minus the tick's capture time) is measured for
-every message and reported in status (p50, p99 over the last 1000).
+every tick (after its messages are out) and reported in status (p50, p99 over the last 1000
+ticks).
 """
 
 from __future__ import annotations
@@ -84,13 +85,16 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     log.warning("rejected a tracks message: %s", e)
                     continue
                 ticks += 1
+                # Capture to publish, per tick (a tick with no risk publishes nothing but
+                # is just as late).
+                tick_latency = time.time() - msg.t
                 for m in out:
                     pub = pubs.get(m.zone)
                     if pub is None:
                         pub = pubs[m.zone] = collision_publisher(session, keys.collision(m.zone))
                     pub.put(encode(m))
                     published += 1
-                    latency.append(time.time() - m.t)
+                latency.append(time.time() - msg.t if out else tick_latency)
             if time.time() - last_status >= opts.status_period_s:
                 last_status = time.time()
                 lat = np.asarray(latency) * 1e3 if latency else np.zeros(1)
@@ -107,6 +111,9 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                                 "rejected": sum(rejected.values()),
                                 "latency_ms_p50": max(0, int(np.percentile(lat, 50))),
                                 "latency_ms_p99": max(0, int(np.percentile(lat, 99))),
+                                "latency_us_p50": max(0, int(1000 * np.percentile(lat, 50))),
+                                "latency_us_p99": max(0, int(1000 * np.percentile(lat, 99))),
+                                "latency_n": len(latency),
                             },
                         )
                     )

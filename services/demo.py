@@ -31,8 +31,10 @@ from tqdm import tqdm
 from common.messages import (
     CollisionMessage,
     MessageError,
+    StatusMessage,
     TracksMessage,
     decode_collision,
+    decode_status,
     decode_tracks,
 )
 from common.pipeline import TickResult, tick_from_messages
@@ -60,6 +62,7 @@ class Recorder:
         self.tracks: list[tuple[float, TracksMessage]] = []
         self.collisions: list[tuple[float, CollisionMessage]] = []
         self.rejected = 0
+        self.status: dict[tuple[str, str], StatusMessage] = {}
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
 
@@ -67,6 +70,7 @@ class Recorder:
         self._session = open_session(self.opts)
         self._session.declare_subscriber(self.keys.tracks, self._on_tracks)
         self._session.declare_subscriber(self.keys.collision("*"), self._on_collision)
+        self._session.declare_subscriber(f"{self.keys.status}/**", self._on_status)
         return self
 
     def __exit__(self, *_exc: object) -> None:
@@ -96,6 +100,24 @@ class Recorder:
             return
         with self._lock:
             self.collisions.append((time.time(), m))
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            st = decode_status(sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            self.status[(st.service, st.instance)] = st
+
+    def counts(self, service: str) -> dict[str, int]:
+        """Counters summed over the instances of a service (latest status of each)."""
+        out: dict[str, int] = {}
+        with self._lock:
+            for (svc, _), st in self.status.items():
+                if svc == service:
+                    for k, v in st.counts.items():
+                        out[k] = out.get(k, 0) + v
+        return out
 
     def take(
         self,
@@ -147,7 +169,7 @@ def _bus_run(
     model: Path | None,
     quiet: bool,
     alarm_p: float,
-) -> tuple[dict[str, tuple[float, list[Any], list[Any]]], list[dict[str, Any]]]:
+) -> tuple[dict[str, tuple[float, list[Any], list[Any], int, int]], list[dict[str, Any]]]:
     """Run every scenario through the services; the messages each got, and the history."""
     from services.watch import query_history
 
@@ -157,12 +179,13 @@ def _bus_run(
         f.unlink(missing_ok=True)
     opts = UpOptions(site=suite / "site.yaml", listen=listen, db=db, model=model)
     group = ProcessGroup(child_env(listen), out / "logs")
-    recorded: dict[str, tuple[float, list[Any], list[Any]]] = {}
+    recorded: dict[str, tuple[float, list[Any], list[Any], int, int]] = {}
     first_start = time.time()
     try:
         start_services(group, opts)
         with Recorder(site.site, listen) as rec:
             rec.wait_for_services(("tracker", "collision", "logger"))
+            late_before = 0
             for info in manifest["scenarios"]:
                 sid, label = info["id"], info["label"]
                 pairs = [(c.id, str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
@@ -196,9 +219,14 @@ def _bus_run(
                     names = ", ".join(c.name for c in bad)
                     raise RuntimeError(f"detector(s) {names} failed; see {out / 'logs'}")
                 group.stop(["detector"])
-                time.sleep(0.5)  # the last tick reaches the collision service and back
+                time.sleep(1.2)  # the last tick reaches the collision service; final status
                 tracks, cols = rec.take()
-                recorded[sid] = (start_at, tracks, cols)
+                det = rec.counts("detector")
+                with rec._lock:
+                    rec.status = {k: v for k, v in rec.status.items() if k[0] != "detector"}
+                late = rec.counts("tracker").get("late", 0)
+                recorded[sid] = (start_at, tracks, cols, det.get("dropped", 0), late - late_before)
+                late_before = late
             time.sleep(0.5)  # the logger commits every 100 ms
             history = query_history(
                 site.site, ZenohOptions("client", (listen,)), {"since": f"{first_start - 1:.3f}"}
@@ -233,7 +261,7 @@ def run_demo(
         sid, label = info["id"], info["label"]
         truth = ScenarioTruth.load(suite / sid / "truth.msgpack")
         run = ScenarioRun(site, path_map, info, truth, opts)
-        start_at, tracks, cols = recorded[sid]
+        start_at, tracks, cols, dropped, late = recorded[sid]
         by_t: dict[float, list[CollisionMessage]] = {}
         for _, m in cols:
             by_t.setdefault(m.t, []).append(m)
@@ -302,6 +330,8 @@ def run_demo(
                 "video": str(video),
                 "picture": str(picture),
                 "ticks": len(tracks),
+                "dropped_frames": dropped,
+                "late_frames": late,
                 "frames": len(truth.frame_times),
                 "collision_messages": len(cols),
                 "stored_in_logger": stored,

@@ -179,6 +179,21 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
         th = threading.Thread(target=reader, name=f"read-{cam}", daemon=True)
         th.start()
         published, infer_ms, last_status = 0, 0.0, 0.0
+
+        def status() -> StatusMessage:
+            return StatusMessage(
+                t=time.time(),
+                service="detector",
+                instance=instance,
+                cams={cam: "up"},
+                counts={
+                    "frames": frames.put_count,
+                    "dropped": frames.dropped,
+                    "published": published,
+                    "infer_us": int(infer_ms * 1000),
+                },
+            )
+
         while not stop.is_set():
             item = frames.get(timeout=0.1)
             if item is None:
@@ -205,24 +220,10 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
             published += 1
             if time.time() - last_status >= opts.status_period_s:
                 last_status = time.time()
-                status_pub.put(
-                    encode(
-                        StatusMessage(
-                            t=last_status,
-                            service="detector",
-                            instance=instance,
-                            cams={cam: "up"},
-                            counts={
-                                "frames": frames.put_count,
-                                "dropped": frames.dropped,
-                                "published": published,
-                                "infer_us": int(infer_ms * 1000),
-                            },
-                        )
-                    )
-                )
+                status_pub.put(encode(status()))
         stop.set()
         th.join(timeout=2.0)
+        status_pub.put(encode(status()))  # the final counts
         cap.release()
         if read_error:
             log.error("camera %s: source %s failed: %s", cam, source, read_error[0])

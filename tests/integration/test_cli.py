@@ -38,8 +38,13 @@ def test_unknown_subcommand_fails_with_usage() -> None:
 
 @pytest.mark.slow
 def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Path) -> None:
+    """The demo runs the distributed pipeline (router, detectors, tracker, collision, logger as
+    processes) on the twin's videos; its figures are those of the same code in one process
+    (vtwin eval --from video) when no frame was dropped or late."""
     pytest.importorskip("libsumo")
-    res = _vtwin("demo", "--out", str(tmp_path), "--quiet")
+    from tests.integration.conftest import free_endpoint
+
+    res = _vtwin("demo", "--out", str(tmp_path), "--quiet", "--listen", free_endpoint())
     assert res.returncode == 0, res.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     by_label = {s["label"]: s for s in summary["scenarios"]}
@@ -54,14 +59,18 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Pat
         cap = cv2.VideoCapture(sc["video"])
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 240
         cap.release()
+        assert sc["ticks"] >= 230
+        assert sc["stored_in_logger"] == sc["collision_messages"]
     assert str(tmp_path) in res.stdout
-    # The demo runs the evaluation code: its per-scenario figures are vtwin eval's.
-    ev = _vtwin("eval", str(tmp_path / "suite"), "--json")
+    ev = _vtwin("eval", str(tmp_path / "suite"), "--from", "video", "--json")
     assert ev.returncode == 0, ev.stderr
     scored = {s["id"]: s for s in json.loads(ev.stdout)["per_scenario"]}
     for sc in summary["scenarios"]:
-        assert scored[sc["id"]]["collisions"] == sc["collisions"]
-        assert scored[sc["id"]]["idf1"] == pytest.approx(sc["idf1"])
+        if sc["dropped_frames"] or sc["late_frames"]:
+            continue  # a busy machine dropped frames: the runs saw different inputs
+        mine, theirs = sc["collisions"], scored[sc["id"]]["collisions"]
+        assert [c["warned_before"] for c in mine] == [c["warned_before"] for c in theirs]
+        assert scored[sc["id"]]["idf1"] == pytest.approx(sc["idf1"], abs=1e-6)
 
 
 @pytest.mark.slow
