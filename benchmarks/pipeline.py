@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.messages import MessageError, StatusMessage, decode_status
-from services.bus import Keys, ZenohOptions, open_session
+from services.bus import ZenohOptions, open_session
+from services.watch import StatusStore
 
 __all__ = ["run"]
 
@@ -42,26 +42,17 @@ def run(listen: str = "tcp/127.0.0.1:7460", cache: Path | None = None) -> dict[s
     from common.site import SiteConfig
 
     site = SiteConfig.load(site_file)
-    keys = Keys(site.site)
     db = cache / "bench-pipeline.sqlite"
     for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
         f.unlink(missing_ok=True)
     opts = UpOptions(site=site_file, listen=listen, db=db, log_dir=cache / "bench-pipeline-logs")
     group = ProcessGroup(child_env(listen), opts.log_dir)
-    latest: dict[tuple[str, str], StatusMessage] = {}
-
-    def on_status(sample: Any) -> None:
-        try:
-            st = decode_status(sample.payload.to_bytes())
-        except MessageError:
-            return
-        latest[(st.service, st.instance)] = st
-
+    store = StatusStore(site.site)
     pairs = [(c.id, str(suite / info["id"] / f"{c.id}.mp4")) for c in site.cameras]
     try:
         start_services(group, opts)
         with open_session(ZenohOptions("client", (listen,))) as session:
-            session.declare_subscriber(f"{keys.status}/**", on_status)
+            session.declare_subscriber(store.keyexpr, store.on_status)
             from services.demo import Recorder
 
             with Recorder(site.site, listen) as rec:
@@ -72,9 +63,10 @@ def run(listen: str = "tcp/127.0.0.1:7460", cache: Path | None = None) -> dict[s
             time.sleep(2.5)  # two status periods: the final counts
     finally:
         group.stop_all()
-    det = [s for (svc, _), s in latest.items() if svc == "detector"]
-    trk = next(s for (svc, _), s in latest.items() if svc == "tracker")
-    col = next(s for (svc, _), s in latest.items() if svc == "collision")
+    latest = store.statuses()
+    det = [s for s in latest if s.service == "detector"]
+    trk = next(s for s in latest if s.service == "tracker")
+    col = next(s for s in latest if s.service == "collision")
     frames = sum(s.counts.get("frames", 0) for s in det)
     dropped = sum(s.counts.get("dropped", 0) for s in det)
     late = trk.counts.get("late", 0)

@@ -31,10 +31,8 @@ from tqdm import tqdm
 from common.messages import (
     CollisionMessage,
     MessageError,
-    StatusMessage,
     TracksMessage,
     decode_collision,
-    decode_status,
     decode_tracks,
 )
 from common.pipeline import TickResult, tick_from_messages
@@ -43,6 +41,7 @@ from services.annotate import CameraOverlay, TopDownView, mosaic
 from services.bus import DEFAULT_ROUTER, Keys, ZenohOptions, liveliness_names, open_session
 from services.evaluate import EvalOptions, ScenarioRun, load_paths
 from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+from services.watch import StatusStore
 from twin.suite import SuiteOptions, generate_suite
 from twin.truth import ScenarioTruth
 
@@ -62,7 +61,7 @@ class Recorder:
         self.tracks: list[tuple[float, TracksMessage]] = []
         self.collisions: list[tuple[float, CollisionMessage]] = []
         self.rejected = 0
-        self.status: dict[tuple[str, str], StatusMessage] = {}
+        self.status = StatusStore(site)
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
 
@@ -70,7 +69,7 @@ class Recorder:
         self._session = open_session(self.opts)
         self._session.declare_subscriber(self.keys.tracks, self._on_tracks)
         self._session.declare_subscriber(self.keys.collision("*"), self._on_collision)
-        self._session.declare_subscriber(f"{self.keys.status}/**", self._on_status)
+        self._session.declare_subscriber(self.status.keyexpr, self.status.on_status)
         return self
 
     def __exit__(self, *_exc: object) -> None:
@@ -100,24 +99,6 @@ class Recorder:
             return
         with self._lock:
             self.collisions.append((time.time(), m))
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            st = decode_status(sample.payload.to_bytes())
-        except MessageError:
-            return
-        with self._lock:
-            self.status[(st.service, st.instance)] = st
-
-    def counts(self, service: str) -> dict[str, int]:
-        """Counters summed over the instances of a service (latest status of each)."""
-        out: dict[str, int] = {}
-        with self._lock:
-            for (svc, _), st in self.status.items():
-                if svc == service:
-                    for k, v in st.counts.items():
-                        out[k] = out.get(k, 0) + v
-        return out
 
     def take(
         self,
@@ -221,10 +202,9 @@ def _bus_run(
                 group.stop(["detector"])
                 time.sleep(1.2)  # the last tick reaches the collision service; final status
                 tracks, cols = rec.take()
-                det = rec.counts("detector")
-                with rec._lock:
-                    rec.status = {k: v for k, v in rec.status.items() if k[0] != "detector"}
-                late = rec.counts("tracker").get("late", 0)
+                det = rec.status.counts("detector")
+                rec.status.forget("detector")
+                late = rec.status.counts("tracker").get("late", 0)
                 recorded[sid] = (start_at, tracks, cols, det.get("dropped", 0), late - late_before)
                 late_before = late
             time.sleep(0.5)  # the logger commits every 100 ms

@@ -14,29 +14,22 @@ import zenoh
 from common.messages import MessageError, StatusMessage, decode_collision, decode_status
 from services.bus import BoundedQueue, StopFlag, ZenohOptions, open_session
 
-__all__ = ["StatusBoard", "query_history", "watch"]
+__all__ = ["StatusBoard", "StatusStore", "query_history", "watch"]
 
 
-class StatusBoard:
-    """The latest status of every service of a site, as one line."""
+class StatusStore:
+    """The latest status of every service instance of a site (fed by a status subscriber)."""
 
-    def __init__(self, site: str, connect: str) -> None:
+    def __init__(self, site: str) -> None:
         self.site = site
-        self._opts = ZenohOptions("client", (connect,))
         self._latest: dict[tuple[str, str], StatusMessage] = {}
         self._lock = threading.Lock()
-        self._session: zenoh.Session | None = None
 
-    def __enter__(self) -> StatusBoard:
-        self._session = open_session(self._opts)
-        self._session.declare_subscriber(f"vtwin/{self.site}/status/**", self._on_status)
-        return self
+    @property
+    def keyexpr(self) -> str:
+        return f"vtwin/{self.site}/status/**"
 
-    def __exit__(self, *_exc: object) -> None:
-        if self._session is not None:
-            self._session.close()
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
+    def on_status(self, sample: zenoh.Sample) -> None:
         try:
             st = decode_status(sample.payload.to_bytes())
         except MessageError:
@@ -47,6 +40,37 @@ class StatusBoard:
     def statuses(self) -> list[StatusMessage]:
         with self._lock:
             return sorted(self._latest.values(), key=lambda s: (s.service, s.instance))
+
+    def counts(self, service: str) -> dict[str, int]:
+        """Counters summed over the instances of a service (latest status of each)."""
+        out: dict[str, int] = {}
+        for st in self.statuses():
+            if st.service == service:
+                for k, v in st.counts.items():
+                    out[k] = out.get(k, 0) + v
+        return out
+
+    def forget(self, service: str) -> None:
+        with self._lock:
+            self._latest = {k: v for k, v in self._latest.items() if k[0] != service}
+
+
+class StatusBoard(StatusStore):
+    """A client session showing a site's status as one line (``vtwin up``)."""
+
+    def __init__(self, site: str, connect: str) -> None:
+        super().__init__(site)
+        self._opts = ZenohOptions("client", (connect,))
+        self._session: zenoh.Session | None = None
+
+    def __enter__(self) -> StatusBoard:
+        self._session = open_session(self._opts)
+        self._session.declare_subscriber(self.keyexpr, self.on_status)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        if self._session is not None:
+            self._session.close()
 
     def line(self) -> str:
         parts = []

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -69,3 +71,18 @@ def netgenerate(kind: str, out: Path) -> Path:
     from twin.network import generate_network
 
     return generate_network(kind, out)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def vtwin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    """Run ``vtwin ARGS`` as a user does (a real process), capturing its output."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+        cwd=REPO,
+    )

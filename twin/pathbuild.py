@@ -91,8 +91,8 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
     """Drive, observe and fuse every manoeuvre; writes and returns the path map."""
     if opts.source == "video":
         raise NotImplementedError(
-            "--from video needs the vehicle detector (models/ and common/detection.py), which "
-            "does not exist yet; use --from truth"
+            "paths from detector output on rendered traversals is not implemented yet; "
+            "use --from truth"
         )
     site = SiteConfig.load(opts.site)
     suite = opts.site.parent

@@ -3,35 +3,25 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import pytest
 
+from tests.helpers import vtwin
+
 pytestmark = pytest.mark.integration
 
 
-def _vtwin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
-
-
 def test_help_lists_the_subcommands() -> None:
-    res = _vtwin("--help")
+    res = vtwin("--help")
     assert res.returncode == 0
     for sub in ("demo", "bench"):
         assert sub in res.stdout
 
 
 def test_unknown_subcommand_fails_with_usage() -> None:
-    res = _vtwin("nope")
+    res = vtwin("nope")
     assert res.returncode == 2
     assert "invalid choice" in res.stderr
 
@@ -44,7 +34,7 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Pat
     pytest.importorskip("libsumo")
     from tests.integration.conftest import free_endpoint
 
-    res = _vtwin("demo", "--out", str(tmp_path), "--quiet", "--listen", free_endpoint())
+    res = vtwin("demo", "--out", str(tmp_path), "--quiet", "--listen", free_endpoint())
     assert res.returncode == 0, res.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     by_label = {s["label"]: s for s in summary["scenarios"]}
@@ -62,7 +52,7 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Pat
         assert sc["ticks"] >= 230
         assert sc["stored_in_logger"] == sc["collision_messages"]
     assert str(tmp_path) in res.stdout
-    ev = _vtwin("eval", str(tmp_path / "suite"), "--from", "video", "--json")
+    ev = vtwin("eval", str(tmp_path / "suite"), "--from", "video", "--json")
     assert ev.returncode == 0, ev.stderr
     scored = {s["id"]: s for s in json.loads(ev.stdout)["per_scenario"]}
     for sc in summary["scenarios"]:
@@ -75,7 +65,7 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Pat
 
 @pytest.mark.slow
 def test_bench_core_prints_the_documented_json() -> None:
-    res = _vtwin("bench", "core", "--json", "--quick")
+    res = vtwin("bench", "core", "--json", "--quick")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert set(out["tick_ms"]) == {"10", "50", "200"}
@@ -106,7 +96,7 @@ def test_bad_input_is_one_clear_line_and_a_nonzero_exit(
     """Regression: a malformed file ended in a Python traceback instead of a message."""
     for name, text in files.items():
         (tmp_path / name).write_text(text)
-    res = _vtwin(*[a.format(dir=tmp_path) for a in args])
+    res = vtwin(*[a.format(dir=tmp_path) for a in args])
     assert res.returncode == 1
     assert message in res.stderr
     assert "Traceback" not in res.stderr

@@ -12,23 +12,13 @@ from pathlib import Path
 import msgpack
 import pytest
 
+from tests.helpers import vtwin
 from tests.integration.conftest import free_endpoint
 
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
 SITE = REPO / "deploy" / "example-site" / "site.yaml"
-
-
-def _vtwin(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-        cwd=REPO,
-    )
 
 
 @pytest.mark.parametrize(
@@ -48,7 +38,7 @@ def _vtwin(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     ],
 )  # fmt: skip
 def test_bad_arguments_and_files_give_one_clear_line(args: list[str], message: str) -> None:
-    res = _vtwin(*args)
+    res = vtwin(*args)
     assert res.returncode == 1, res.stderr
     assert message in res.stderr
     assert "Traceback" not in res.stderr
@@ -59,7 +49,7 @@ def test_a_model_that_is_not_onnx_is_named(tmp_path: Path) -> None:
     bad.write_bytes(b"\x00not a model")
     video = tmp_path / "cam1.mp4"
     video.write_bytes(b"")
-    res = _vtwin("detector", "--site", str(SITE), "--camera", "cam1", "--source", str(video),
+    res = vtwin("detector", "--site", str(SITE), "--camera", "cam1", "--source", str(video),
                  "--model", str(bad))  # fmt: skip
     assert res.returncode == 1
     assert "weights.onnx: not a usable ONNX model" in res.stderr

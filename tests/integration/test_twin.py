@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from common.geometry import apply_homography
 from common.paths import PathMap
 from common.site import SiteConfig
-from tests.helpers import SMALL_SUITE, netgenerate
+from tests.helpers import SMALL_SUITE, netgenerate, vtwin
 from twin.network import Network
 from twin.render import CameraRenderer, Lighting
 from twin.suite import SuiteOptions, generate_suite, load_world
@@ -233,13 +233,7 @@ def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_
 
 
 def test_eval_from_truth_prints_the_documented_metrics(small_suite: Path) -> None:
-    res = subprocess.run(
-        [sys.executable, "-m", "services.cli", "eval", str(small_suite), "--json"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    res = vtwin("eval", str(small_suite), "--json", timeout=600)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     for key in (
