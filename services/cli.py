@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="render twin data, train the vehicle detector, export ONNX and its model card",
     )
     tdet.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="ONNX file to write")
-    tdet.add_argument("--steps", type=int, default=3000, help="training steps of 16 images")
+    tdet.add_argument("--steps", type=int, default=3500, help="training steps of 16 images")
     tdet.add_argument("--seed", type=int, default=0, help="random seed")
     tdet.add_argument("--workers", type=int, default=2, help="render processes")
     tdet.add_argument(

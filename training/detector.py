@@ -180,7 +180,7 @@ def assign_targets(
 class TrainConfig:
     """Training hyper-parameters (the defaults made the committed model)."""
 
-    steps: int = 3000
+    steps: int = 3500
     batch: int = 16
     lr: float = 2e-3
     weight_decay: float = 5e-4

@@ -17,7 +17,7 @@ __all__ = ["train_detector"]
 
 def train_detector(
     out: Path,
-    steps: int = 3000,
+    steps: int = 3500,
     seed: int = 0,
     cache: Path | None = None,
     workers: int = 2,
