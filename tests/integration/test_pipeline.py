@@ -217,3 +217,46 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     warned_dist = {m.ids for _, m in cols if m.p >= 0.5}
     warned_here = {m.ids for m in local if m.p >= 0.5}
     assert warned_dist == warned_here and warned_here
+
+
+def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
+    """An 8-camera site: eight detector processes, every camera reported up by the tracker,
+    tracks published; half-speed replay so eight detectors fit on a 2-core machine."""
+    from services.demo import Recorder
+    from twin.pathbuild import PathBuildOptions, build_paths
+    from twin.suite import SuiteOptions, generate_suite
+
+    suite = tmp_path / "suite8"
+    generate_suite(
+        SuiteOptions(out=suite, cameras=8, scenarios=1, seed=3, duration=4.0, fps=10.0,
+                     width=640, height=360, collision_share=0.0, progress=False)
+    )  # fmt: skip
+    build_paths(
+        PathBuildOptions(site=suite / "site.yaml", out=suite / "paths.json", progress=False)
+    )
+    endpoint = free_endpoint()
+    cmd = [
+        sys.executable, "-m", "services.cli", "up", "--site", str(suite / "site.yaml"),
+        "--cameras", "8", "--sources", str(suite / "s000"), "--listen", endpoint,
+        "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
+        "--exit-when-done", "--start-delay", "6", "--replay-speed", "0.5",
+    ]  # fmt: skip
+    up = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    seen_up: set[str] = set()
+    try:
+        with Recorder("twin", endpoint) as rec:
+            deadline = time.time() + 90
+            while up.poll() is None and time.time() < deadline:
+                for st in rec.status.statuses():
+                    if st.service == "tracker":
+                        seen_up |= {c for c, v in st.cams.items() if v == "up"}
+                time.sleep(0.2)
+            tracks, _ = rec.take()
+        assert up.wait(timeout=30) == 0
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGTERM)
+            up.wait(timeout=20)
+    assert seen_up == {f"cam{k}" for k in range(1, 9)}
+    assert len(tracks) >= 30
+    assert len(list((tmp_path / "logs").glob("detector-*.log"))) == 8
