@@ -116,6 +116,8 @@ def _cam_of(key: str) -> str:
 def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
     """Run until the source ends or ``stop``; returns the exit status."""
     stop = stop or StopFlag()
+    # One thread for OpenCV's resizing, as for onnxruntime: several detectors share the cores.
+    cv2.setNumThreads(1)
     site = SiteConfig.load(opts.site)
     cams = [c.id for c in site.cameras]
     if not opts.replay_speed > 0:
