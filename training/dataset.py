@@ -153,7 +153,9 @@ def _scene(job: tuple[str, int, int, dict[str, Any]]) -> dict[str, Any]:
 def _site(kind: NetKind, net_seed: int, root: Path, spec: DatasetSpec) -> Path:
     from twin.network import generate_network
 
-    out = root / f"{kind}-{net_seed}"
+    # The folder names everything the site depends on, so two specs never share one by chance.
+    h, w = spec.source_hw
+    out = root / f"{kind}-{net_seed}-c{spec.cameras}-{w}x{h}"
     if (out / "layout.json").is_file():
         return out
     net = (
