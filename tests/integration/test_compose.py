@@ -127,6 +127,14 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
 
         start("router")  # first: a client session waits until it reaches the router
         assert wait_for_endpoint(endpoint, 15)
+        # A user's client on the host: the live table of vtwin/**/collision.
+        with open(tmp_path / "watch.out", "wb") as out:
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "services.cli", "watch", "--connect", endpoint],
+                    stdout=out, stderr=subprocess.STDOUT, cwd=REPO,
+                )
+            )  # fmt: skip
         with Recorder("twin", endpoint) as rec:
             for name in ("logger", "collision", "tracker", "detector"):
                 start(name)
@@ -147,7 +155,7 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
         )
         assert claimed == ["cam1", "cam2", "cam3", "cam4"], "each replica claims its own camera"
         assert cols, "no collision message on vtwin/**/collision"
-        assert all(p.poll() is None for p in procs[:4]), "a core service died"
+        assert all(p.poll() is None for p in procs[:5]), "a core service died"
     finally:
         for p in reversed(procs):
             if p.poll() is None:
@@ -161,4 +169,6 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
     with sqlite3.connect(tmp_path / "data" / "collisions.sqlite") as con:
         stored = con.execute("SELECT COUNT(*) FROM collision").fetchone()[0]
     assert stored == len({(m.t, m.ids) for _, m in cols})
+    rows = [r for r in (tmp_path / "watch.out").read_text().splitlines() if "/collision" in r]
+    assert len(rows) == len(cols), "vtwin watch printed every collision message"
     assert port in endpoint
