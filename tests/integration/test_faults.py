@@ -1,0 +1,70 @@
+"""Faults injected into real processes: what was published is stored, exactly once."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.integration.conftest import free_endpoint
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
+
+
+def test_logger_killed_mid_scenario_and_restarted_stores_every_message_once(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """kill -9 the logger while collision messages flow, restart it on the same file: the
+    collision service's AdvancedPublisher cache and the logger's history query fill the gap."""
+    from services.demo import Recorder
+    from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+
+    manifest = json.loads((bus_suite / "manifest.json").read_text())
+    info = next(s for s in manifest["scenarios"] if s["label"] == "collision")
+    endpoint = free_endpoint()
+    db = tmp_path / "log.sqlite"
+    opts = UpOptions(site=bus_suite / "site.yaml", listen=endpoint, db=db)
+    group = ProcessGroup(child_env(endpoint), tmp_path / "logs")
+    pairs = [(f"cam{k}", str(bus_suite / info["id"] / f"cam{k}.mp4")) for k in range(1, 5)]
+    try:
+        start_services(group, opts)
+        with Recorder("twin", endpoint) as rec:
+            rec.wait_for_services(("tracker", "collision", "logger"))
+            start_detectors(group, opts, pairs, time.time() + 4.0)
+            # Kill the logger once collision messages are flowing.
+            deadline = time.time() + 40
+            while len(rec.collisions) < 5 and time.time() < deadline:
+                time.sleep(0.05)
+            assert rec.collisions, "no collision message before the kill"
+            (logger,) = [c for c in group.children if c.role == "logger"]
+            logger.proc.send_signal(signal.SIGKILL)
+            logger.proc.wait()
+            killed_at = len(rec.collisions)
+            time.sleep(1.5)
+            missed_while_down = len(rec.collisions) - killed_at
+            restarted = time.time()
+            group.start("logger-2", ["logger", "--db", str(db), "--site", str(opts.site)], "logger")
+            while group.running("detector"):
+                time.sleep(0.1)
+            time.sleep(2.0)
+            _, cols = rec.take()
+    finally:
+        group.stop_all()
+    sent = {(round(m.t, 6), m.ids) for _, m in cols}
+    with sqlite3.connect(db) as con:
+        rows = con.execute("SELECT t, a, b, received FROM collision").fetchall()
+    stored = [(round(t, 6), (a, b)) for t, a, b, _ in rows]
+    assert len(stored) == len(set(stored)), "a message stored twice"
+    assert set(stored) == sent, f"lost {len(sent - set(stored))} of {len(sent)}"
+    assert missed_while_down > 0, "the logger was down while nothing was published"
+    # Some rows were recovered after the restart from messages published before it.
+    recovered = [r for r in rows if r[3] >= restarted and r[0] < restarted]
+    assert recovered
+    print(
+        f"published {len(sent)}, stored {len(stored)}, {missed_while_down} published while the "
+        f"logger was down, {len(recovered)} recovered after the restart"
+    )
