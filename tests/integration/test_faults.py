@@ -68,3 +68,61 @@ def test_logger_killed_mid_scenario_and_restarted_stores_every_message_once(
         f"published {len(sent)}, stored {len(stored)}, {missed_while_down} published while the "
         f"logger was down, {len(recovered)} recovered after the restart"
     )
+
+
+def test_router_killed_and_restarted_services_reconnect_and_nothing_is_lost(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """kill -9 the router while collision messages flow and start a new one on the same
+    endpoint: every service reconnects by itself, and every collision message the collision
+    service published (its own count) ends up in the database once."""
+    from services.demo import Recorder
+    from services.router import wait_for_endpoint
+    from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+
+    manifest = json.loads((bus_suite / "manifest.json").read_text())
+    info = next(s for s in manifest["scenarios"] if s["label"] == "collision")
+    endpoint = free_endpoint()
+    db = tmp_path / "log.sqlite"
+    opts = UpOptions(site=bus_suite / "site.yaml", listen=endpoint, db=db)
+    group = ProcessGroup(child_env(endpoint), tmp_path / "logs")
+    pairs = [(f"cam{k}", str(bus_suite / info["id"] / f"cam{k}.mp4")) for k in range(1, 5)]
+    try:
+        start_services(group, opts)
+        with Recorder("twin", endpoint) as rec:
+            rec.wait_for_services(("tracker", "collision", "logger"))
+            start_detectors(group, opts, pairs, time.time() + 4.0)
+            deadline = time.time() + 40
+            while len(rec.collisions) < 3 and time.time() < deadline:
+                time.sleep(0.05)
+            assert rec.collisions, "no collision message before the kill"
+            (router,) = [c for c in group.children if c.role == "router"]
+            router.proc.send_signal(signal.SIGKILL)
+            router.proc.wait()
+            time.sleep(1.0)
+            t_restart = time.time()
+            group.start("router-2", ["router", "--listen", endpoint], "router")
+            assert wait_for_endpoint(endpoint, 15)
+            ticks_before = len(rec.tracks)
+            # Every service is back: fresh status from each, and ticks flow again.
+            back: dict[str, float] = {}
+            deadline = time.time() + 20
+            while time.time() < deadline and len(back) < 4:
+                for st in rec.status.statuses():
+                    if st.t > t_restart + 0.5:
+                        back.setdefault(st.service, time.time() - t_restart)
+                time.sleep(0.1)
+            while group.running("detector"):
+                time.sleep(0.1)
+            time.sleep(2.5)
+            ticks_after = len(rec.tracks) - ticks_before
+            published = rec.status.counts("collision").get("published", 0)
+    finally:
+        group.stop_all()
+    assert set(back) >= {"tracker", "collision", "logger", "detector"}, back
+    assert ticks_after > 0, "no tracks after the router came back"
+    with sqlite3.connect(db) as con:
+        rows = con.execute("SELECT t, a, b FROM collision").fetchall()
+    assert len(rows) == len(set(rows))
+    assert published > 0 and len(rows) == published, f"published {published}, stored {len(rows)}"
+    print(f"published {published}, stored {len(rows)}; back after {back}")
