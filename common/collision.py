@@ -38,6 +38,8 @@ __all__ = [
     "CollisionRisk",
     "assess_collisions",
     "time_band",
+    "time_to_collision",
+    "ttc_risks",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -307,3 +309,46 @@ def assess_collisions(
         )
     risks.sort(key=lambda r: r.ids)
     return risks
+
+
+# ---- the constant-velocity time-to-collision baseline -------------------------------------------
+
+
+def time_to_collision(dp: FloatArray, dv: FloatArray, radius: float) -> FloatArray:
+    """Seconds until two points moving at constant velocity come within ``radius`` (0 if they
+    already are, inf if they never do), for relative positions ``dp`` and velocities ``dv``
+    ``(M, 2)``: the smallest ``t >= 0`` with ``|dp + dv t| <= radius``."""
+    dp = np.asarray(dp, dtype=np.float64).reshape(-1, 2)
+    dv = np.asarray(dv, dtype=np.float64).reshape(-1, 2)
+    a = np.einsum("ij,ij->i", dv, dv)
+    b = 2.0 * np.einsum("ij,ij->i", dp, dv)
+    c = np.einsum("ij,ij->i", dp, dp) - radius**2
+    out = np.full(len(dp), np.inf)
+    out[c <= 0] = 0.0
+    disc = b * b - 4 * a * c
+    ok = (c > 0) & (a > 1e-12) & (disc >= 0)
+    t1 = (-b[ok] - np.sqrt(disc[ok])) / (2 * a[ok])
+    out[np.flatnonzero(ok)[t1 >= 0]] = t1[t1 >= 0]
+    return out
+
+
+def ttc_risks(
+    ids: IntArray, xy: FloatArray, velocity: FloatArray, radius: float, horizon_s: float
+) -> list[CollisionRisk]:
+    """The TTC baseline (SUMO's SSM default: warn when TTC < 3 s): every pair of tracks whose
+    constant-velocity TTC is below ``horizon_s`` gets ``p = 1``, meeting where they would be."""
+    n = len(ids)
+    if n < 2:
+        return []
+    a, b = np.triu_indices(n, k=1)
+    dp = xy[b] - xy[a]
+    dv = velocity[b] - velocity[a]
+    ttc = time_to_collision(dp, dv, radius)
+    out = []
+    for k in np.flatnonzero(ttc < horizon_s):
+        i, j = int(a[k]), int(b[k])
+        t = float(ttc[k])
+        at = 0.5 * (xy[i] + velocity[i] * t + xy[j] + velocity[j] * t)
+        lo, hi = sorted((int(ids[i]), int(ids[j])))
+        out.append(CollisionRisk((lo, hi), 1.0, 1, 1, ("", ""), (float(at[0]), float(at[1])), t))
+    return sorted(out, key=lambda r: r.ids)

@@ -130,9 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--method",
-        choices=("ours", "paper"),
+        choices=("ours", "paper", "ttc"),
         default="ours",
-        help="our tracker/prediction/collision, or the paper's Alg. 2-5 as written",
+        help="our tracker/prediction/collision, the paper's Alg. 2-5 as written, or a "
+        "constant-velocity TTC < 3 s baseline on our tracks",
     )
     ev.add_argument(
         "--scenarios",

@@ -1,8 +1,9 @@
 """``vtwin eval``: the pipeline's code, in process, over every scenario of a twin suite.
 
 ``--method paper`` runs the paper's Algorithms 2-5 as written instead of ours, on the same
-observations. ``--from truth`` feeds each camera's ground-truth boxes (vehicles at least
-``min_visible`` visible, plus Gaussian pixel noise) through the same fusion, tracking,
+observations; ``--method ttc`` a constant-velocity time-to-collision baseline on our tracks.
+``--from truth`` feeds each camera's ground-truth boxes (vehicles at least ``min_visible``
+visible, plus Gaussian pixel noise) through the same fusion, tracking,
 association, prediction and collision code the services run. ``--from video`` runs the
 committed ONNX detector (or ``--model``) on the suite's videos and then the tracker and
 collision services' stages (:mod:`services.replay`); it adds detection mAP@0.5 and recall
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.collision import ttc_risks
 from common.detection import Detector, DetectorConfig
 from common.evaluation import (
     CollisionOutcome,
@@ -69,8 +71,8 @@ class EvalOptions:
     def __post_init__(self) -> None:
         if self.source not in ("truth", "video"):
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
-        if self.method not in ("ours", "paper"):
-            raise ValueError(f"method must be 'ours' or 'paper', got {self.method!r}")
+        if self.method not in ("ours", "paper", "ttc"):
+            raise ValueError(f"method must be 'ours', 'paper' or 'ttc', got {self.method!r}")
 
 
 def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
@@ -82,6 +84,27 @@ def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
         if 0 <= uv[0] < c.image_size[0] and 0 <= uv[1] < c.image_size[1]:
             return True
     return False
+
+
+class TtcPipeline:
+    """The constant-velocity time-to-collision baseline (``--method ttc``): our tracker, then
+    every pair of live tracks with TTC < ``horizon_s`` (3 s, SUMO's SSM default) within ``d``
+    is warned with ``p = 1``; no path maps, no prediction."""
+
+    def __init__(self, path_map: PathMap, thr: Thresholds) -> None:
+        self.pipe = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
+        self.thr = thr
+
+    def step(self, t: float, centroids: np.ndarray) -> TickResult:
+        tick = self.pipe.step(t, centroids, collisions=False)
+        t0 = time.perf_counter()
+        snap = tick.tracks
+        live = snap.confirmed & (t - snap.last_hit <= self.pipe.predictor.config.max_coast_s + 1e-9)
+        risks = ttc_risks(
+            snap.ids[live], snap.xy[live], snap.velocity[live], self.thr.d, self.thr.horizon_s
+        )
+        ms = {**tick.stage_ms, "collision": (time.perf_counter() - t0) * 1e3}
+        return TickResult(t, snap, tick.predictions, risks, ms)
 
 
 class PaperPipeline:
@@ -211,9 +234,11 @@ class ScenarioRun:
         views = camera_views(self.site)
         truth = self.truth
         rng = np.random.default_rng(self.opts.seed * 7919 + int(self.info.get("seed", 0)))
-        pipe: SitePipeline | PaperPipeline
+        pipe: SitePipeline | PaperPipeline | TtcPipeline
         if self.opts.method == "paper":
             pipe = PaperPipeline(self.path_map, thr, truth.fps)
+        elif self.opts.method == "ttc":
+            pipe = TtcPipeline(self.path_map, thr)
         else:
             pipe = SitePipeline(self.path_map, thr.tracker(), thr.prediction(), thr.collision())
         for k, t in enumerate(truth.frame_times):

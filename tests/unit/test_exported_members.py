@@ -38,6 +38,8 @@ EXPECTED = {
         "CollisionRisk",
         "assess_collisions",
         "time_band",
+        "time_to_collision",
+        "ttc_risks",
     ],
     "common.detection": [
         "COCO_VEHICLE_CLASSES",

@@ -199,3 +199,29 @@ def test_two_standing_vehicles_give_the_same_answer_in_either_order() -> None:
     one = assess_collisions(predictions({1: {"a": still}, 2: {"b": creep}}, TIMES[::3]), CFG)
     two = assess_collisions(predictions({1: {"b": creep}, 2: {"a": still}}, TIMES[::3]), CFG)
     assert [r.p for r in one] == [r.p for r in two] == []
+
+
+def test_time_to_collision_of_hand_checked_cases() -> None:
+    from common.collision import time_to_collision
+
+    # Head-on, 20 m apart, closing at 10 m/s, radius 2: contact when 2 m apart, after 1.8 s.
+    # Already within the radius: 0. Parallel at 5 m: never. Moving apart: never.
+    ttc = time_to_collision(
+        [[20, 0], [1, 0], [0, 5], [10, 0]],
+        [[-10, 0], [0, 0], [1, 0], [5, 0]],
+        radius=2.0,
+    )
+    assert ttc[0] == pytest.approx(1.8) and ttc[1] == 0.0
+    assert np.isinf(ttc[2]) and np.isinf(ttc[3])
+
+
+def test_ttc_baseline_warns_a_crossing_pair_and_not_a_far_one() -> None:
+    from common.collision import ttc_risks
+
+    ids = np.array([4, 2, 9])
+    xy = np.array([[-10.0, 0.0], [0.0, 10.0], [100.0, 100.0]])
+    vel = np.array([[10.0, 0.0], [0.0, -10.0], [0.0, 10.0]])
+    (risk,) = ttc_risks(ids, xy, vel, radius=1.5, horizon_s=3.0)
+    assert risk.ids == (2, 4) and risk.p == 1.0
+    assert 0.8 < risk.in_s < 1.0  # they meet at the origin after 1 s, 1.5 m before that
+    assert ttc_risks(ids, xy, vel, radius=1.5, horizon_s=0.5) == []
