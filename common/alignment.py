@@ -71,16 +71,9 @@ class FrameAligner(Generic[P]):
     def slot_of(self, t: float) -> int:
         return int(math.floor(t / self.config.period_s + 0.5))
 
-    @property
-    def live(self) -> frozenset[str]:
-        return frozenset(self._live)
-
     def set_live(self, cameras: Iterable[str]) -> None:
         """The cameras to wait for (others' frames are still used when they come)."""
         self._live = set(cameras)
-
-    def pending(self) -> int:
-        return len(self._slots)
 
     def add(self, cam: str, t: float, payload: P, now: float) -> bool:
         """Add a frame; False (and counted late) if its slot was already emitted."""

@@ -55,19 +55,6 @@ class Detections:
     def __len__(self) -> int:
         return len(self.scores)
 
-    @staticmethod
-    def empty() -> Detections:
-        return Detections(
-            np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32)
-        )
-
-    def rows(self) -> list[list[float]]:
-        """``[[x1, y1, x2, y2, score, cls], ...]`` as the detections message carries them."""
-        out = np.column_stack([self.boxes, self.scores, self.classes.astype(np.float32)])
-        return [
-            [round(float(v), 2) for v in r[:4]] + [round(float(r[4]), 4), int(r[5])] for r in out
-        ]
-
 
 @dataclass(frozen=True)
 class Letterbox:

@@ -17,9 +17,8 @@ import logging
 import os
 import signal
 import threading
-import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
@@ -268,14 +267,3 @@ def liveliness_names(session: zenoh.Session, key: str, timeout: float = 1.0) -> 
         if reply.ok is not None:
             out.append(str(reply.ok.key_expr))
     return sorted(out)
-
-
-def now() -> float:
-    return time.time()
-
-
-def split_csv(values: Sequence[str] | None) -> list[str]:
-    out: list[str] = []
-    for v in values or ():
-        out.extend(x.strip() for x in v.split(",") if x.strip())
-    return out

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -403,7 +403,3 @@ def export_onnx(
         entry.key, entry.value = k, v
     onnx.save(m, str(file))
     return file
-
-
-def config_dict(config: TrainConfig) -> dict[str, Any]:
-    return asdict(config)
