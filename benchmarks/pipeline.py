@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.bus import ZenohOptions, open_session
+from services.bus import Keys, ZenohOptions, open_session, wait_for_services
 from services.watch import StatusStore
 
 __all__ = ["run"]
@@ -53,10 +53,7 @@ def run(listen: str = "tcp/127.0.0.1:7460", cache: Path | None = None) -> dict[s
         start_services(group, opts)
         with open_session(ZenohOptions("client", (listen,))) as session:
             session.declare_subscriber(store.keyexpr, store.on_status)
-            from services.demo import Recorder
-
-            with Recorder(site.site, listen) as rec:
-                rec.wait_for_services(("tracker", "collision", "logger"))
+            wait_for_services(session, Keys(site.site), ("tracker", "collision", "logger"))
             start_detectors(group, opts, pairs, time.time() + 4.0)
             while group.running("detector"):
                 time.sleep(0.2)

@@ -17,6 +17,7 @@ import logging
 import os
 import signal
 import threading
+import time
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ __all__ = [
     "add_zenoh_arguments",
     "instance_id",
     "open_session",
+    "wait_for_services",
 ]
 
 log = logging.getLogger("vtwin.bus")
@@ -267,3 +269,17 @@ def liveliness_names(session: zenoh.Session, key: str, timeout: float = 1.0) -> 
         if reply.ok is not None:
             out.append(str(reply.ok.key_expr))
     return sorted(out)
+
+
+def wait_for_services(
+    session: zenoh.Session, keys: Keys, services: tuple[str, ...], timeout: float = 30.0
+) -> None:
+    """Return once every one of ``services`` holds a liveliness token of the site."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        names = liveliness_names(session, keys.alive("*", "**"))
+        have = {n.split("/")[3] for n in names if len(n.split("/")) > 3}
+        if all(s in have for s in services):
+            return
+        time.sleep(0.2)
+    raise RuntimeError(f"services {services} did not come up within {timeout:.0f} s")

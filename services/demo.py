@@ -38,7 +38,7 @@ from common.messages import (
 from common.pipeline import TickResult, tick_from_messages
 from common.site import SiteConfig
 from services.annotate import CameraOverlay, TopDownView, mosaic
-from services.bus import DEFAULT_ROUTER, Keys, ZenohOptions, liveliness_names, open_session
+from services.bus import DEFAULT_ROUTER, Keys, ZenohOptions, open_session, wait_for_services
 from services.evaluate import EvalOptions, ScenarioRun, load_paths
 from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
 from services.watch import StatusStore
@@ -109,14 +109,7 @@ class Recorder:
             return out
 
     def wait_for_services(self, services: tuple[str, ...], timeout: float = 30.0) -> None:
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            names = liveliness_names(self.session, self.keys.alive("*", "**"))
-            have = {n.split("/")[3] for n in names if len(n.split("/")) > 3}
-            if all(s in have for s in services):
-                return
-            time.sleep(0.2)
-        raise RuntimeError(f"services {services} did not come up within {timeout:.0f} s")
+        wait_for_services(self.session, self.keys, services, timeout)
 
 
 def _suite(out: Path, seed: int, quiet: bool) -> Path:

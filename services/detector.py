@@ -205,11 +205,8 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
             seq, t, frame = item
             t0 = time.perf_counter()
             d = det(frame)
-            infer_ms = (
-                0.9 * infer_ms + 0.1 * (time.perf_counter() - t0) * 1e3
-                if published
-                else (time.perf_counter() - t0) * 1e3
-            )
+            ms = (time.perf_counter() - t0) * 1e3
+            infer_ms = 0.9 * infer_ms + 0.1 * ms if published else ms  # smoothed for status
             h, w = frame.shape[:2]
             msg = DetectionsMessage(
                 cam=cam,

@@ -250,25 +250,22 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
                 stored[0] += store.insert(batch)
                 batch = []
 
-        while True:
-            item = inbox.get(timeout=opts.flush_s)
-            items = ([item] if item is not None else []) + inbox.drain()
+        def accept(items: list[tuple[str, bytes, float]]) -> None:
             for key, payload, received in items:
                 try:
                     batch.append((_site_of(key), decode_collision(payload), received))
                 except MessageError as e:
                     rejected[e.field.split("[")[0] or "payload"] += 1
                     log.warning("rejected a collision message on %s: %s", key, e)
+
+        while True:
+            item = inbox.get(timeout=opts.flush_s)
+            accept(([item] if item is not None else []) + inbox.drain())
             if len(batch) >= opts.batch or time.time() - last_flush >= opts.flush_s:
                 flush()
                 last_flush = time.time()
             if stop.is_set():
-                # Take what is still queued, then stop.
-                for key, payload, received in inbox.drain():
-                    try:
-                        batch.append((_site_of(key), decode_collision(payload), received))
-                    except MessageError:
-                        rejected["payload"] += 1
+                accept(inbox.drain())  # what is still queued, then stop
                 flush()
                 break
             if time.time() - last_status >= opts.status_period_s:

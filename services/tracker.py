@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.alignment import AlignConfig, FrameAligner
+from common.alignment import AlignConfig, FrameAligner, Tick
 from common.messages import (
     DetectionsMessage,
     MessageError,
@@ -98,6 +98,11 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         alive_sub = session.liveliness().declare_subscriber(
             keys.alive("detector", "**"), on_alive, history=True
         )
+
+        def publish(tick: Tick[DetectionsMessage]) -> None:
+            tracks, _ = stage.step(tick.t, {cam: m for cam, (_, m) in tick.frames.items()})
+            pub.put(encode(tracks))
+
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
         published, last_status, ever_up = 0, 0.0, set()
         while not stop.is_set():
@@ -122,9 +127,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             ever_up |= up
             aligner.set_live(up)
             for tick in aligner.ready(time.time()):
-                frames = {cam: m for cam, (_, m) in tick.frames.items()}
-                tracks, _ = stage.step(tick.t, frames)
-                pub.put(encode(tracks))
+                publish(tick)
                 published += 1
             if time.time() - last_status >= opts.status_period_s:
                 last_status = time.time()
@@ -149,8 +152,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                     )
                 )
         for tick in aligner.flush():
-            tracks, _ = stage.step(tick.t, {cam: m for cam, (_, m) in tick.frames.items()})
-            pub.put(encode(tracks))
+            publish(tick)
         sub.undeclare()
         alive_sub.undeclare()
         token.undeclare()
