@@ -14,6 +14,8 @@ COPY twin ./twin
 COPY training ./training
 COPY benchmarks ./benchmarks
 COPY models ./models
+# Zenoh configs (plain and TLS) for --zenoh-config / $VTWIN_ZENOH_CONFIG.
+COPY deploy/zenoh /etc/vtwin/zenoh
 # Editable, so the committed model next to the sources is found as in a checkout.
 RUN pip install -e . && useradd --create-home vtwin
 USER vtwin

@@ -1,9 +1,13 @@
 """Zenoh plumbing shared by every service: session options, key space, bounded queues, stop
 signals and liveliness.
 
-Every service takes ``--connect``, ``--listen``, ``--mode`` and ``--zenoh-config`` (and the
-same from ``VTWIN_ZENOH_CONNECT``, ``VTWIN_ZENOH_LISTEN``, ``VTWIN_ZENOH_MODE``,
-``VTWIN_ZENOH_CONFIG``), read in ``main()``, never at import. Callbacks only put samples into a
+Every service takes ``--connect``, ``--listen``, ``--mode``, ``--zenoh-config`` and
+``--lease-ms`` (and the same from ``VTWIN_ZENOH_CONNECT``, ``VTWIN_ZENOH_LISTEN``,
+``VTWIN_ZENOH_MODE``, ``VTWIN_ZENOH_CONFIG``, ``VTWIN_ZENOH_LEASE_MS``), read in ``main()``,
+never at import. A config file's endpoints stand unless ``--connect``/``--listen`` are given.
+User/password authentication: ``VTWIN_ZENOH_USER`` and ``VTWIN_ZENOH_PASSWORD_FILE`` (a file,
+so the password is in no config, command line or environment listing); TLS through the config
+file (see deploy/zenoh/*-tls.json5). Callbacks only put samples into a
 :class:`BoundedQueue` (drop-oldest, counted); the work happens on the service's own thread, so a
 slow step never blocks Zenoh's threads.
 """
@@ -46,7 +50,14 @@ ENV = {
     "listen": "VTWIN_ZENOH_LISTEN",
     "mode": "VTWIN_ZENOH_MODE",
     "config": "VTWIN_ZENOH_CONFIG",
+    "lease_ms": "VTWIN_ZENOH_LEASE_MS",
+    "user": "VTWIN_ZENOH_USER",
+    "password_file": "VTWIN_ZENOH_PASSWORD_FILE",
 }
+# A session that stops answering (SIGSTOP, a cut cable) is declared gone after this long, its
+# liveliness tokens with it. Zenoh's default is 10 s; the tracker must stop waiting for a
+# camera within about a second. Keep-alives go out 4 times per lease.
+DEFAULT_LEASE_MS = 1000
 T = TypeVar("T")
 
 
@@ -58,13 +69,22 @@ class ZenohOptions:
     connect: tuple[str, ...] = (DEFAULT_ROUTER,)
     listen: tuple[str, ...] = ()
     config_file: Path | None = None
+    lease_ms: int = DEFAULT_LEASE_MS
+    user: str | None = None  # zenoh user/password authentication, with password_file
+    password_file: Path | None = None
 
     def __post_init__(self) -> None:
+        if not 100 <= self.lease_ms <= 600_000:
+            raise ValueError(f"zenoh lease must be 100..600000 ms, got {self.lease_ms}")
         if self.mode not in ("client", "peer", "router"):
             raise ValueError(f"zenoh mode must be client, peer or router, got {self.mode!r}")
         for ep in (*self.connect, *self.listen):
             if "/" not in ep:
                 raise ValueError(f"zenoh endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError(
+                f"zenoh authentication needs both {ENV['user']} and {ENV['password_file']}"
+            )
 
     @classmethod
     def from_args(
@@ -86,13 +106,25 @@ class ZenohOptions:
         connect = endpoints(pick("connect"))
         listen = endpoints(pick("listen"))
         cfg = pick("config")
+        # Without --connect, a config file's own endpoints stand; else the local default.
+        default_connect = () if m == "router" or cfg else (DEFAULT_ROUTER,)
+        user = env.get(ENV["user"]) or None
+        pw_file = env.get(ENV["password_file"]) or None
+        lease = pick("lease_ms")
+        try:
+            lease_ms = int(lease) if lease is not None else DEFAULT_LEASE_MS
+        except ValueError:
+            raise ValueError(
+                f"zenoh lease must be an integer of milliseconds, got {lease!r}"
+            ) from None
         return cls(
             mode=m,
-            connect=connect
-            if connect is not None
-            else (() if m == "router" else (DEFAULT_ROUTER,)),
+            connect=connect if connect is not None else default_connect,
             listen=listen if listen is not None else (),
             config_file=Path(cfg) if cfg else None,
+            lease_ms=lease_ms,
+            user=user,
+            password_file=Path(pw_file) if pw_file else None,
         )
 
     def to_config(self) -> zenoh.Config:
@@ -116,6 +148,18 @@ class ZenohOptions:
             # Retry the router forever instead of failing when it is not up yet.
             cfg.insert_json5("connect/timeout_ms", "-1")
             cfg.insert_json5("connect/exit_on_failure", "false")
+        cfg.insert_json5("transport/link/tx/lease", str(self.lease_ms))
+        if self.user is not None and self.password_file is not None:
+            try:
+                password = self.password_file.read_text().strip()
+            except OSError as e:
+                raise ValueError(
+                    f"{self.password_file}: cannot read the zenoh password ({e})"
+                ) from None
+            if not password:
+                raise ValueError(f"{self.password_file}: the zenoh password file is empty")
+            cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
+            cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
         # Advanced publishers' caches and the logger's natural key need timestamps.
         cfg.insert_json5("timestamping/enabled", "true")
         return cfg
@@ -148,6 +192,13 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         dest="zenoh_config",
         default=None,
         help=f"a zenoh JSON5 config file, for TLS, auth and the rest (${ENV['config']})",
+    )
+    g.add_argument(
+        "--lease-ms",
+        dest="zenoh_lease_ms",
+        default=None,
+        help=f"declare this session gone after this many ms of silence (${ENV['lease_ms']};"
+        f" default {DEFAULT_LEASE_MS})",
     )
 
 

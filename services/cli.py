@@ -257,6 +257,12 @@ def _service_parsers(sub: Any) -> None:
     t.add_argument(
         "--max-wait-ms", type=float, default=100.0, help="longest wait for a slow camera"
     )
+    t.add_argument(
+        "--stall-s",
+        type=float,
+        default=1.0,
+        help="stop waiting for a camera whose frames stopped this long ago (status: stalled)",
+    )
     add_zenoh_arguments(t)
 
     c = sub.add_parser("collision", help="collision probabilities from tracks")
@@ -372,6 +378,7 @@ def _services(args: argparse.Namespace) -> int:
                 paths=args.paths,
                 tick_s=args.tick_s,
                 max_wait_s=args.max_wait_ms / 1000.0,
+                stall_s=args.stall_s,
             ),
             stop,
         )

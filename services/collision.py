@@ -2,9 +2,11 @@
 
 Each zone's messages go through a Zenoh AdvancedPublisher (cache, heartbeat miss detection,
 publisher detection) so a logger that restarts, or misses samples while the router restarts,
-recovers them. Capture-to-publish latency (now minus the tick's capture time) is measured for
-every tick (after its messages are out) and reported in status (p50, p99 over the last 1000
-ticks).
+recovers them. The service follows the tracker's liveliness token (status ``info.tracker``: up or
+down) and counts tracker restarts (``tracker_restarts``: the tracks' ``seq`` went back), so a
+restarted tracker's fresh track ids are visible as such. Capture-to-publish latency (now minus
+the tick's capture time) is measured for every tick (after its messages are out) and reported
+in status (p50, p99 over the last 1000 ticks).
 """
 
 from __future__ import annotations
@@ -63,16 +65,30 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     latency: deque[float] = deque(maxlen=1000)
     instance = instance_id()
 
+    trackers: set[str] = set()  # tracker instances holding a token
+    last_seq = -1
+    restarts = 0
+
     def on_tracks(sample: zenoh.Sample) -> None:
         inbox.put(sample.payload.to_bytes())
+
+    def on_tracker_alive(sample: zenoh.Sample) -> None:
+        inst = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            trackers.add(inst)
+        else:
+            trackers.discard(inst)
 
     with open_session(opts.zenoh) as session:
         token = session.liveliness().declare_token(keys.alive("collision", instance))
         pubs: dict[str, Any] = {}
         status_pub = session.declare_publisher(keys.status_of("collision", instance))
         sub = session.declare_subscriber(keys.tracks, on_tracks)
+        alive_sub = session.liveliness().declare_subscriber(
+            keys.alive("tracker", "**"), on_tracker_alive, history=True
+        )
         log.info("collision service for site %s", site.site)
-        published, ticks, last_status = 0, 0, 0.0
+        published, ticks, last_status, last_tracker = 0, 0, 0.0, ""
         while not stop.is_set():
             payload = inbox.get(timeout=0.1)
             if payload is not None:
@@ -85,6 +101,10 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     log.warning("rejected a tracks message: %s", e)
                     continue
                 ticks += 1
+                if msg.seq <= last_seq:
+                    restarts += 1
+                    log.info("tracks seq went back (%d -> %d): a new tracker", last_seq, msg.seq)
+                last_seq = msg.seq
                 # Capture to publish, per tick (a tick with no risk publishes nothing but
                 # is just as late).
                 tick_latency = time.time() - msg.t
@@ -95,8 +115,10 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     pub.put(encode(m))
                     published += 1
                 latency.append(time.time() - msg.t if out else tick_latency)
-            if time.time() - last_status >= opts.status_period_s:
-                last_status = time.time()
+            tracker = "up" if trackers else "down"
+            # Once a second, and at once when the tracker comes or goes.
+            if time.time() - last_status >= opts.status_period_s or tracker != last_tracker:
+                last_status, last_tracker = time.time(), tracker
                 lat = np.asarray(latency) * 1e3 if latency else np.zeros(1)
                 status_pub.put(
                     encode(
@@ -104,8 +126,10 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                             t=last_status,
                             service="collision",
                             instance=instance,
+                            info={"tracker": tracker},
                             counts={
                                 "ticks": ticks,
+                                "tracker_restarts": restarts,
                                 "published": published,
                                 "dropped": inbox.dropped,
                                 "rejected": sum(rejected.values()),
@@ -119,6 +143,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     )
                 )
         sub.undeclare()
+        alive_sub.undeclare()
         for p in pubs.values():
             p.undeclare()
         token.undeclare()

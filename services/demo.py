@@ -55,9 +55,11 @@ DURATION_S = 12.0
 class Recorder:
     """A client that keeps every tracks and collision message of a site, with arrival times."""
 
-    def __init__(self, site: str, connect: str) -> None:
+    def __init__(self, site: str, connect: str | ZenohOptions) -> None:
         self.keys = Keys(site)
-        self.opts = ZenohOptions("client", (connect,))
+        self.opts = (
+            connect if isinstance(connect, ZenohOptions) else ZenohOptions("client", (connect,))
+        )
         self.tracks: list[tuple[float, TracksMessage]] = []
         self.collisions: list[tuple[float, CollisionMessage]] = []
         self.rejected = 0

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import socket
 import time
@@ -16,10 +17,10 @@ log = logging.getLogger("vtwin.router")
 
 def run_router(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
-    if not opts.listen:
-        opts = ZenohOptions("router", opts.connect, (DEFAULT_ROUTER,), opts.config_file)
+    if not opts.listen and opts.config_file is None:
+        opts = dataclasses.replace(opts, listen=(DEFAULT_ROUTER,))
     with open_session(opts):
-        log.info("zenoh router listening on %s", ", ".join(opts.listen))
+        log.info("zenoh router listening on %s", ", ".join(opts.listen) or "its config's endpoints")
         while not stop.wait(0.5):
             pass
     return 0
@@ -28,12 +29,12 @@ def run_router(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
 def wait_for_endpoint(endpoint: str, timeout: float = 10.0) -> bool:
     """True once a TCP endpoint ``tcp/HOST:PORT`` accepts connections (within ``timeout``)."""
     proto, _, addr = endpoint.partition("/")
-    if proto != "tcp":
+    if proto not in ("tcp", "tls"):
         time.sleep(0.5)
         return True
     host, _, port = addr.rpartition(":")
     host = host.strip("[]") or "127.0.0.1"
-    if host in ("0.0.0.0", "::"):
+    if host in ("0.0.0.0", "::", "localhost"):
         host = "127.0.0.1"
     deadline = time.time() + timeout
     while time.time() < deadline:

@@ -3,13 +3,16 @@
 Subscribes ``vtwin/<site>/cam/*/detections``; aligns the frames of the live cameras by capture
 time (:class:`common.alignment.FrameAligner`, bounded wait, late frames counted); projects,
 merges, tracks, associates and predicts (:class:`common.pipeline.FusionStage`); publishes
-``vtwin/<site>/tracks``. A camera is live while its detector's liveliness token is; the tracker
-stops waiting for one whose token is gone and reports it down in ``vtwin/<site>/status``.
+``vtwin/<site>/tracks``. A camera is waited for while its detector's liveliness token is alive
+(Zenoh drops the token of a silent session after the lease, 1 s by default) *and* it sent a
+frame in the last ``stall_s``; status on ``vtwin/<site>/status`` reports each camera ``up``,
+``stalled`` (token alive, no frames) or ``down`` (no token).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import Counter
@@ -45,6 +48,7 @@ class TrackerOptions:
     max_wait_s: float = 0.1
     queue: int = 1024
     status_period_s: float = 1.0
+    stall_s: float = 1.0
 
 
 def load_site_and_paths(site_file: Path, paths: Path | None) -> tuple[SiteConfig, PathMap]:
@@ -71,6 +75,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
     live: dict[str, set[str]] = {}  # camera -> instances holding its token
     live_lock = threading.Lock()
     instance = instance_id()
+    last_frame: dict[str, float] = {}  # camera -> wall time its latest frame arrived
 
     def on_detections(sample: zenoh.Sample) -> None:
         inbox.put((time.time(), sample.payload.to_bytes()))
@@ -104,7 +109,8 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             pub.put(encode(tracks))
 
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
-        published, last_status, ever_up = 0, 0.0, set()
+        published, last_status = 0, 0.0
+        last_cams: dict[str, str] = {}
         while not stop.is_set():
             deadline = aligner.next_deadline()
             wait = 0.05 if deadline is None else max(0.0, min(0.05, deadline - time.time()))
@@ -122,16 +128,21 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                     log.warning("rejected detections of unknown camera %r", msg.cam)
                     continue
                 aligner.add(msg.cam, msg.t, msg, arrived)
+                last_frame[msg.cam] = arrived
             with live_lock:
-                up = {c for c, inst in live.items() if inst}
-            ever_up |= up
+                alive = {c for c, inst in live.items() if inst}
+            now = time.time()
+            up = {c for c in alive if now - last_frame.get(c, -math.inf) <= opts.stall_s}
             aligner.set_live(up)
             for tick in aligner.ready(time.time()):
                 publish(tick)
                 published += 1
-            if time.time() - last_status >= opts.status_period_s:
-                last_status = time.time()
-                cams = {c: ("up" if c in up else "down") for c in sorted(known)}
+            cams = {
+                c: "up" if c in up else "stalled" if c in alive else "down" for c in sorted(known)
+            }
+            # Once a second, and at once when a camera changes state.
+            if time.time() - last_status >= opts.status_period_s or cams != last_cams:
+                last_status, last_cams = time.time(), cams
                 status_pub.put(
                     encode(
                         StatusMessage(

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import socket
 from pathlib import Path
 
@@ -32,7 +33,11 @@ def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from twin.pathbuild import PathBuildOptions, build_paths
     from twin.suite import SuiteOptions, generate_suite
 
-    out = tmp_path_factory.mktemp("bus-suite")
+    # VTWIN_TEST_BUS_SUITE: reuse a folder built by an earlier run (when iterating locally).
+    cached = os.environ.get("VTWIN_TEST_BUS_SUITE")
+    if cached and (Path(cached) / "paths.json").is_file():
+        return Path(cached)
+    out = Path(cached) if cached else tmp_path_factory.mktemp("bus-suite")
     generate_suite(
         SuiteOptions(
             out=out,

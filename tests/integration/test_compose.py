@@ -172,3 +172,40 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
     rows = [r for r in (tmp_path / "watch.out").read_text().splitlines() if "/collision" in r]
     assert len(rows) == len(cols), "vtwin watch printed every collision message"
     assert port in endpoint
+
+
+def test_the_tls_override_is_consistent_with_the_code_and_the_configs() -> None:
+    """deploy/compose.tls.yaml: known env vars, commands that parse, every config it names is
+    in deploy/zenoh (copied to /etc/vtwin/zenoh by the Dockerfile), and every secret a config
+    or env var reads is declared and mounted into that service."""
+    from services.cli import build_parser
+
+    base = _compose()["services"]
+    doc = yaml.safe_load((REPO / "deploy" / "compose.tls.yaml").read_text())
+    assert set(doc["services"]) == set(base)
+    assert "COPY deploy/zenoh /etc/vtwin/zenoh" in (REPO / "deploy" / "Dockerfile").read_text()
+    declared = set(doc["secrets"])
+    known_env = _env_vars_read_by_the_code()
+    for name, svc in doc["services"].items():
+        mounted = set(svc.get("secrets") or [])
+        assert mounted <= declared, f"{name}: undeclared secrets {mounted - declared}"
+        env = {k: _interpolate(str(v), {}) for k, v in (svc.get("environment") or {}).items()}
+        assert not set(env) - known_env, f"{name}: unknown env {set(env) - known_env}"
+        cmd = svc.get("command") or base[name]["command"]
+        old = dict(os.environ)
+        try:
+            os.environ.update(env)
+            args = build_parser().parse_args(cmd[1:])
+        finally:
+            os.environ.clear()
+            os.environ.update(old)
+        cfg = args.zenoh_config or env.get("VTWIN_ZENOH_CONFIG")
+        assert cfg and cfg.startswith("/etc/vtwin/zenoh/"), f"{name}: no TLS config"
+        text = (REPO / "deploy" / "zenoh" / Path(cfg).name).read_text()
+        needs = set(re.findall(r"/run/secrets/([\w.]+)", text))
+        if "VTWIN_ZENOH_PASSWORD_FILE" in env:
+            needs.add(env["VTWIN_ZENOH_PASSWORD_FILE"].removeprefix("/run/secrets/"))
+        assert needs <= mounted, f"{name}: reads secrets {needs - mounted} it does not mount"
+        if name != "router":
+            assert env["VTWIN_ZENOH_CONNECT"].startswith("tls/router:")
+            assert "VTWIN_ZENOH_USER" in env

@@ -20,17 +20,24 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
 
 
 @contextmanager
-def running_scenario(bus_suite: Path, tmp_path: Path, wait_for: int) -> Iterator[Any]:
+def running_scenario(
+    bus_suite: Path, tmp_path: Path, wait_for: int, replay_speed: float = 1.0
+) -> Iterator[Any]:
     """All services of the demo's collision scenario as processes, a recording client, and the
-    detectors started; yields once ``wait_for`` collision messages have arrived. Stops every
-    process it started."""
+    detectors started; yields once ``wait_for`` collision messages have arrived (``0``: once
+    tracks flow). Stops every process it started."""
     from services.demo import Recorder
     from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
 
     manifest = json.loads((bus_suite / "manifest.json").read_text())
     info = next(s for s in manifest["scenarios"] if s["label"] == "collision")
     endpoint = free_endpoint()
-    opts = UpOptions(site=bus_suite / "site.yaml", listen=endpoint, db=tmp_path / "log.sqlite")
+    opts = UpOptions(
+        site=bus_suite / "site.yaml",
+        listen=endpoint,
+        db=tmp_path / "log.sqlite",
+        replay_speed=replay_speed,
+    )
     group = ProcessGroup(child_env(endpoint), tmp_path / "logs")
     pairs = [(f"cam{k}", str(bus_suite / info["id"] / f"cam{k}.mp4")) for k in range(1, 5)]
     try:
@@ -39,9 +46,14 @@ def running_scenario(bus_suite: Path, tmp_path: Path, wait_for: int) -> Iterator
             rec.wait_for_services(("tracker", "collision", "logger"))
             start_detectors(group, opts, pairs, time.time() + 4.0)
             deadline = time.time() + 40
-            while len(rec.collisions) < wait_for and time.time() < deadline:
+            while time.time() < deadline and (
+                len(rec.collisions) < wait_for or (wait_for == 0 and not rec.tracks)
+            ):
                 time.sleep(0.05)
-            assert rec.collisions, "no collision message before the fault"
+            if wait_for:
+                assert rec.collisions, "no collision message before the fault"
+            else:
+                assert rec.tracks, "no tracks before the fault"
             yield SimpleNamespace(group=group, rec=rec, opts=opts, endpoint=endpoint)
     finally:
         group.stop_all()
@@ -51,6 +63,27 @@ def _kill(group: Any, role: str) -> None:
     (child,) = [c for c in group.children if c.role == role and c.proc.poll() is None]
     child.proc.send_signal(signal.SIGKILL)
     child.proc.wait()
+
+
+def _until(what: str, cond: Any, timeout: float) -> float:
+    """Seconds until ``cond()`` holds (polled every 20 ms); fails the test after ``timeout``."""
+    t0 = time.time()
+    while not cond():
+        if time.time() - t0 > timeout:
+            raise AssertionError(f"{what}: not within {timeout:.0f} s")
+        time.sleep(0.02)
+    return time.time() - t0
+
+
+def _tracker_status(rec: Any, after: float) -> Any:
+    """The newest tracker status published after wall time ``after`` (None if none yet)."""
+    sts = [s for s in rec.status.statuses() if s.service == "tracker" and s.t > after]
+    return max(sts, key=lambda s: s.t) if sts else None
+
+
+def _cam_state(rec: Any, cam: str, after: float) -> str | None:
+    st = _tracker_status(rec, after)
+    return st.cams.get(cam) if st is not None else None
 
 
 def test_logger_killed_mid_scenario_and_restarted_stores_every_message_once(
@@ -124,3 +157,132 @@ def test_router_killed_and_restarted_services_reconnect_and_nothing_is_lost(
     assert len(rows) == len(set(rows))
     assert published > 0 and len(rows) == published, f"published {published}, stored {len(rows)}"
     print(f"published {published}, stored {len(rows)}; back after {back}")
+
+
+def test_stopped_detector_is_reported_down_within_about_a_second_and_comes_back(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """SIGSTOP one detector: the tracker stops waiting for it (ticks keep coming from the other
+    three cameras without waiting out each slot), status says the camera is not up within
+    about a second (the Zenoh lease is 1 s), and SIGCONT brings it back up."""
+    with running_scenario(bus_suite, tmp_path, wait_for=0, replay_speed=0.5) as run:
+        group, rec = run.group, run.rec
+        _until("cam2 up", lambda: _cam_state(rec, "cam2", 0) == "up", 10)
+        (det,) = [c for c in group.children if c.name == "detector-cam2"]
+        t_stop = time.time()
+        det.proc.send_signal(signal.SIGSTOP)
+        try:
+            # Status is published once a second: what counts is the first status that says so.
+            to_stalled = _until(
+                "cam2 not up", lambda: _cam_state(rec, "cam2", t_stop) not in (None, "up"), 5
+            )
+            to_down = _until("cam2 down", lambda: _cam_state(rec, "cam2", t_stop) == "down", 5)
+            st0 = _tracker_status(rec, t_stop)
+            n0 = len(rec.tracks)
+            time.sleep(2.0)
+            st1 = _tracker_status(rec, st0.t)
+            ticks = len(rec.tracks) - n0
+        finally:
+            t_cont = time.time()
+            det.proc.send_signal(signal.SIGCONT)
+        back = _until("cam2 up again", lambda: _cam_state(rec, "cam2", t_cont) == "up", 10)
+    assert st1 is not None and st1.cams["cam2"] == "down"
+    assert all(st1.cams[c] == "up" for c in ("cam1", "cam3", "cam4")), st1.cams
+    # 2 s of 20 fps video at half speed is 20 ticks; none waited out for the stopped camera.
+    assert ticks >= 15, ticks
+    assert st1.counts["timed_out"] - st0.counts["timed_out"] <= 4
+    print(
+        f"SIGSTOP: status not up after {to_stalled:.2f} s, down after {to_down:.2f} s;"
+        f" {ticks} ticks in 2 s without it; SIGCONT: up again after {back:.2f} s"
+    )
+
+
+def test_tracker_killed_and_restarted_the_pipeline_resumes(bus_suite: Path, tmp_path: Path) -> None:
+    """kill -9 the tracker and start a new one: tracks (fresh ids, seq from 0) and collision
+    ticks resume, and the collision service's status shows the tracker down, then up, and
+    counts the restart."""
+    with running_scenario(bus_suite, tmp_path, wait_for=0, replay_speed=0.5) as run:
+        group, rec = run.group, run.rec
+
+        def collision_status(after: float) -> Any:
+            sts = [s for s in rec.status.statuses() if s.service == "collision" and s.t > after]
+            return sts[0] if sts else None
+
+        _until("collision ticks", lambda: (collision_status(0) or _Empty).counts.get("ticks"), 10)
+        _kill(group, "tracker")
+        t_kill = time.time()
+        down = _until(
+            "status: tracker down",
+            lambda: (collision_status(t_kill) or _Empty).info.get("tracker") == "down",
+            5,
+        )
+        t_restart = time.time()
+        group.start("tracker-2", ["tracker", "--site", str(run.opts.site)], "tracker")
+        resumed = _until(
+            "tracks again", lambda: any(a > t_restart for a, _ in list(rec.tracks)), 30
+        )
+        st = None
+
+        def restarted() -> bool:
+            nonlocal st
+            st = collision_status(t_restart + resumed)
+            return (
+                st is not None
+                and st.info.get("tracker") == "up"
+                and st.counts.get("tracker_restarts", 0) >= 1
+            )
+
+        _until("status: tracker up and restart counted", restarted, 10)
+        new = [m for a, m in list(rec.tracks) if a > t_restart]
+        trackers = {s.instance for s in rec.status.statuses() if s.service == "tracker"}
+    assert new[0].seq == 0, "the new tracker's first tick"
+    assert len(trackers) == 2, trackers
+    assert st is not None and st.counts["ticks"] > 0
+    print(
+        f"tracker kill -9: status down after {down:.2f} s; a new tracker's first tracks"
+        f" {resumed:.2f} s after its start; {len(new)} ticks from it"
+    )
+
+
+def test_collision_service_killed_and_restarted_nothing_received_is_lost(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """kill -9 the collision service mid-scenario and start a new one: collision messages
+    resume from the new instance, and every message a client received (from either instance)
+    is in the database exactly once."""
+    db = tmp_path / "log.sqlite"
+    with running_scenario(bus_suite, tmp_path, wait_for=3, replay_speed=0.5) as run:
+        group, rec = run.group, run.rec
+        _kill(group, "collision")
+        t_kill = time.time()
+        time.sleep(1.0)
+        group.start("collision-2", ["collision", "--site", str(run.opts.site)], "collision")
+
+        def new_instance_ticks() -> bool:
+            sts = [s for s in rec.status.statuses() if s.service == "collision" and s.t > t_kill]
+            return bool(sts) and sts[0].counts.get("ticks", 0) > 0
+
+        resumed = _until("collision ticks from the new instance", new_instance_ticks, 30)
+        while group.running("detector"):
+            time.sleep(0.1)
+        time.sleep(2.0)
+        _, cols = rec.take()
+        instances = {s.instance for s in rec.status.statuses() if s.service == "collision"}
+    after = [m for a, m in cols if a > t_kill + resumed]
+    sent = {(round(m.t, 6), m.ids) for _, m in cols}
+    with sqlite3.connect(db) as con:
+        rows = con.execute("SELECT t, a, b FROM collision").fetchall()
+    stored = [(round(t, 6), (a, b)) for t, a, b in rows]
+    assert len(instances) == 2, instances
+    assert after, "no collision message from the new instance"
+    assert len(stored) == len(set(stored)), "a message stored twice"
+    assert set(stored) == sent, f"received {len(sent)}, stored {len(stored)}"
+    print(
+        f"collision kill -9: new instance ticking {resumed:.2f} s after its start;"
+        f" received {len(sent)}, stored {len(stored)} ({len(after)} from the new instance)"
+    )
+
+
+class _Empty:
+    counts: dict[str, int] = {}
+    info: dict[str, str] = {}
