@@ -181,13 +181,19 @@ class FusionStage:
     def step(
         self, t: float, frames: Mapping[str, DetectionsMessage]
     ) -> tuple[TracksMessage, TickResult]:
-        """One tick from the detections of the cameras that sent a frame for it."""
+        """One tick from the detections of the cameras that sent a frame for it. A frame of
+        another size than the site's camera (a stream scaled down, say) is scaled to it."""
         thr = self.site.thresholds
         boxes: list[np.ndarray] = [np.zeros((0, 6)) for _ in self.views]
         for cam, msg in frames.items():
             k = self._index.get(cam)
             if k is not None:
-                boxes[k] = msg.boxes
+                b, v = msg.boxes, self.views[k]
+                if msg.size != (v.width, v.height) and len(b):
+                    b = b.copy()
+                    b[:, [0, 2]] *= v.width / msg.size[0]
+                    b[:, [1, 3]] *= v.height / msg.size[1]
+                boxes[k] = b
         pts, seen_by = ground_observations(
             self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
         )

@@ -224,7 +224,10 @@ class SiteConfig:
         try:
             doc = yaml.safe_load(text)
         except yaml.YAMLError as exc:
-            raise SiteConfigError(f"{path}: not valid YAML: {exc}") from None
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+            problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+            raise SiteConfigError(f"{path}: not valid YAML{where}: {problem}") from None
         return cls.from_dict(doc, str(path), path.parent)
 
     def to_dict(self) -> dict[str, Any]:

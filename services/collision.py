@@ -94,11 +94,15 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
             if payload is not None:
                 try:
                     msg: TracksMessage = decode_tracks(payload)
-                    out, _ = stage.step(msg)
-                except (MessageError, ValueError) as e:
-                    field = getattr(e, "field", "tracks")
-                    rejected[field.split("[")[0].split(".")[0] or "payload"] += 1
+                except MessageError as e:
+                    rejected[e.field.split("[")[0].split(".")[0] or "payload"] += 1
                     log.warning("rejected a tracks message: %s", e)
+                    continue
+                try:
+                    out, _ = stage.step(msg)
+                except Exception:  # a bug on odd input must not stop the site: skip the tick
+                    rejected["tick_error"] += 1
+                    log.exception("tracks seq %d: the collision test failed; skipped", msg.seq)
                     continue
                 ticks += 1
                 if msg.seq <= last_seq:
@@ -133,6 +137,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                                 "published": published,
                                 "dropped": inbox.dropped,
                                 "rejected": sum(rejected.values()),
+                                **{f"rejected_{k}": v for k, v in rejected.items()},
                                 "latency_ms_p50": max(0, int(np.percentile(lat, 50))),
                                 "latency_ms_p99": max(0, int(np.percentile(lat, 99))),
                                 "latency_us_p50": max(0, int(1000 * np.percentile(lat, 50))),

@@ -105,7 +105,12 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         )
 
         def publish(tick: Tick[DetectionsMessage]) -> None:
-            tracks, _ = stage.step(tick.t, {cam: m for cam, (_, m) in tick.frames.items()})
+            try:
+                tracks, _ = stage.step(tick.t, {cam: m for cam, (_, m) in tick.frames.items()})
+            except Exception:  # a bug on odd input must not stop the site: skip this tick
+                rejected["tick_error"] += 1
+                log.exception("tick at %.3f failed; skipped", tick.t)
+                return
             pub.put(encode(tracks))
 
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))

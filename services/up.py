@@ -176,6 +176,13 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     site = SiteConfig.load(opts.site)
     if not site.paths_file.is_file():
         raise ValueError(f"{opts.site}: paths file {site.paths_file} not found")
+    # Everything the children will read is checked first: a bad file starts nothing.
+    from common.detection import Detector
+    from common.paths import PathMap
+    from services.detector import default_model
+
+    PathMap.load(site.paths_file)
+    Detector(opts.model or default_model())
     pairs = resolve_sources(site, opts.sources, opts.cameras)
     group = ProcessGroup(child_env(opts.listen), opts.log_dir)
     try:

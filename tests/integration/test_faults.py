@@ -21,11 +21,15 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
 
 @contextmanager
 def running_scenario(
-    bus_suite: Path, tmp_path: Path, wait_for: int, replay_speed: float = 1.0
+    bus_suite: Path,
+    tmp_path: Path,
+    wait_for: int,
+    replay_speed: float = 1.0,
+    sources: dict[str, str] | None = None,
 ) -> Iterator[Any]:
     """All services of the demo's collision scenario as processes, a recording client, and the
     detectors started; yields once ``wait_for`` collision messages have arrived (``0``: once
-    tracks flow). Stops every process it started."""
+    tracks flow). ``sources`` replaces some cameras' videos. Stops every process it started."""
     from services.demo import Recorder
     from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
 
@@ -40,6 +44,7 @@ def running_scenario(
     )
     group = ProcessGroup(child_env(endpoint), tmp_path / "logs")
     pairs = [(f"cam{k}", str(bus_suite / info["id"] / f"cam{k}.mp4")) for k in range(1, 5)]
+    pairs = [(cam, (sources or {}).get(cam, src)) for cam, src in pairs]
     try:
         start_services(group, opts)
         with Recorder("twin", endpoint) as rec:
@@ -286,3 +291,65 @@ def test_collision_service_killed_and_restarted_nothing_received_is_lost(
 class _Empty:
     counts: dict[str, int] = {}
     info: dict[str, str] = {}
+
+
+def test_a_source_that_cannot_be_opened_or_ends_stops_only_its_camera(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """cam3's video is not a video: its detector exits 1 naming the source; cam4's video ends
+    after 2 s: its detector ends, status shows it down; cam1 and cam2 go on and collision
+    messages keep flowing into the database."""
+    import cv2
+
+    manifest = json.loads((bus_suite / "manifest.json").read_text())
+    sid = next(s["id"] for s in manifest["scenarios"] if s["label"] == "collision")
+    broken = tmp_path / "cam3.mp4"
+    broken.write_bytes(b"\x00\x00\x00\x18ftypmp42 not really a video")
+    short = tmp_path / "cam4.mp4"
+    cap = cv2.VideoCapture(str(bus_suite / sid / "cam4.mp4"))
+    out = None
+    for _ in range(40):  # 2 s of 20 fps
+        ok, frame = cap.read()
+        assert ok
+        if out is None:
+            h, w = frame.shape[:2]
+            out = cv2.VideoWriter(str(short), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (w, h))
+        out.write(frame)
+    assert out is not None
+    out.release()
+    cap.release()
+    db = tmp_path / "log.sqlite"
+    sources = {"cam3": str(broken), "cam4": str(short)}
+    with running_scenario(bus_suite, tmp_path, wait_for=0, sources=sources) as run:
+        group, rec = run.group, run.rec
+        (cam3,) = [c for c in group.children if c.name == "detector-cam3"]
+        (cam4,) = [c for c in group.children if c.name == "detector-cam4"]
+        _until("cam3's detector exits", lambda: cam3.proc.poll() is not None, 20)
+        _until("cam4's video ends", lambda: cam4.proc.poll() is not None, 20)
+        t_end = time.time()
+        state = _until(
+            "status: cam3 and cam4 down, cam1 and cam2 up",
+            lambda: (
+                (st := _tracker_status(rec, t_end)) is not None
+                and st.cams == {"cam1": "up", "cam2": "up", "cam3": "down", "cam4": "down"}
+            ),
+            5,
+        )
+        n0 = len(rec.tracks)
+        while group.running("detector"):
+            time.sleep(0.1)
+        ticks_after = len(rec.tracks) - n0
+        time.sleep(2.0)
+        _, cols = rec.take()
+    log3 = (tmp_path / "logs" / "detector-cam3.log").read_text()
+    assert cam3.proc.returncode == 1
+    assert f"source {str(broken)!r}: OpenCV cannot open it" in log3
+    assert cam4.proc.returncode == 0
+    assert ticks_after > 100, "cam1 and cam2 went on"
+    with sqlite3.connect(db) as con:
+        stored = set(con.execute("SELECT t, a, b FROM collision").fetchall())
+    assert cols and stored == {(m.t, *m.ids) for _, m in cols}
+    print(
+        f"cam3 unopenable, cam4 ended: status right {state:.2f} s after; {ticks_after} ticks"
+        f" from cam1+cam2 afterwards; {len(cols)} collision messages, all stored"
+    )

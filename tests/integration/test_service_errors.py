@@ -55,6 +55,66 @@ def test_a_model_that_is_not_onnx_is_named(tmp_path: Path) -> None:
     assert "weights.onnx: not a usable ONNX model" in res.stderr
 
 
+GOOD_PATHS = {
+    "format": "vtwin-paths",
+    "version": 1,
+    "spacing": 0.25,
+    "paths": [{"id": "p1", "points": [[0.0, 0.0], [0.25, 0.0], [0.5, 0.0]]}],
+}
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("site: unknown key", "site.yaml: thresholds.d_pth: unknown key (known: d_path"),
+        ("site: not YAML", "site.yaml: not valid YAML at line"),
+        ("site: wrong type", "site.yaml: thresholds.d"),
+        ("paths: not JSON", "paths.json: not valid JSON"),
+        ("paths: NaN point", "paths.json: paths[0] ('p1'): path 'p1' points must be finite"),
+        ("paths: wrong format", "paths.json: 'format' must be 'vtwin-paths'"),
+        ("model: not ONNX", "weights.onnx: not a usable ONNX model"),
+    ],
+)
+def test_malformed_site_paths_or_model_name_the_file_and_key_and_start_nothing(
+    tmp_path: Path, case: str, message: str
+) -> None:
+    """``vtwin up`` checks every file its children read before starting any: the error names
+    the file and the key or problem, the exit status is 1 and no router ever listens."""
+    import json
+
+    from services.router import wait_for_endpoint
+
+    site = tmp_path / "site.yaml"
+    text = SITE.read_text()
+    paths: object = GOOD_PATHS
+    if case == "site: unknown key":
+        text = text.replace("  d_path:", "  d_pth:")
+    elif case == "site: not YAML":
+        text = text.replace("site: crossroads", "site: [crossroads")
+    elif case == "site: wrong type":
+        text = text.replace("  d: 1.5", "  d: wide")
+    site.write_text(text)
+    if case == "paths: not JSON":
+        (tmp_path / "paths.json").write_text("{bad")
+    else:
+        if case == "paths: NaN point":
+            paths = json.loads(json.dumps(GOOD_PATHS).replace("[0.25, 0.0]", "[NaN, 0.0]"))
+        elif case == "paths: wrong format":
+            paths = {**GOOD_PATHS, "format": "geojson"}
+        (tmp_path / "paths.json").write_text(json.dumps(paths))
+    args = ["up", "--site", str(site), "--cameras", "1", "--sources", str(tmp_path / "cam1.mp4")]
+    (tmp_path / "cam1.mp4").write_bytes(b"")
+    if case == "model: not ONNX":
+        (tmp_path / "weights.onnx").write_bytes(b"\x00not a model")
+        args += ["--model", str(tmp_path / "weights.onnx")]
+    endpoint = free_endpoint()
+    res = vtwin(*args, "--listen", endpoint)
+    assert res.returncode == 1, res.stderr
+    assert message in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not wait_for_endpoint(endpoint, 0.5), "a router was started"
+
+
 @pytest.mark.slow
 def test_malformed_messages_are_counted_and_the_tracker_keeps_serving(
     bus_suite: Path, tmp_path: Path
