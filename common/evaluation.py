@@ -35,6 +35,7 @@ __all__ = [
     "TrackingScorer",
     "assign_frame",
     "summarise_collisions",
+    "sweep_thresholds",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -256,6 +257,23 @@ class CollisionOutcome:
     false_warnings: int = 0
     false_pairs: set[tuple[int, int]] = field(default_factory=set)
     vehicle_minutes: float = 0.0
+    max_p: dict[tuple[int, int], float] = field(default_factory=dict)
+    # Per pair, the first time each p level was reached: (t, p) with p rising, for sweeps.
+    rises: dict[tuple[int, int], list[tuple[float, float]]] = field(default_factory=dict)
+
+    def record(self, pair: tuple[int, int], t: float, p: float) -> None:
+        """A risk of ``p`` for a truth pair at time ``t`` (kept only where p rises)."""
+        if p <= self.max_p.get(pair, 0.0):
+            return
+        self.max_p[pair] = p
+        self.rises.setdefault(pair, []).append((t, p))
+
+    def first_at(self, pair: tuple[int, int], threshold: float) -> float | None:
+        """First time the pair's p reached ``threshold``, if it did."""
+        for t, p in self.rises.get(pair, []):
+            if p >= threshold:
+                return t
+        return None
 
     def warned_before(self, pair: tuple[int, int], any_p: bool = False) -> float | None:
         """Lead time (s) if the pair was warned before contact, else None."""
@@ -291,6 +309,39 @@ def summarise_collisions(outcomes: Sequence[CollisionOutcome]) -> dict[str, floa
         "median_lead_s": float(np.median(leads)) if leads else float("nan"),
         "p10_lead_s": float(np.percentile(leads, 10)) if leads else float("nan"),
     }
+
+
+def sweep_thresholds(
+    outcomes: Sequence[CollisionOutcome], thresholds: Sequence[float]
+) -> list[dict[str, float]]:
+    """Detection rate, false-alarm rate and median lead time at each alarm threshold, from the
+    risks recorded with :meth:`CollisionOutcome.record` (what the ROC-like plot shows)."""
+    rows = []
+    safe = [o for o in outcomes if o.label == "safe"]
+    for thr in thresholds:
+        n = hit = 0
+        leads = []
+        for o in outcomes:
+            for pair, contact in o.contacts.items():
+                n += 1
+                first = o.first_at(pair, thr)
+                if first is not None and first < contact:
+                    hit += 1
+                    leads.append(contact - first)
+        fa = sum(
+            1
+            for o in safe
+            if any(p not in o.contacts and o.first_at(p, thr) is not None for p in o.rises)
+        )
+        rows.append(
+            {
+                "threshold": float(thr),
+                "collision_recall": hit / n if n else float("nan"),
+                "false_alarm_rate": fa / len(safe) if safe else float("nan"),
+                "median_lead_s": float(np.median(leads)) if leads else float("nan"),
+            }
+        )
+    return rows
 
 
 # ---- detection -----------------------------------------------------------------------------------

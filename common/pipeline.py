@@ -23,6 +23,7 @@ from common.messages import (
     TracksMessage,
 )
 from common.paths import PathMap
+from common.peers import PeerTracker
 from common.prediction import PredictionConfig, Predictions, Predictor
 from common.site import SiteConfig
 from common.tracking import Tracker, TrackerConfig, TrackSnapshot
@@ -59,8 +60,11 @@ class SitePipeline:
         tracker: TrackerConfig | None = None,
         prediction: PredictionConfig | None = None,
         collision: CollisionConfig | None = None,
+        peer: PeerTracker | None = None,
     ) -> None:
-        self.tracker = Tracker(tracker)
+        """``peer`` replaces our tracker (``tracker`` settings are then unused): see
+        :mod:`common.peers`."""
+        self.tracker: PeerTracker = peer if peer is not None else Tracker(tracker)
         self.predictor = Predictor(path_map, prediction)
         self.collision = collision or CollisionConfig()
 
@@ -170,12 +174,16 @@ def predictions_from_tracks(msg: TracksMessage) -> Predictions:
 class FusionStage:
     """The tracker service's work per tick: detections of all cameras -> tracks message."""
 
-    def __init__(self, site: SiteConfig, path_map: PathMap) -> None:
+    def __init__(
+        self, site: SiteConfig, path_map: PathMap, peer: PeerTracker | None = None
+    ) -> None:
         thr = site.thresholds
         self.site = site
         self.views = camera_views(site)
         self._index = {v.id: k for k, v in enumerate(self.views)}
-        self.pipeline = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
+        self.pipeline = SitePipeline(
+            path_map, thr.tracker(), thr.prediction(), thr.collision(), peer=peer
+        )
         self.seq = 0
 
     def step(
@@ -183,6 +191,22 @@ class FusionStage:
     ) -> tuple[TracksMessage, TickResult]:
         """One tick from the detections of the cameras that sent a frame for it. A frame of
         another size than the site's camera (a stream scaled down, say) is scaled to it."""
+        pts, seen_by = self.observe(frames)
+        return self.step_points(t, pts, seen_by)
+
+    def step_points(
+        self, t: float, pts: np.ndarray, seen_by: Sequence[tuple[str, ...]]
+    ) -> tuple[TracksMessage, TickResult]:
+        """One tick from ground points already fused (``seen_by``: the cameras of each)."""
+        tick = self.pipeline.step(t, pts, collisions=False)
+        out = tracks_message(self.seq, tick, seen_by, self.site.thresholds.horizon_s)
+        self.seq += 1
+        return out, tick
+
+    def observe(
+        self, frames: Mapping[str, DetectionsMessage]
+    ) -> tuple[np.ndarray, list[tuple[str, ...]]]:
+        """Ground points of one tick's frames, and the cameras that saw each."""
         thr = self.site.thresholds
         boxes: list[np.ndarray] = [np.zeros((0, 6)) for _ in self.views]
         for cam, msg in frames.items():
@@ -194,13 +218,7 @@ class FusionStage:
                     b[:, [0, 2]] *= v.width / msg.size[0]
                     b[:, [1, 3]] *= v.height / msg.size[1]
                 boxes[k] = b
-        pts, seen_by = ground_observations(
-            self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
-        )
-        tick = self.pipeline.step(t, pts, collisions=False)
-        out = tracks_message(self.seq, tick, seen_by, thr.horizon_s)
-        self.seq += 1
-        return out, tick
+        return ground_observations(self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px)
 
 
 class CollisionStage:

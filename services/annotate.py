@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,8 +13,9 @@ from numpy.typing import NDArray
 from common.collision import CollisionRisk
 from common.paths import PathMap
 from common.pipeline import TickResult
+from common.site import SiteConfig
 
-__all__ = ["CameraOverlay", "TopDownView", "mosaic"]
+__all__ = ["CameraOverlay", "TopDownView", "mosaic", "render_scenario"]
 
 # BGR colours, one per hypothesis of a track (as in the paper's Fig. 2).
 HYP_COLOURS = [(255, 160, 0), (0, 200, 0), (200, 0, 200), (0, 200, 255), (255, 255, 0)]
@@ -176,3 +179,77 @@ class CameraOverlay:
                 cv2.LINE_AA,
             )
         return img
+
+
+TILE = (640, 360)
+
+
+def render_scenario(
+    video: Path,
+    site: SiteConfig,
+    path_map: PathMap,
+    scenario_dir: Path,
+    ticks: Mapping[int, TickResult],
+    n_frames: int,
+    fps: float,
+    alarm_p: float,
+    title: str,
+    stills: Sequence[int] = (),
+    progress: bool = False,
+) -> list[Image]:
+    """An annotated video of one scenario: every camera (tracks, ids, predicted paths,
+    collision risks) and the map; returns the composed frames at the indices ``stills``."""
+    from tqdm import tqdm
+
+    from common.prediction import Predictions
+    from common.tracking import TrackSnapshot
+
+    overlays = [CameraOverlay(c.image_to_world(), *c.image_size) for c in site.cameras]
+    view = TopDownView(path_map, px_per_m=2.0)
+    map_w = int(round(view.width * (2 * TILE[1]) / view.height))
+    caps = [cv2.VideoCapture(str(scenario_dir / f"{c.id}.mp4")) for c in site.cameras]
+    cols = 2 if len(caps) > 1 else 1
+    rows = (len(caps) + cols - 1) // cols
+    size = (cols * TILE[0] + map_w, max(rows, 2) * TILE[1])
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
+    keep = set(stills)
+    out: dict[int, Image] = {}
+    some = next(iter(ticks.values()), None)
+    times = some.predictions.times if some is not None else np.linspace(0, 3, 30)
+    none = TrackSnapshot(
+        ids=np.zeros(0, np.int64),
+        xy=np.zeros((0, 2)),
+        velocity=np.zeros((0, 2)),
+        confirmed=np.zeros(0, bool),
+        det=np.zeros(0, np.int64),
+    )
+    empty = TickResult(0.0, none, Predictions.empty(times, path_map.ids))
+    try:
+        for k in tqdm(range(n_frames), desc=video.stem, disable=not progress, unit="frame"):
+            shown = ticks.get(k) or replace(empty, t=k / fps)
+            tiles = []
+            for cap, ov in zip(caps, overlays, strict=True):
+                ok, read = cap.read()
+                img = (
+                    np.asarray(read, dtype=np.uint8)
+                    if ok
+                    else np.zeros((ov.height, ov.width, 3), dtype=np.uint8)
+                )
+                tiles.append(
+                    np.asarray(cv2.resize(ov.draw(img, shown, alarm_p), TILE), dtype=np.uint8)
+                )
+            cams = mosaic(tiles, cols=cols)
+            if cams.shape[0] < size[1]:
+                cams = np.vstack(
+                    [cams, np.zeros((size[1] - cams.shape[0],) + cams.shape[1:], np.uint8)]
+                )
+            top = cv2.resize(view.draw(shown, alarm_p, title=title), (map_w, size[1]))
+            frame = np.asarray(np.hstack([cams, top]), dtype=np.uint8)
+            writer.write(frame)
+            if k in keep:
+                out[k] = frame
+    finally:
+        writer.release()
+        for cap in caps:
+            cap.release()
+    return [out[k] for k in stills if k in out]

@@ -130,10 +130,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--method",
-        choices=("ours", "paper", "ttc"),
         default="ours",
-        help="our tracker/prediction/collision, the paper's Alg. 2-5 as written, or a "
-        "constant-velocity TTC < 3 s baseline on our tracks",
+        help="comma-separated methods, run on the same observations: ours, paper (Alg. 2-5 as "
+        "written), ttc (constant-velocity TTC < 3 s on our tracks), norfair, bytetrack, ocsort "
+        "(those trackers feeding our prediction and collision stages), or 'all'; the first is "
+        "the headline, the rest go to 'compare'",
+    )
+    ev.add_argument(
+        "--workers", type=int, default=1, help="scenarios run in this many processes at once"
+    )
+    ev.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write a report here: REPORT.md, plots, worst-case annotated videos",
     )
     ev.add_argument(
         "--scenarios",
@@ -175,6 +185,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pbench.add_argument("--json", action="store_true", help="print only the JSON object")
     pbench.add_argument("--listen", default="tcp/127.0.0.1:7460", help="the bench's router")
+    sbench = bench_sub.add_parser(
+        "soak",
+        help="the pipeline on looping 4-camera videos for minutes: memory growth and queues",
+    )
+    sbench.add_argument("--json", action="store_true", help="print only the JSON object")
+    sbench.add_argument("--duration", type=float, default=300.0, help="seconds measured")
+    sbench.add_argument("--warmup", type=float, default=20.0, help="seconds before the first RSS")
+    sbench.add_argument("--listen", default="tcp/127.0.0.1:7461", help="the bench's router")
 
     train = sub.add_parser("train", help="train models (needs the 'train' extra: torch, onnx)")
     train_sub = train.add_subparsers(dest="train", metavar="MODEL", required=True)
@@ -239,6 +257,9 @@ def _service_parsers(sub: Any) -> None:
         type=float,
         default=1.0,
         help="files: play at this multiple of real time (capture times stay the video's)",
+    )
+    d.add_argument(
+        "--loop", action="store_true", help="files: start again at the end (soak runs, kiosks)"
     )
     d.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
     d.add_argument("--score", type=float, default=0.35, help="detection score threshold")
@@ -360,6 +381,7 @@ def _services(args: argparse.Namespace) -> int:
                 zenoh=zopts,
                 realtime=not args.as_fast_as_possible,
                 replay_speed=args.replay_speed,
+                loop=args.loop,
                 start_at=args.start_at,
                 fps=args.fps,
                 threads=args.threads,
@@ -436,6 +458,18 @@ SERVICE_COMMANDS = (
 )
 
 
+def _methods(text: str) -> tuple[str, ...]:
+    from services.evaluate import METHODS
+
+    if text.strip() == "all":
+        return METHODS
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise ValueError(f"--method {text!r}: choose from {', '.join(METHODS)} or all")
+    return names
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vtwin`` console script."""
     args = build_parser().parse_args(argv)
@@ -487,8 +521,10 @@ def _run(args: argparse.Namespace) -> int:
                 noise_px=args.noise_px,
                 alarm_p=args.alarm_p,
                 progress=not args.json,
-                method=args.method,
+                methods=_methods(args.method),
                 scenarios=args.scenarios,
+                out=args.out,
+                workers=args.workers,
                 model=args.model,
             )
         )
@@ -536,6 +572,12 @@ def _run(args: argparse.Namespace) -> int:
         from benchmarks.pipeline import run as run_pipeline
 
         result = run_pipeline(args.listen)
+        print(json.dumps(result, indent=None if args.json else 2))
+        return 0
+    if args.command == "bench" and args.bench == "soak":
+        from benchmarks.soak import run as run_soak
+
+        result = run_soak(args.duration, args.warmup, args.listen, progress=not args.json)
         print(json.dumps(result, indent=None if args.json else 2))
         return 0
     if args.command == "train":

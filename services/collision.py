@@ -136,6 +136,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                                 "tracker_restarts": restarts,
                                 "published": published,
                                 "dropped": inbox.dropped,
+                                "queued": len(inbox),
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                                 "latency_ms_p50": max(0, int(np.percentile(lat, 50))),

@@ -37,7 +37,7 @@ from common.messages import (
 )
 from common.pipeline import TickResult, tick_from_messages
 from common.site import SiteConfig
-from services.annotate import CameraOverlay, TopDownView, mosaic
+from services.annotate import mosaic, render_scenario
 from services.bus import DEFAULT_ROUTER, Keys, ZenohOptions, open_session, wait_for_services
 from services.evaluate import EvalOptions, ScenarioRun, load_paths
 from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
@@ -47,7 +47,6 @@ from twin.truth import ScenarioTruth
 
 __all__ = ["Recorder", "run_demo"]
 
-TILE = (640, 360)
 FPS = 20.0
 DURATION_S = 12.0
 
@@ -228,9 +227,6 @@ def run_demo(
     alarm = site.thresholds.alarm_p
     recorded, history = _bus_run(out, suite, manifest, listen, model, quiet, alarm)
 
-    overlays = [CameraOverlay(c.image_to_world(), *c.image_size) for c in site.cameras]
-    view = TopDownView(path_map, px_per_m=2.0)
-    map_w = int(round(view.width * (2 * TILE[1]) / view.height))
     reports = []
     for info in manifest["scenarios"]:
         sid, label = info["id"], info["label"]
@@ -247,52 +243,36 @@ def run_demo(
                 # Scenario time of the frame, exactly (not the float difference of epochs).
                 t_rel = float(truth.frame_times[k])
                 ticks[k] = tick_from_messages(tm, by_t.get(tm.t, []), t=t_rel)
-        caps = [cv2.VideoCapture(str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
-        video = out / f"{label}.mp4"
-        size = (2 * TILE[0] + map_w, 2 * TILE[1])
-        writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"mp4v"), truth.fps, size)
-        frames: list[np.ndarray] = []
-        empty = tick_from_messages(TracksMessage(0, 0.0, 1.0), [])
-        for k in tqdm(
-            range(len(truth.frame_times)),
-            desc=f"{label} video",
-            disable=quiet,
-            file=sys.stderr,
-        ):
-            tick = ticks.get(k)
-            if tick is not None:
-                run.score(k, float(tick.t), tick)
-            shown = tick or TickResult(float(k / truth.fps), empty.tracks, empty.predictions)
-            tiles = []
-            for cap, ov in zip(caps, overlays, strict=True):
-                ok, read = cap.read()
-                img = (
-                    np.asarray(read, dtype=np.uint8)
-                    if ok
-                    else np.zeros((ov.height, ov.width, 3), dtype=np.uint8)
-                )
-                tiles.append(
-                    np.asarray(cv2.resize(ov.draw(img, shown, alarm), TILE), dtype=np.uint8)
-                )
-            cams = mosaic(tiles, cols=2)
-            top = cv2.resize(view.draw(shown, alarm, title=f"{label} {sid}"), (map_w, 2 * TILE[1]))
-            frame = np.hstack([cams, top])
-            writer.write(frame)
-            frames.append(frame)
-        writer.release()
-        for cap in caps:
-            cap.release()
+        for k in sorted(ticks):
+            run.score(k, float(ticks[k].t), ticks[k])
         # Fig. 2 style: six frames leading up to the (planned) meeting of the scripted pair.
         meet = (
             info["collisions"][0]["t"]
             if info["collisions"]
             else info["conflict"]["planned_meeting_t"]
         )
-        key = [meet + d for d in (-3.0, -2.0, -1.5, -1.0, -0.5, 0.0)]
-        idx = [int(np.clip(round(t * truth.fps), 0, len(frames) - 1)) for t in key]
+        n = len(truth.frame_times)
+        idx = [
+            int(np.clip(round((meet + d) * truth.fps), 0, n - 1))
+            for d in (-3.0, -2.0, -1.5, -1.0, -0.5, 0.0)
+        ]
+        video = out / f"{label}.mp4"
+        stills = render_scenario(
+            video,
+            site,
+            path_map,
+            suite / sid,
+            ticks,
+            n,
+            truth.fps,
+            alarm,
+            f"{label} {sid}",
+            stills=idx,
+            progress=not quiet,
+        )
         small = [
-            np.asarray(cv2.resize(frames[i], (size[0] // 2, size[1] // 2)), dtype=np.uint8)
-            for i in idx
+            np.asarray(cv2.resize(f, (f.shape[1] // 2, f.shape[0] // 2)), dtype=np.uint8)
+            for f in stills
         ]
         picture = out / f"{label}.png"
         cv2.imwrite(str(picture), mosaic(small, 2))

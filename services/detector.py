@@ -4,8 +4,9 @@ A reader thread opens the source with OpenCV (a file, an RTSP URL or a device nu
 shell) and puts frames into a queue of ``--queue`` frames that drops the *oldest* when
 inference falls behind, so latency stays bounded; drops are counted and reported in status.
 Files are replayed at their frame rate (``--replay-speed`` slows or speeds that up,
-``--as-fast-as-possible`` drops nothing and waits for inference), frame ``k`` stamped
-``start + k / fps``; live sources are stamped with the wall clock when grabbed.
+``--as-fast-as-possible`` drops nothing and waits for inference; ``--loop`` starts again at the
+end), frame ``k`` stamped ``start + k / fps``; live sources are stamped with the wall clock
+when grabbed.
 
 ``--camera auto`` claims the first camera of the site that no other detector holds, through
 liveliness tokens ``vtwin/<site>/alive/detector/<cam>/<instance>``; two detectors that claim
@@ -47,6 +48,7 @@ class DetectorOptions:
     model: Path
     zenoh: ZenohOptions
     realtime: bool = True
+    loop: bool = False  # files: start again at the end (capture times keep increasing)
     replay_speed: float = 1.0  # files: multiple of real time; capture times stay the video's
     start_at: float | None = None  # epoch of frame 0 for file replays; default: now
     fps: float | None = None  # override the source's frame rate
@@ -164,6 +166,9 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                         if wait > 0 and stop.wait(wait):
                             break
                     ok, frame = cap.read()
+                    if not ok and is_file and opts.loop and seq > 0:
+                        cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                        ok, frame = cap.read()
                     if not ok:
                         break
                     t = start + seq / fps if is_file else time.time()
@@ -191,6 +196,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                 counts={
                     "frames": frames.put_count,
                     "dropped": frames.dropped,
+                    "queued": len(frames),
                     "published": published,
                     "infer_us": int(infer_ms * 1000),
                 },

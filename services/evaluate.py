@@ -1,14 +1,18 @@
 """``vtwin eval``: the pipeline's code, in process, over every scenario of a twin suite.
 
-``--method paper`` runs the paper's Algorithms 2-5 as written instead of ours, on the same
-observations; ``--method ttc`` a constant-velocity time-to-collision baseline on our tracks.
-``--from truth`` feeds each camera's ground-truth boxes (vehicles at least ``min_visible``
-visible, plus Gaussian pixel noise) through the same fusion, tracking,
-association, prediction and collision code the services run. ``--from video`` runs the
-committed ONNX detector (or ``--model``) on the suite's videos and then the tracker and
-collision services' stages (:mod:`services.replay`); it adds detection mAP@0.5 and recall
-against the truth boxes (vehicles at least half visible and ``min_box_px`` tall count; the
-others are ignored).
+Each scenario's frames become *observations* once (fused ground points): from ``--from truth``,
+each camera's ground-truth boxes (vehicles at least ``min_visible`` visible, plus Gaussian pixel
+noise), or from ``--from video``, the committed ONNX detector (or ``--model``) on the suite's
+videos, with detection mAP@0.5 and recall against the truth boxes (vehicles at least half
+visible and ``min_box_px`` tall count; the others are ignored). Every method named by
+``--method`` then runs on the same observations in the same run:
+
+* ``ours``: the tracker and collision services' stages (:class:`WireChain`: tracks through
+  msgpack, as on the bus);
+* ``paper``: the paper's Algorithms 2-5 as written (:mod:`common.reference`);
+* ``ttc``: a constant-velocity time-to-collision baseline on our tracks;
+* ``norfair``, ``bytetrack``, ``ocsort``: those trackers in our tracker's place, then our
+  association, prediction and collision stages (:mod:`common.peers`).
 
 A warning is a tick where a pair's ``p`` is at least the alarm threshold. Tracks are mapped to
 true vehicles frame by frame (Hungarian, within 3 m), so a warning names a true pair. A true
@@ -19,10 +23,9 @@ pair was warned before first contact; lead time is contact time minus first warn
 from __future__ import annotations
 
 import json
-import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,24 +40,46 @@ from common.evaluation import (
     TrackingScorer,
     assign_frame,
     summarise_collisions,
+    sweep_thresholds,
 )
 from common.fusion import ground_observations
+from common.messages import decode_tracks, encode
 from common.paths import PathMap
-from common.pipeline import SitePipeline, TickResult, camera_views
+from common.peers import PEERS, PeerTracker, make_peer
+from common.pipeline import (
+    CollisionStage,
+    FusionStage,
+    SitePipeline,
+    TickResult,
+    camera_views,
+)
 from common.prediction import Predictions
 from common.reference import ReferencePipeline
 from common.site import SiteConfig, Thresholds
 from common.tracking import TrackSnapshot
 from twin.truth import ScenarioTruth
 
-__all__ = ["EvalOptions", "FrameResult", "ScenarioRun", "evaluate_suite", "load_paths"]
+__all__ = [
+    "METHODS",
+    "EvalOptions",
+    "Observation",
+    "ScenarioRun",
+    "WireChain",
+    "evaluate_suite",
+    "load_paths",
+    "observations",
+]
 
 MATCH_M = 3.0
 
 
+METHODS = ("ours", "paper", "ttc", *PEERS)
+
+
 @dataclass(frozen=True)
 class EvalOptions:
-    """What ``vtwin eval`` takes."""
+    """What ``vtwin eval`` takes. ``methods``: each runs on the same observations in the same
+    run (the first is the headline); see :data:`METHODS`."""
 
     suite: Path
     source: str = "truth"
@@ -64,15 +89,22 @@ class EvalOptions:
     alarm_p: float | None = None
     seed: int = 0
     progress: bool = True
-    method: str = "ours"
+    methods: tuple[str, ...] = ("ours",)
     scenarios: int | None = None
     model: Path | None = None  # --from video: the ONNX detector (default: ours)
+    out: Path | None = None  # --out: the report folder
+    workers: int = 1  # scenarios run in parallel processes
 
     def __post_init__(self) -> None:
         if self.source not in ("truth", "video"):
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
-        if self.method not in ("ours", "paper", "ttc"):
-            raise ValueError(f"method must be 'ours', 'paper' or 'ttc', got {self.method!r}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"method must be among {', '.join(METHODS)}, got {bad or 'none'}")
+
+    @property
+    def method(self) -> str:
+        return self.methods[0]
 
 
 def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
@@ -95,7 +127,9 @@ class TtcPipeline:
         self.pipe = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
         self.thr = thr
 
-    def step(self, t: float, centroids: np.ndarray) -> TickResult:
+    def step(
+        self, t: float, centroids: np.ndarray, seen_by: Sequence[tuple[str, ...]] = ()
+    ) -> TickResult:
         tick = self.pipe.step(t, centroids, collisions=False)
         t0 = time.perf_counter()
         snap = tick.tracks
@@ -127,7 +161,9 @@ class PaperPipeline:
         self._times = np.linspace(0.0, self.ref.horizon_s, thr.n_future)
         self._path_ids = path_map.ids
 
-    def step(self, t: float, centroids: np.ndarray) -> TickResult:
+    def step(
+        self, t: float, centroids: np.ndarray, seen_by: Sequence[tuple[str, ...]] = ()
+    ) -> TickResult:
         t0 = time.perf_counter()
         active, risks = self.ref.step(centroids)
         ms = (time.perf_counter() - t0) * 1e3
@@ -152,30 +188,103 @@ class PaperPipeline:
         )
 
 
-@dataclass
-class FrameResult:
-    """One frame of one scenario: the tick, and which true vehicle each track is."""
+class WireChain:
+    """Our stages as the tracker and collision services run them: fusion's ground points
+    tracked (by our tracker, or a peer in its place), associated and predicted
+    (:class:`common.pipeline.FusionStage`), the tracks message through msgpack, and the
+    collision test on what was received (:class:`common.pipeline.CollisionStage`)."""
+
+    def __init__(self, site: SiteConfig, path_map: PathMap, peer: PeerTracker | None = None):
+        self.fusion = FusionStage(site, path_map, peer)
+        self.collision = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+
+    def step(self, t: float, pts: np.ndarray, seen_by: Sequence[tuple[str, ...]]) -> TickResult:
+        tracks, tick = self.fusion.step_points(t, pts, seen_by)
+        t0 = time.perf_counter()
+        _, risks = self.collision.step(decode_tracks(encode(tracks)))
+        ms = {**tick.stage_ms, "collision": (time.perf_counter() - t0) * 1e3}
+        return replace(tick, risks=risks, stage_ms=ms)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One frame of a scenario as every method sees it: fused ground points, the cameras of
+    each, and what making them cost (ms per stage)."""
 
     k: int
     t: float
-    tick: TickResult
-    to_truth: dict[int, int]
-    fusion_ms: float
-    stage_ms: dict[str, float] | None = None  # video source: detection and the later stages
+    pts: np.ndarray
+    seen_by: list[tuple[str, ...]]
+    stage_ms: dict[str, float]
+
+
+def observations(
+    site: SiteConfig,
+    path_map: PathMap,
+    info: dict[str, Any],
+    truth: ScenarioTruth,
+    opts: EvalOptions,
+    det_scorer: DetectionScorer | None = None,
+) -> Iterator[Observation]:
+    """A scenario's frames from its source: noised truth boxes, or the detector on the videos
+    (scored against the truth boxes into ``det_scorer``)."""
+    thr = site.thresholds
+    if opts.source == "video":
+        from services.detector import default_model
+        from services.replay import detect_videos
+
+        det = Detector(opts.model or default_model(), DetectorConfig(threads=1))
+        observer = FusionStage(site, path_map)
+        for fr in detect_videos(site, opts.suite / info["id"], det, truth.fps):
+            if fr.k >= len(truth.frame_times):
+                return
+            t0 = time.perf_counter()
+            pts, seen_by = observer.observe(fr.detections)
+            fusion_ms = (time.perf_counter() - t0) * 1e3
+            if det_scorer is not None:
+                for ci, cam in enumerate(site.cameras):
+                    msg = fr.detections.get(cam.id)
+                    if msg is not None:
+                        _, tb = truth.boxes(fr.k, ci)
+                        b = msg.boxes
+                        det_scorer.add(
+                            b[:, :4], b[:, 4], b[:, 5], tb[:, :4], np.zeros(len(tb)), tb[:, 4] < 0.5
+                        )
+            ms = {"detection": fr.detection_ms, "fusion": fusion_ms}
+            yield Observation(fr.k, fr.t, pts, seen_by, ms)
+        return
+    views = camera_views(site)
+    rng = np.random.default_rng(opts.seed * 7919 + int(info.get("seed", 0)))
+    for k, t in enumerate(truth.frame_times):
+        t0 = time.perf_counter()
+        boxes = []
+        for ci in range(len(views)):
+            _, cam_boxes = truth.boxes(k, ci)
+            keep = cam_boxes[:, 4] >= opts.min_visible
+            noise = rng.normal(0.0, opts.noise_px, (int(keep.sum()), 4))
+            boxes.append(cam_boxes[keep, :4] + noise)
+        pts, seen_by = ground_observations(
+            views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
+        )
+        ms = {"fusion": (time.perf_counter() - t0) * 1e3}
+        yield Observation(k, float(t), pts, seen_by, ms)
 
 
 @dataclass
 class ScenarioRun:
-    """Runs one scenario frame by frame and scores it as it goes."""
+    """One method on one scenario: steps it on each observation and scores it as it goes."""
 
     site: SiteConfig
     path_map: PathMap
     info: dict[str, Any]
     truth: ScenarioTruth
     opts: EvalOptions
+    method: str = "ours"
+    keep_ticks: bool = False
     scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
-    det_scorer: DetectionScorer = field(default_factory=lambda: DetectionScorer(True))
     outcome: CollisionOutcome = field(init=False)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    ticks: dict[int, TickResult] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         vindex = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
@@ -185,10 +294,38 @@ class ScenarioRun:
                 a, b = sorted(vindex[i] for i in c["ids"])
                 contacts[(a, b)] = float(c["t"])
         self.outcome = CollisionOutcome(self.info["id"], self.info["label"], contacts)
+        self._pipe: WireChain | PaperPipeline | TtcPipeline | None = None
 
     @property
     def alarm_p(self) -> float:
         return self.site.thresholds.alarm_p if self.opts.alarm_p is None else self.opts.alarm_p
+
+    def pipeline(self) -> WireChain | PaperPipeline | TtcPipeline:
+        if self._pipe is None:
+            thr = self.site.thresholds
+            if self.method == "paper":
+                self._pipe = PaperPipeline(self.path_map, thr, self.truth.fps)
+            elif self.method == "ttc":
+                self._pipe = TtcPipeline(self.path_map, thr)
+            elif self.method in PEERS:
+                peer = make_peer(self.method, self.truth.fps, thr.tracker())
+                self._pipe = WireChain(self.site, self.path_map, peer)
+            else:
+                self._pipe = WireChain(self.site, self.path_map)
+        return self._pipe
+
+    def step(self, obs: Observation) -> TickResult:
+        """This method's tick on one observation, scored."""
+        t0 = time.perf_counter()
+        tick = self.pipeline().step(obs.t, obs.pts, obs.seen_by)
+        total = (time.perf_counter() - t0) * 1e3
+        self.score(obs.k, obs.t, tick)
+        for name, ms in tick.stage_ms.items():
+            self.stage_ms.setdefault(name, []).append(ms)
+        self.stage_ms.setdefault("method_total", []).append(total)
+        if self.keep_ticks:
+            self.ticks[obs.k] = tick
+        return tick
 
     def observable(self, k: int) -> set[int]:
         """Truth vehicles at least ``min_visible`` visible in some camera at frame ``k``."""
@@ -217,6 +354,7 @@ class ScenarioRun:
             tb = to_truth.get(risk.ids[1], -risk.ids[1])
             pair = (min(ta, tb), max(ta, tb))
             out.first_any.setdefault(pair, float(t))
+            out.record(pair, float(t), float(risk.p))
             if risk.p >= alarm:
                 out.first_warning.setdefault(pair, float(t))
                 out.warnings += 1
@@ -225,70 +363,10 @@ class ScenarioRun:
                     out.false_pairs.add(pair)
         return to_truth
 
-    def frames(self) -> Iterator[FrameResult]:
-        """Run the scenario from its source (noised truth boxes, or the detector on video)."""
-        if self.opts.source == "video":
-            yield from self._video_frames()
-            return
-        thr = self.site.thresholds
-        views = camera_views(self.site)
-        truth = self.truth
-        rng = np.random.default_rng(self.opts.seed * 7919 + int(self.info.get("seed", 0)))
-        pipe: SitePipeline | PaperPipeline | TtcPipeline
-        if self.opts.method == "paper":
-            pipe = PaperPipeline(self.path_map, thr, truth.fps)
-        elif self.opts.method == "ttc":
-            pipe = TtcPipeline(self.path_map, thr)
-        else:
-            pipe = SitePipeline(self.path_map, thr.tracker(), thr.prediction(), thr.collision())
-        for k, t in enumerate(truth.frame_times):
-            t0 = time.perf_counter()
-            boxes = []
-            for ci in range(len(views)):
-                _, cam_boxes = truth.boxes(k, ci)
-                keep = cam_boxes[:, 4] >= self.opts.min_visible
-                noise = rng.normal(0.0, self.opts.noise_px, (int(keep.sum()), 4))
-                boxes.append(cam_boxes[keep, :4] + noise)
-            pts, _ = ground_observations(
-                views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
-            )
-            fusion_ms = (time.perf_counter() - t0) * 1e3
-            tick = pipe.step(float(t), pts)
-            to_truth = self.score(k, float(t), tick)
-            yield FrameResult(k, float(t), tick, to_truth, fusion_ms)
-
-    def _video_frames(self) -> Iterator[FrameResult]:
-        from services.replay import replay_videos
-
-        if self.opts.method != "ours":
-            raise ValueError(
-                "--from video runs our pipeline only (use --from truth for --method paper)"
-            )
-        det = self.detector()
-        sdir = self.opts.suite / self.info["id"]
-        for fr in replay_videos(self.site, self.path_map, sdir, det, self.truth.fps):
-            if fr.k >= len(self.truth.frame_times):
-                break
-            to_truth = self.score(fr.k, fr.t, fr.tick)
-            for ci, cam in enumerate(self.site.cameras):
-                msg = fr.detections.get(cam.id)
-                if msg is None:
-                    continue
-                _, tb = self.truth.boxes(fr.k, ci)
-                b = msg.boxes
-                self.det_scorer.add(
-                    b[:, :4], b[:, 4], b[:, 5], tb[:, :4], np.zeros(len(tb)), tb[:, 4] < 0.5
-                )
-            yield FrameResult(fr.k, fr.t, fr.tick, to_truth, fr.stage_ms["detection"], fr.stage_ms)
-
-    def detector(self) -> Detector:
-        from services.detector import default_model
-
-        return Detector(self.opts.model or default_model(), DetectorConfig(threads=1))
-
     def report(self) -> dict[str, Any]:
         s = self.scorer.summary()
         out, truth = self.outcome, self.truth
+        false_p = [out.max_p[p] for p in out.false_pairs]
         return {
             "id": out.id,
             "label": out.label,
@@ -299,10 +377,13 @@ class ScenarioRun:
                     "warned_before": out.warned_before((a, b)) is not None,
                     "lead_s": out.warned_before((a, b)),
                     "lead_any_p_s": out.warned_before((a, b), any_p=True),
+                    "max_p": out.max_p.get((a, b), 0.0),
                 }
                 for (a, b), t in sorted(out.contacts.items())
             ],
             "false_warning_pairs": len(out.false_pairs),
+            "false_warnings": out.false_warnings,
+            "max_false_p": max(false_p, default=0.0),
             "mota": s["mota"],
             "idf1": s["idf1"],
             "hota": s["hota"],
@@ -326,45 +407,114 @@ def load_paths(opts: EvalOptions) -> PathMap:
     return PathMap.load(paths_file)
 
 
+SWEEP = tuple(round(x, 2) for x in np.arange(0.05, 1.0001, 0.05))
+BRIEF = (
+    "collision_recall",
+    "collision_recall_any_p",
+    "false_alarm_rate",
+    "false_warning_pairs_per_vehicle_minute",
+    "median_lead_s",
+    "p10_lead_s",
+    "mota",
+    "idf1",
+    "hota",
+    "ms_per_frame",
+)
+
+
+@dataclass
+class _MethodTotals:
+    scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
+    outcomes: list[CollisionOutcome] = field(default_factory=list)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    per_scenario: list[dict[str, Any]] = field(default_factory=list)
+
+    def absorb(self, run: ScenarioRun) -> None:
+        self.scorer.absorb(run.scorer)
+        self.outcomes.append(run.outcome)
+        for k, v in run.stage_ms.items():
+            self.stage_ms.setdefault(k, []).extend(v)
+        self.per_scenario.append(run.report())
+
+
+def _run_scenario(
+    job: tuple[EvalOptions, SiteConfig, PathMap, dict[str, Any]],
+) -> tuple[list[ScenarioRun], DetectionScorer, dict[str, list[float]]]:
+    """Every method on one scenario (a worker process's unit of work)."""
+    opts, site, path_map, info = job
+    truth = ScenarioTruth.load(opts.suite / info["id"] / "truth.msgpack")
+    runs = [ScenarioRun(site, path_map, info, truth, opts, m) for m in opts.methods]
+    det_scorer = DetectionScorer(class_agnostic=True)
+    obs_ms: dict[str, list[float]] = {}
+    for obs in observations(site, path_map, info, truth, opts, det_scorer):
+        for name, ms in obs.stage_ms.items():
+            obs_ms.setdefault(name, []).append(ms)
+        for run in runs:
+            run.step(obs)
+    for run in runs:
+        run._pipe = None  # results only: pipelines stay in the worker
+    return runs, det_scorer, obs_ms
+
+
 def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
-    """Run every scenario and return the metrics (per scenario and overall)."""
+    """Run every scenario, every method on the same observations; the metrics of the first
+    method (per scenario and overall), with ``compare`` holding every method's headline figures
+    when there are several. ``--out`` also writes the report (:mod:`services.report`)."""
     suite = opts.suite
     site = SiteConfig.load(suite / "site.yaml")
     path_map = load_paths(opts)
     manifest = json.loads((suite / "manifest.json").read_text())
-    scorer = TrackingScorer(max_dist=MATCH_M)
     det_scorer = DetectionScorer(class_agnostic=True)
-    outcomes: list[CollisionOutcome] = []
-    stage_ms: dict[str, list[float]] = {"fusion": []}
-    per_scenario = []
-    alarm = site.thresholds.alarm_p
+    totals = {m: _MethodTotals() for m in opts.methods}
+    obs_ms: dict[str, list[float]] = {}
+    alarm = site.thresholds.alarm_p if opts.alarm_p is None else opts.alarm_p
     chosen = manifest["scenarios"][: opts.scenarios] if opts.scenarios else manifest["scenarios"]
-    for info in tqdm(chosen, desc="eval", disable=not opts.progress, file=sys.stderr):
-        truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
-        run = ScenarioRun(site, path_map, info, truth, opts)
-        alarm = run.alarm_p
-        for fr in run.frames():
-            if fr.stage_ms is not None:
-                for name, ms in fr.stage_ms.items():
-                    stage_ms.setdefault(name, []).append(ms)
-                continue
-            stage_ms["fusion"].append(fr.fusion_ms)
-            for name, ms in fr.tick.stage_ms.items():
-                stage_ms.setdefault(name, []).append(ms)
-        scorer.absorb(run.scorer)
-        det_scorer.absorb(run.det_scorer)
-        outcomes.append(run.outcome)
-        per_scenario.append(run.report())
-    summary: dict[str, Any] = {
-        "source": opts.source,
-        "method": opts.method,
-        "alarm_p": alarm,
-        "noise_px": opts.noise_px,
-        "scenarios": len(outcomes),
-        **summarise_collisions(outcomes),
-        **scorer.summary(),
-        **(_det_summary(det_scorer) if opts.source == "video" else {}),
-        "stage_ms_p50": {k: float(np.median(v)) for k, v in stage_ms.items() if v},
-        "per_scenario": per_scenario,
-    }
-    return summary
+    jobs = [(opts, site, path_map, info) for info in chosen]
+    if opts.workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(opts.workers, len(jobs))) as pool:
+            done = pool.map(_run_scenario, jobs)
+            results = list(tqdm(done, total=len(jobs), desc="eval", disable=not opts.progress))
+    else:
+        results = [
+            _run_scenario(j) for j in tqdm(jobs, desc="eval", disable=not opts.progress)
+        ]
+    for runs, sc_det, sc_obs in results:
+        det_scorer.absorb(sc_det)
+        for name, v in sc_obs.items():
+            obs_ms.setdefault(name, []).extend(v)
+        for run in runs:
+            totals[run.method].absorb(run)
+    summaries = {}
+    for m, tot in totals.items():
+        stages = {**obs_ms, **{k: v for k, v in tot.stage_ms.items() if k != "method_total"}}
+        summaries[m] = {
+            "source": opts.source,
+            "method": m,
+            "alarm_p": alarm,
+            "noise_px": opts.noise_px,
+            "scenarios": len(tot.outcomes),
+            **summarise_collisions(tot.outcomes),
+            **tot.scorer.summary(),
+            **(_det_summary(det_scorer) if opts.source == "video" else {}),
+            "ms_per_frame": float(np.mean(tot.stage_ms.get("method_total", [np.nan]))),
+            "stage_ms_p50": {k: float(np.median(v)) for k, v in stages.items() if v},
+            "stage_ms_p99": {k: float(np.percentile(v, 99)) for k, v in stages.items() if v},
+            "sweep": sweep_thresholds(tot.outcomes, SWEEP),
+            "leads_s": sorted(
+                lead
+                for o in tot.outcomes
+                for pair in o.contacts
+                if (lead := o.warned_before(pair)) is not None
+            ),
+            "per_scenario": tot.per_scenario,
+        }
+    result = dict(summaries[opts.methods[0]])
+    if len(opts.methods) > 1:
+        result["compare"] = {m: {k: s[k] for k in BRIEF} for m, s in summaries.items()}
+    if opts.out is not None:
+        from services.report import write_report
+
+        result["report"] = str(write_report(opts, site, path_map, manifest, summaries))
+    return result

@@ -280,6 +280,7 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
                                 "received": inbox.put_count,
                                 "stored": stored[0],
                                 "dropped": inbox.dropped,
+                                "queued": len(inbox),
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                             },

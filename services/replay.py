@@ -32,7 +32,7 @@ from common.paths import PathMap
 from common.pipeline import CollisionStage, FusionStage, TickResult
 from common.site import SiteConfig
 
-__all__ = ["ReplayFrame", "replay_videos"]
+__all__ = ["DetectedFrame", "ReplayFrame", "detect_videos", "replay_videos"]
 
 
 @dataclass(frozen=True)
@@ -47,23 +47,26 @@ class ReplayFrame:
     stage_ms: dict[str, float]
 
 
-def replay_videos(
-    site: SiteConfig,
-    path_map: PathMap,
-    scenario_dir: Path,
-    detector: Detector,
-    fps: float,
-    start: float = 0.0,
-) -> Iterator[ReplayFrame]:
-    """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision."""
+@dataclass(frozen=True)
+class DetectedFrame:
+    """Frame ``k`` of every camera that still had one, detected and through the wire format."""
+
+    k: int
+    t: float
+    detections: dict[str, DetectionsMessage]
+    detection_ms: float
+
+
+def detect_videos(
+    site: SiteConfig, scenario_dir: Path, detector: Detector, fps: float, start: float = 0.0
+) -> Iterator[DetectedFrame]:
+    """Every frame of ``scenario_dir/<camera>.mp4`` detected, stamped ``start + k / fps``."""
     caps = {}
     for c in site.cameras:
         f = scenario_dir / f"{c.id}.mp4"
         if not f.is_file():
             raise ValueError(f"{scenario_dir}: no video for camera {c.id} ({f.name})")
         caps[c.id] = cv2.VideoCapture(str(f))
-    fusion = FusionStage(site, path_map)
-    collision = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
     try:
         k = 0
         while True:
@@ -85,22 +88,38 @@ def replay_videos(
                 )
             if not frames:
                 return
-            t1 = time.perf_counter()
+            ms = (time.perf_counter() - t0) * 1e3
             # Through the wire format, as between the services.
             frames = {c: decode_detections(encode(m)) for c, m in frames.items()}
-            tracks, tick = fusion.step(t, frames)
-            t2 = time.perf_counter()
-            received = decode_tracks(encode(tracks))
-            out, risks = collision.step(received)
-            t3 = time.perf_counter()
-            stage_ms = {
-                "detection": (t1 - t0) * 1e3,
-                "fusion_tracking_prediction": (t2 - t1) * 1e3,
-                "collision": (t3 - t2) * 1e3,
-            }
-            tick = replace(tick, risks=risks)
-            yield ReplayFrame(k, t, frames, received, tick, out, risks, stage_ms)
+            yield DetectedFrame(k, t, frames, ms)
             k += 1
     finally:
         for cap in caps.values():
             cap.release()
+
+
+def replay_videos(
+    site: SiteConfig,
+    path_map: PathMap,
+    scenario_dir: Path,
+    detector: Detector,
+    fps: float,
+    start: float = 0.0,
+) -> Iterator[ReplayFrame]:
+    """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision."""
+    fusion = FusionStage(site, path_map)
+    collision = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+    for fr in detect_videos(site, scenario_dir, detector, fps, start):
+        t1 = time.perf_counter()
+        tracks, tick = fusion.step(fr.t, fr.detections)
+        t2 = time.perf_counter()
+        received = decode_tracks(encode(tracks))
+        out, risks = collision.step(received)
+        t3 = time.perf_counter()
+        stage_ms = {
+            "detection": fr.detection_ms,
+            "fusion_tracking_prediction": (t2 - t1) * 1e3,
+            "collision": (t3 - t2) * 1e3,
+        }
+        tick = replace(tick, risks=risks)
+        yield ReplayFrame(fr.k, fr.t, fr.detections, received, tick, out, risks, stage_ms)

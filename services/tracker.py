@@ -158,6 +158,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                             counts={
                                 "received": inbox.put_count,
                                 "dropped": inbox.dropped,
+                                "queued": len(inbox),
                                 "late": aligner.late,
                                 "timed_out": aligner.timed_out,
                                 "ticks": published,

@@ -102,6 +102,7 @@ class UpOptions:
     model: Path | None = None
     realtime: bool = True
     replay_speed: float = 1.0
+    loop: bool = False
     exit_when_done: bool = False
     log_dir: Path | None = None
     start_delay_s: float = 4.0
@@ -166,6 +167,8 @@ def start_detectors(
             args.append("--as-fast-as-possible")
         if opts.replay_speed != 1.0:
             args += ["--replay-speed", str(opts.replay_speed)]
+        if opts.loop:
+            args.append("--loop")
         group.start(f"detector-{cam}", args, role="detector")
 
 

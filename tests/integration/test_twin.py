@@ -320,3 +320,49 @@ def test_eval_runs_the_papers_method_on_the_same_observations(small_suite: Path)
     out = json.loads(res.stdout)
     assert out["method"] == "paper" and out["scenarios"] == 1
     assert 0.0 <= out["mota"] <= 1.0 and 0.0 <= out["idf1"] <= 1.0
+
+
+def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_report(
+    small_suite: Path, tmp_path: Path
+) -> None:
+    """--method all --from video --out: one detector pass, six methods on its output, a report
+    with the tables, three plots and the worst cases as video; worker processes give the
+    figures one process gives."""
+    pytest.importorskip(
+        "norfair", reason="the peers: pip install --no-deps -r requirements-peers.txt"
+    )
+    pytest.importorskip(
+        "trackers", reason="the peers: pip install --no-deps -r requirements-peers.txt"
+    )
+    out = tmp_path / "report"
+    args = ["eval", str(small_suite), "--from", "video", "--method", "all", "--json"]
+    res = vtwin(*args, "--out", str(out), "--workers", "2", timeout=900)
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout)
+    assert list(got["compare"]) == ["ours", "paper", "ttc", "norfair", "bytetrack", "ocsort"]
+    for m, s in got["compare"].items():
+        assert 0.0 <= s["idf1"] <= 1.0 and s["ms_per_frame"] > 0, m
+    assert got["method"] == "ours" and 0.0 <= got["det_map50"] <= 1.0
+    report = (out / "REPORT.md").read_text()
+    assert "| ByteTrack + our prediction |" in report and "| collision_recall | >= 0.95 |" in report
+    for png in ("detection_vs_lead", "detection_vs_false_alarms", "latency_per_stage"):
+        img = cv2.imread(str(out / f"{png}.png"))
+        assert img is not None and img.shape[0] > 200, png
+    videos = sorted(p.name for p in out.glob("worst_*.mp4"))
+    assert videos and all(f"]({v})" in report for v in videos)
+    cap = cv2.VideoCapture(str(out / videos[0]))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 80  # 8 s at 10 fps
+    cap.release()
+    # Worker processes change nothing but the timings (cheaper to show from truth boxes).
+    truth = ["eval", str(small_suite), "--method", "ours,norfair,ttc", "--json"]
+    one, two = vtwin(*truth, timeout=600), vtwin(*truth, "--workers", "2", timeout=600)
+    assert one.returncode == 0 and two.returncode == 0, one.stderr + two.stderr
+
+    def figures(res: subprocess.CompletedProcess[str]) -> str:  # NaN compares as text
+        doc = json.loads(res.stdout)["compare"]
+        return json.dumps(
+            {m: {k: v for k, v in s.items() if k != "ms_per_frame"} for m, s in doc.items()},
+            sort_keys=True,
+        )
+
+    assert figures(one) == figures(two)

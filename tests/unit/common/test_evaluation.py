@@ -133,3 +133,21 @@ def test_detection_scorer_matches_greedily_and_ignores_what_it_should() -> None:
     assert s["recall"] == 1.0 and s["truths"] == 2
     # At IoU >= 0.85 the 0.7 detection (IoU 0.8) no longer matches: recall 1/2.
     assert sc.ap(0.85) == pytest.approx(51 / 101)
+
+
+def test_the_threshold_sweep_hand_checked() -> None:
+    from common.evaluation import sweep_thresholds
+
+    # Collision at t=5: p 0.3 at 2.0 s, 0.8 at 4.0 s (and 0.9 after contact, which is too late).
+    col = CollisionOutcome("a", "collision", {(1, 2): 5.0})
+    for t, p in [(2.0, 0.3), (3.0, 0.2), (4.0, 0.8), (6.0, 0.9)]:
+        col.record((1, 2), t, p)
+    # Safe scenario: one false pair peaking at p 0.4.
+    safe = CollisionOutcome("b", "safe", {})
+    safe.record((3, 4), 1.0, 0.4)
+    rows = sweep_thresholds([col, safe], [0.25, 0.5, 0.85])
+    assert [r["collision_recall"] for r in rows] == [1.0, 1.0, 0.0]
+    assert [r["false_alarm_rate"] for r in rows] == [1.0, 0.0, 0.0]
+    assert rows[0]["median_lead_s"] == 3.0 and rows[1]["median_lead_s"] == 1.0
+    assert col.rises[(1, 2)] == [(2.0, 0.3), (4.0, 0.8), (6.0, 0.9)]  # rises only
+    assert col.first_at((1, 2), 0.5) == 4.0 and col.first_at((1, 2), 0.95) is None

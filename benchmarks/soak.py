@@ -1,0 +1,96 @@
+"""``vtwin bench soak``: the whole distributed pipeline (router, four detectors on looping twin
+videos at 20 fps in real time, tracker, collision service, logger) for ``--duration`` seconds
+(default 300). Prints per process the resident memory (VmRSS) after a warm-up and at the end,
+its growth, and the services' queue and drop counters; the target is < 10% growth."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from services.bus import Keys, ZenohOptions, open_session, wait_for_services
+from services.watch import StatusStore
+
+__all__ = ["rss_kib", "run"]
+
+
+def rss_kib(pid: int) -> int:
+    """Resident set size of a process, KiB (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def run(
+    duration_s: float = 300.0,
+    warmup_s: float = 20.0,
+    listen: str = "tcp/127.0.0.1:7461",
+    cache: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    import json
+
+    from benchmarks.pipeline import _suite
+    from common.site import SiteConfig
+    from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+
+    cache = cache or Path.home() / ".cache" / "vtwin"
+    suite = _suite(cache)
+    info = json.loads((suite / "manifest.json").read_text())["scenarios"][0]
+    site_file = suite / "site.yaml"
+    site = SiteConfig.load(site_file)
+    db = cache / "bench-soak.sqlite"
+    for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
+        f.unlink(missing_ok=True)
+    opts = UpOptions(
+        site=site_file, listen=listen, db=db, loop=True, log_dir=cache / "bench-soak-logs"
+    )
+    group = ProcessGroup(child_env(listen), opts.log_dir)
+    store = StatusStore(site.site)
+    pairs = [(c.id, str(suite / info["id"] / f"{c.id}.mp4")) for c in site.cameras]
+    try:
+        start_services(group, opts)
+        with open_session(ZenohOptions("client", (listen,))) as session:
+            session.declare_subscriber(store.keyexpr, store.on_status)
+            wait_for_services(session, Keys(site.site), ("tracker", "collision", "logger"))
+            start_detectors(group, opts, pairs, time.time() + 2.0)
+            time.sleep(2.0 + warmup_s)
+            start = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+            t0 = time.time()
+            with tqdm(total=int(duration_s), unit="s", desc="soak", disable=not progress) as bar:
+                while (left := t0 + duration_s - time.time()) > 0:
+                    time.sleep(min(1.0, left))
+                    bar.n = int(time.time() - t0)
+                    bar.refresh()
+            end = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+            statuses = store.statuses()
+            alive = sorted(c.name for c in group.running())
+    finally:
+        group.stop_all()
+    growth = {n: round((end[n] - start[n]) / start[n], 4) for n in start if n in end}
+    counts = {f"{s.service}/{s.instance}": s.counts for s in statuses}
+    trk = next((s for s in statuses if s.service == "tracker"), None)
+    col = next((s for s in statuses if s.service == "collision"), None)
+    return {
+        "duration_s": duration_s,
+        "cameras": len(pairs),
+        "fps": info["fps"],
+        "processes_alive_at_end": alive,
+        "rss_kib_start": start,
+        "rss_kib_end": end,
+        "rss_growth": growth,
+        "max_rss_growth": max(growth.values()) if growth else None,
+        "target_growth": 0.10,
+        "meets_target": bool(growth) and max(growth.values()) < 0.10,
+        "queued_at_end": {f"{s.service}/{s.instance}": s.counts.get("queued", 0) for s in statuses},
+        "tracker": {k: trk.counts.get(k, 0) for k in ("received", "dropped", "late", "ticks")}
+        if trk
+        else {},
+        "collision_latency_ms_p50": col.counts.get("latency_us_p50", 0) / 1000 if col else None,
+        "collision_latency_ms_p99": col.counts.get("latency_us_p99", 0) / 1000 if col else None,
+        "queues_and_counters": counts,
+    }
