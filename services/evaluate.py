@@ -477,9 +477,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             done = pool.map(_run_scenario, jobs)
             results = list(tqdm(done, total=len(jobs), desc="eval", disable=not opts.progress))
     else:
-        results = [
-            _run_scenario(j) for j in tqdm(jobs, desc="eval", disable=not opts.progress)
-        ]
+        results = [_run_scenario(j) for j in tqdm(jobs, desc="eval", disable=not opts.progress)]
     for runs, sc_det, sc_obs in results:
         det_scorer.absorb(sc_det)
         for name, v in sc_obs.items():

@@ -60,6 +60,7 @@ EXPECTED = {
         "average_precision",
         "box_iou",
         "summarise_collisions",
+        "sweep_thresholds",
     ],
     "common.fusion": [
         "CameraView",
@@ -106,6 +107,14 @@ EXPECTED = {
         "PathMapError",
         "RoutePath",
         "build_path",
+    ],
+    "common.peers": [
+        "NorfairPeer",
+        "PEERS",
+        "PeerTracker",
+        "TrackersPeer",
+        "VelocityEstimate",
+        "make_peer",
     ],
     "common.pipeline": [
         "CollisionStage",
@@ -181,8 +190,9 @@ ALLOWED_IN_COMMON = {
 def test_common_imports_only_pure_libraries() -> None:
     """common/ stays pure: no Zenoh, OpenCV, onnxruntime, processes or sockets.
 
-    One exception, as design.md and the detector issue place it: common/detection.py holds the
-    onnxruntime session and letterboxes with OpenCV (its decode and NMS are pure numpy)."""
+    Exceptions: common/detection.py holds the onnxruntime session and letterboxes with OpenCV
+    (as design.md and the detector issue place it; its decode and NMS are pure numpy); and
+    common/peers.py wraps the optional peer trackers (pure tracking code, no I/O)."""
     import ast
     from pathlib import Path
 
@@ -194,7 +204,8 @@ def test_common_imports_only_pure_libraries() -> None:
                 names = {node.module.split(".")[0]}
             else:
                 continue
-            allowed = ALLOWED_IN_COMMON | (
-                {"cv2", "onnxruntime", "ast"} if file.name == "detection.py" else set()
-            )
+            allowed = ALLOWED_IN_COMMON | {
+                "detection.py": {"cv2", "onnxruntime", "ast"},
+                "peers.py": {"norfair", "trackers", "supervision"},
+            }.get(file.name, set())
             assert names <= allowed, f"{file.name} imports {names - allowed}"
