@@ -15,6 +15,7 @@ x-tls-env: &tls-env
   VTWIN_ZENOH_USER: vtwin
   VTWIN_ZENOH_PASSWORD_FILE: /run/secrets/vtwin.password
   VTWIN_SITE: /site/site.yaml
+  VTWIN_HEALTH_FILE: /tmp/vtwin-alive
 
 x-client-secrets: &client-secrets
   - ca.pem

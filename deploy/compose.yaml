@@ -15,6 +15,14 @@ name: vtwin
 x-service: &service
   image: vtwin:latest
   restart: unless-stopped
+  # Each service touches $VTWIN_HEALTH_FILE from its main loop once a second: older than 10 s
+  # means the loop hung (a dead process is restarted by the restart policy anyway).
+  healthcheck:
+    test: ["CMD", "python", "-c", "import os, sys, time; sys.exit(time.time() - os.path.getmtime('/tmp/vtwin-alive') > 10)"]
+    interval: 10s
+    timeout: 3s
+    start_period: 30s
+    retries: 3
   volumes:
     - ${VTWIN_SITE_DIR:-./twin-site}:/site:ro
   depends_on:
@@ -24,6 +32,7 @@ x-service: &service
 x-env: &env
   VTWIN_ZENOH_CONNECT: tcp/router:7447
   VTWIN_SITE: /site/site.yaml
+  VTWIN_HEALTH_FILE: /tmp/vtwin-alive
 
 services:
   router:

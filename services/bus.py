@@ -33,6 +33,7 @@ import zenoh
 __all__ = [
     "DEFAULT_ROUTER",
     "BoundedQueue",
+    "Heartbeat",
     "Keys",
     "StopFlag",
     "ZenohOptions",
@@ -53,6 +54,7 @@ ENV = {
     "lease_ms": "VTWIN_ZENOH_LEASE_MS",
     "user": "VTWIN_ZENOH_USER",
     "password_file": "VTWIN_ZENOH_PASSWORD_FILE",
+    "health_file": "VTWIN_HEALTH_FILE",
 }
 # A session that stops answering (SIGSTOP, a cut cable) is declared gone after this long, its
 # liveliness tokens with it. Zenoh's default is 10 s; the tracker must stop waiting for a
@@ -311,6 +313,28 @@ class StopFlag:
 
     def wait(self, timeout: float) -> bool:
         return self.event.wait(timeout)
+
+
+class Heartbeat:
+    """Touches ``$VTWIN_HEALTH_FILE`` (if set) at most once a second from a service's main
+    loop, so a container healthcheck can tell a live loop from a hung one by the file's age."""
+
+    def __init__(self, path: str | None = None, period_s: float = 1.0) -> None:
+        chosen = path or os.environ.get(ENV["health_file"])
+        self.path = Path(chosen) if chosen else None
+        self.period_s = period_s
+        self._last = 0.0
+
+    def beat(self) -> None:
+        now = time.time()
+        if self.path is None or now - self._last < self.period_s:
+            return
+        self._last = now
+        try:
+            self.path.touch()
+        except OSError as e:  # a health file we cannot write must not stop the service
+            log.warning("cannot touch health file %s: %s", self.path, e)
+            self.path = None
 
 
 def liveliness_names(session: zenoh.Session, key: str, timeout: float = 1.0) -> list[str]:

@@ -25,7 +25,15 @@ import zenoh.ext as zext
 from common.messages import MessageError, StatusMessage, TracksMessage, decode_tracks, encode
 from common.pipeline import CollisionStage
 from common.site import SiteConfig
-from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+from services.bus import (
+    BoundedQueue,
+    Heartbeat,
+    Keys,
+    StopFlag,
+    ZenohOptions,
+    instance_id,
+    open_session,
+)
 
 __all__ = ["CollisionOptions", "collision_publisher", "run_collision"]
 
@@ -89,7 +97,9 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
         )
         log.info("collision service for site %s", site.site)
         published, ticks, last_status, last_tracker = 0, 0, 0.0, ""
+        heartbeat = Heartbeat()
         while not stop.is_set():
+            heartbeat.beat()
             payload = inbox.get(timeout=0.1)
             if payload is not None:
                 try:

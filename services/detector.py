@@ -28,7 +28,15 @@ import zenoh
 from common.detection import Detector, DetectorConfig
 from common.messages import DetectionsMessage, StatusMessage, encode
 from common.site import SiteConfig
-from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+from services.bus import (
+    BoundedQueue,
+    Heartbeat,
+    Keys,
+    StopFlag,
+    ZenohOptions,
+    instance_id,
+    open_session,
+)
 
 __all__ = ["DetectorOptions", "camera_source", "claim_camera", "default_model", "run_detector"]
 
@@ -202,7 +210,9 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                 },
             )
 
+        heartbeat = Heartbeat()
         while not stop.is_set():
+            heartbeat.beat()
             item = frames.get(timeout=0.1)
             if item is None:
                 if ended.is_set() and not len(frames):

@@ -27,7 +27,15 @@ import zenoh
 import zenoh.ext as zext
 
 from common.messages import CollisionMessage, MessageError, StatusMessage, decode_collision, encode
-from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+from services.bus import (
+    BoundedQueue,
+    Heartbeat,
+    Keys,
+    StopFlag,
+    ZenohOptions,
+    instance_id,
+    open_session,
+)
 
 __all__ = ["CollisionLog", "LoggerOptions", "parse_history_parameters", "run_logger"]
 
@@ -258,7 +266,9 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
                     rejected[e.field.split("[")[0] or "payload"] += 1
                     log.warning("rejected a collision message on %s: %s", key, e)
 
+        heartbeat = Heartbeat()
         while True:
+            heartbeat.beat()
             item = inbox.get(timeout=opts.flush_s)
             accept(([item] if item is not None else []) + inbox.drain())
             if len(batch) >= opts.batch or time.time() - last_flush >= opts.flush_s:

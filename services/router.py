@@ -8,7 +8,7 @@ import logging
 import socket
 import time
 
-from services.bus import DEFAULT_ROUTER, StopFlag, ZenohOptions, open_session
+from services.bus import DEFAULT_ROUTER, Heartbeat, StopFlag, ZenohOptions, open_session
 
 __all__ = ["run_router", "wait_for_endpoint"]
 
@@ -21,8 +21,9 @@ def run_router(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
         opts = dataclasses.replace(opts, listen=(DEFAULT_ROUTER,))
     with open_session(opts):
         log.info("zenoh router listening on %s", ", ".join(opts.listen) or "its config's endpoints")
+        heartbeat = Heartbeat()
         while not stop.wait(0.5):
-            pass
+            heartbeat.beat()
     return 0
 
 

@@ -32,7 +32,15 @@ from common.messages import (
 from common.paths import PathMap
 from common.pipeline import FusionStage
 from common.site import SiteConfig
-from services.bus import BoundedQueue, Keys, StopFlag, ZenohOptions, instance_id, open_session
+from services.bus import (
+    BoundedQueue,
+    Heartbeat,
+    Keys,
+    StopFlag,
+    ZenohOptions,
+    instance_id,
+    open_session,
+)
 
 __all__ = ["TrackerOptions", "run_tracker"]
 
@@ -116,7 +124,9 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
         published, last_status = 0, 0.0
         last_cams: dict[str, str] = {}
+        heartbeat = Heartbeat()
         while not stop.is_set():
+            heartbeat.beat()
             deadline = aligner.next_deadline()
             wait = 0.05 if deadline is None else max(0.0, min(0.05, deadline - time.time()))
             item = inbox.get(timeout=wait)

@@ -83,6 +83,9 @@ def test_compose_is_consistent_with_the_code() -> None:
         else:
             assert env["VTWIN_ZENOH_CONNECT"] == f"tcp/router:{router_port or 7447}"
             assert svc.get("restart") == "unless-stopped"
+            # The healthcheck reads the file the service's main loop touches.
+            check = " ".join(svc["healthcheck"]["test"])
+            assert env["VTWIN_HEALTH_FILE"] in check, f"{name}: healthcheck reads another file"
     assert services["detector"]["deploy"]["replicas"] >= 1
     assert (REPO / "deploy" / "Dockerfile").is_file()
     assert "7447" in (router_port or "")
@@ -115,6 +118,8 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
         svc = services[name]
         env = dict(os.environ)
         env.update({k: local(str(v)) for k, v in (svc.get("environment") or {}).items()})
+        if "VTWIN_HEALTH_FILE" in env:
+            env["VTWIN_HEALTH_FILE"] = str(tmp_path / f"{name}-{len(procs)}.alive")
         argv = [sys.executable, "-m", "services.cli", *[local(c) for c in svc["command"][1:]]]
         for _ in range((svc.get("deploy") or {}).get("replicas", 1)):
             with open(tmp_path / f"{name}-{len(procs)}.log", "wb") as log:
@@ -156,6 +161,12 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
         assert claimed == ["cam1", "cam2", "cam3", "cam4"], "each replica claims its own camera"
         assert cols, "no collision message on vtwin/**/collision"
         assert all(p.poll() is None for p in procs[:5]), "a core service died"
+        # The compose healthcheck, on each running service's own health file.
+        for name in ("logger", "collision", "tracker"):
+            (alive,) = tmp_path.glob(f"{name}-*.alive")
+            test = services[name]["healthcheck"]["test"]
+            code = test[-1].replace(services[name]["environment"]["VTWIN_HEALTH_FILE"], str(alive))
+            assert subprocess.run([sys.executable, "-c", code]).returncode == 0, name
     finally:
         for p in reversed(procs):
             if p.poll() is None:

@@ -77,3 +77,51 @@ def test_sources_per_camera(tmp_path: Path) -> None:
         resolve_sources(site, ["a", "b", "c"], 3)
     assert camera_source(site, "cam2", "rtsp://h/{camera}") == "rtsp://h/cam2"
     assert camera_source(site, "cam1", None).endswith("example-site/cam1.mp4")
+
+
+def test_the_heartbeat_touches_its_file_at_most_once_a_period(tmp_path: Path) -> None:
+    import os
+
+    from services.bus import Heartbeat
+
+    f = tmp_path / "alive"
+    hb = Heartbeat(str(f), period_s=3600.0)
+    hb.beat()
+    assert f.exists()
+    os.utime(f, (0, 0))
+    hb.beat()  # within the period: not touched again
+    assert f.stat().st_mtime == 0
+    Heartbeat(None).beat()  # no file configured: nothing to do
+    broken = Heartbeat(str(tmp_path / "missing-dir" / "alive"))
+    broken.beat()  # an unwritable file is given up on, not raised
+    assert broken.path is None
+
+
+def test_lease_and_credentials_come_from_the_environment(tmp_path: Path) -> None:
+    pw = tmp_path / "pw"
+    pw.write_text("s3cret\n")
+    env = {
+        "VTWIN_ZENOH_LEASE_MS": "2500",
+        "VTWIN_ZENOH_USER": "vtwin",
+        "VTWIN_ZENOH_PASSWORD_FILE": str(pw),
+    }
+    opts = ZenohOptions.from_args(_args(), env)
+    assert opts.lease_ms == 2500 and opts.user == "vtwin" and opts.password_file == pw
+    cfg = opts.to_config()
+    assert cfg.get_json("transport/link/tx/lease") == "2500"
+    assert cfg.get_json("transport/auth/usrpwd/password") == '"s3cret"'
+    assert ZenohOptions.from_args(_args("--lease-ms", "800"), env).lease_ms == 800
+    with pytest.raises(ValueError, match="lease must be an integer"):
+        ZenohOptions.from_args(_args(), {"VTWIN_ZENOH_LEASE_MS": "1s"})
+    with pytest.raises(ValueError, match="needs both VTWIN_ZENOH_USER and"):
+        ZenohOptions.from_args(_args(), {"VTWIN_ZENOH_USER": "vtwin"})
+    empty = tmp_path / "empty"
+    empty.write_text("\n")
+    with pytest.raises(ValueError, match="password file is empty"):
+        ZenohOptions(user="vtwin", password_file=empty).to_config()
+    # A config file's own endpoints stand unless --connect is given.
+    cfg_file = tmp_path / "c.json5"
+    cfg_file.write_text('{ connect: { endpoints: ["tls/router:7447"] } }')
+    from_file = ZenohOptions.from_args(_args("--zenoh-config", str(cfg_file)), {})
+    assert from_file.connect == ()
+    assert "tls/router:7447" in from_file.to_config().get_json("connect/endpoints")
