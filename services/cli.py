@@ -74,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="a site YAML whose cameras (intrinsics + pose) to use instead of automatic placement",
     )
+    tnet = twin_sub.add_parser(
+        "net", help="a SUMO network from netgenerate (grid, spider or rand) for --net"
+    )
+    tnet.add_argument("--kind", choices=("grid", "spider", "rand"), default="rand")
+    tnet.add_argument("--seed", type=int, default=0, help="netgenerate's random seed")
+    tnet.add_argument("--out", type=Path, required=True, help=".net.xml file to write")
     prev = twin_sub.add_parser("preview", help="a PNG mosaic of all cameras at one frame")
     prev.add_argument("dir", type=Path, help="suite folder")
     prev.add_argument("--scenario", default=None, help="scenario id (default: first collision)")
@@ -520,7 +526,7 @@ def _run(args: argparse.Namespace) -> int:
                 paths=args.paths,
                 noise_px=args.noise_px,
                 alarm_p=args.alarm_p,
-                progress=not args.json,
+                progress=not args.json or sys.stderr.isatty(),  # bars go to stderr
                 methods=_methods(args.method),
                 scenarios=args.scenarios,
                 out=args.out,
@@ -623,6 +629,11 @@ def _twin(args: argparse.Namespace) -> int:
             f"wrote {args.out}/manifest.json: {labels.count('collision')} collision and "
             f"{labels.count('safe')} safe scenarios, {n_col} collisions"
         )
+        return 0
+    if args.twin == "net":
+        from twin.network import generate_network
+
+        print(f"wrote {generate_network(args.kind, args.out, args.seed)}")
         return 0
     if args.twin == "preview":
         from twin.preview import preview

@@ -366,3 +366,13 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
         )
 
     assert figures(one) == figures(two)
+
+
+def test_twin_net_writes_a_netgenerate_network(tmp_path: Path) -> None:
+    out = tmp_path / "rand13.net.xml"
+    res = vtwin("twin", "net", "--kind", "rand", "--seed", "13", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    from twin.network import Network
+
+    net = Network.load(out)
+    assert len(net.junctions) > 5 and len(net.edges) > 5
