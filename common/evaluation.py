@@ -65,12 +65,20 @@ def assign_frame(
     return r[ok].astype(np.int64), c[ok].astype(np.int64)
 
 
+Frame = tuple[IntArray, IntArray, FloatArray]
+
+
 @dataclass
 class TrackingScorer:
-    """Accumulates frames; :meth:`summary` gives MOTA, IDF1, HOTA and their parts."""
+    """Accumulates frames; :meth:`summary` gives MOTA, IDF1, HOTA and their parts.
+
+    Frames are kept in *blocks*, one per scenario (:meth:`absorb` adds another scorer's
+    blocks): ids of different blocks never meet, so each metric's global matching is solved
+    per block and the counts are summed, which is exact and keeps a 100-scenario suite's
+    assignment problems scenario-sized."""
 
     max_dist: float = 3.0
-    _frames: list[tuple[IntArray, IntArray, FloatArray]] = field(default_factory=list)
+    _blocks: list[list[Frame]] = field(default_factory=lambda: [[]])
 
     def update(
         self, truth_ids: ArrayLike, truth_xy: ArrayLike, track_ids: ArrayLike, track_xy: ArrayLike
@@ -82,54 +90,56 @@ class TrackingScorer:
             np.asarray(truth_xy, dtype=np.float64).reshape(-1, 2),
             np.asarray(track_xy, dtype=np.float64).reshape(-1, 2),
         )
-        self._frames.append((gi, ti, d))
+        self._blocks[-1].append((gi, ti, d))
 
     def absorb(self, other: TrackingScorer) -> None:
-        """Add another scenario's frames; its ids are kept apart from those already here
-        (each scenario numbers its vehicles and tracks from scratch)."""
-        base = 1 + max(
-            (int(max(g.max(initial=0), t.max(initial=0))) for g, t, _ in self._frames), default=0
-        )
-        for gi, ti, d in other._frames:
-            self._frames.append((gi + base, ti + base, d))
+        """Add another scenario's frames as blocks of their own (each scenario numbers its
+        vehicles and tracks from scratch, so its ids are kept apart)."""
+        blocks = [b for b in other._blocks if b]
+        if not self._blocks[-1]:
+            self._blocks.pop()
+        self._blocks.extend(blocks)
+        self._blocks.append([])
 
     def summary(self) -> dict[str, float]:
-        out = self._clear()
-        out.update(self._idf1())
-        out.update(self._hota())
+        blocks = [b for b in self._blocks if b]
+        out = self._clear(blocks)
+        out.update(self._idf1(blocks))
+        out.update(self._hota(blocks))
         return out
 
-    def _clear(self) -> dict[str, float]:
+    def _clear(self, blocks: list[list[Frame]]) -> dict[str, float]:
         gt = fp = fn = idsw = matches = 0
         dist_sum = 0.0
-        last: dict[int, int] = {}  # truth id -> track id of its last match
-        for gi, ti, d in self._frames:
-            gt += len(gi)
-            if not len(gi) or not len(ti):
-                fn += len(gi)
-                fp += len(ti)
-                continue
-            ok = d <= self.max_dist
-            cost = np.where(ok, d, 1e9)
-            # Keep last frame's pairs that are still within reach (CLEAR MOT).
-            for r, g in enumerate(gi):
-                prev = last.get(int(g))
-                if prev is not None:
-                    cols = np.flatnonzero(ti == prev)
-                    if len(cols) and ok[r, cols[0]]:
-                        cost[r, cols[0]] = -1.0
-            r, c = linear_sum_assignment(cost)
-            keep = ok[r, c]
-            r, c = r[keep], c[keep]
-            for rr, cc in zip(r, c, strict=True):
-                g, t = int(gi[rr]), int(ti[cc])
-                if g in last and last[g] != t:
-                    idsw += 1
-                last[g] = t
-                dist_sum += float(d[rr, cc])
-            matches += len(r)
-            fn += len(gi) - len(r)
-            fp += len(ti) - len(r)
+        for frames in blocks:
+            last: dict[int, int] = {}  # truth id -> track id of its last match
+            for gi, ti, d in frames:
+                gt += len(gi)
+                if not len(gi) or not len(ti):
+                    fn += len(gi)
+                    fp += len(ti)
+                    continue
+                ok = d <= self.max_dist
+                cost = np.where(ok, d, 1e9)
+                # Keep last frame's pairs that are still within reach (CLEAR MOT).
+                for r, g in enumerate(gi):
+                    prev = last.get(int(g))
+                    if prev is not None:
+                        cols = np.flatnonzero(ti == prev)
+                        if len(cols) and ok[r, cols[0]]:
+                            cost[r, cols[0]] = -1.0
+                r, c = linear_sum_assignment(cost)
+                keep = ok[r, c]
+                r, c = r[keep], c[keep]
+                for rr, cc in zip(r, c, strict=True):
+                    g, t = int(gi[rr]), int(ti[cc])
+                    if g in last and last[g] != t:
+                        idsw += 1
+                    last[g] = t
+                    dist_sum += float(d[rr, cc])
+                matches += len(r)
+                fn += len(gi) - len(r)
+                fp += len(ti) - len(r)
         mota = 1.0 - (fn + fp + idsw) / gt if gt else float("nan")
         return {
             "mota": mota,
@@ -140,97 +150,101 @@ class TrackingScorer:
             "id_switches": float(idsw),
         }
 
-    def _idf1(self) -> dict[str, float]:
-        co: dict[tuple[int, int], int] = defaultdict(int)
-        n_gt: dict[int, int] = defaultdict(int)
-        n_tr: dict[int, int] = defaultdict(int)
-        for gi, ti, d in self._frames:
-            for g in gi:
-                n_gt[int(g)] += 1
-            for t in ti:
-                n_tr[int(t)] += 1
-            rows, cols = np.nonzero(d <= self.max_dist)
-            for r, c in zip(rows, cols, strict=True):
-                co[(int(gi[r]), int(ti[c]))] += 1
-        total_gt, total_tr = sum(n_gt.values()), sum(n_tr.values())
+    def _idf1(self, blocks: list[list[Frame]]) -> dict[str, float]:
+        idtp = total_gt = total_tr = 0
+        for frames in blocks:
+            co: dict[tuple[int, int], int] = defaultdict(int)
+            n_gt: dict[int, int] = defaultdict(int)
+            n_tr: dict[int, int] = defaultdict(int)
+            for gi, ti, d in frames:
+                for g in gi:
+                    n_gt[int(g)] += 1
+                for t in ti:
+                    n_tr[int(t)] += 1
+                rows, cols = np.nonzero(d <= self.max_dist)
+                for r, c in zip(rows, cols, strict=True):
+                    co[(int(gi[r]), int(ti[c]))] += 1
+            total_gt += sum(n_gt.values())
+            total_tr += sum(n_tr.values())
+            if co:
+                gpos = {g: k for k, g in enumerate(sorted(n_gt))}
+                tpos = {t: k for k, t in enumerate(sorted(n_tr))}
+                m = np.zeros((len(gpos), len(tpos)))
+                for (g, t), n in co.items():
+                    m[gpos[g], tpos[t]] = n
+                r, c = linear_sum_assignment(-m)
+                idtp += int(m[r, c].sum())
         if not total_gt and not total_tr:
             return {"idf1": float("nan"), "idp": float("nan"), "idr": float("nan")}
-        gids, tids = sorted(n_gt), sorted(n_tr)
-        idtp = 0
-        if gids and tids and co:
-            m = np.zeros((len(gids), len(tids)))
-            gpos = {g: k for k, g in enumerate(gids)}
-            tpos = {t: k for k, t in enumerate(tids)}
-            for (g, t), n in co.items():
-                m[gpos[g], tpos[t]] = n
-            r, c = linear_sum_assignment(-m)
-            idtp = int(m[r, c].sum())
         return {
-            "idf1": 2 * idtp / (total_gt + total_tr) if total_gt + total_tr else float("nan"),
+            "idf1": 2 * idtp / (total_gt + total_tr),
             "idp": idtp / total_tr if total_tr else float("nan"),
             "idr": idtp / total_gt if total_gt else float("nan"),
         }
 
-    def _hota(self) -> dict[str, float]:
-        frames = [
-            (gi, ti, np.clip(1.0 - d / self.max_dist, 0.0, 1.0)) for gi, ti, d in self._frames
-        ]
-        gids = sorted({int(g) for gi, _, _ in frames for g in gi})
-        tids = sorted({int(t) for _, ti, _ in frames for t in ti})
-        if not gids or not tids:
-            return {"hota": 0.0 if gids or tids else float("nan"), "deta": 0.0, "assa": 0.0}
-        gpos = {g: k for k, g in enumerate(gids)}
-        tpos = {t: k for k, t in enumerate(tids)}
-        # Global alignment score: how consistently each (truth, track) pair is similar.
-        pot = np.zeros((len(gids), len(tids)))
-        g_count = np.zeros((len(gids), 1))
-        t_count = np.zeros((1, len(tids)))
-        for gi, ti, s in frames:
-            if not len(gi) or not len(ti):
-                g_count[[gpos[int(g)] for g in gi], 0] += 1
-                t_count[0, [tpos[int(t)] for t in ti]] += 1
-                continue
-            rows = np.array([gpos[int(g)] for g in gi])
-            cols = np.array([tpos[int(t)] for t in ti])
-            denom = s.sum(axis=0, keepdims=True) + s.sum(axis=1, keepdims=True) - s
-            with np.errstate(divide="ignore", invalid="ignore"):
-                pot[np.ix_(rows, cols)] += np.where(denom > 0, s / denom, 0.0)
-            g_count[rows, 0] += 1
-            t_count[0, cols] += 1
-        gas = pot / np.maximum(g_count + t_count - pot, 1e-12)
+    def _hota(self, blocks: list[list[Frame]]) -> dict[str, float]:
         tp = np.zeros(len(ALPHAS))
         fn = np.zeros(len(ALPHAS))
         fp = np.zeros(len(ALPHAS))
-        match_count = np.zeros((len(ALPHAS), len(gids), len(tids)))
-        for gi, ti, s in frames:
-            if not len(gi) or not len(ti):
-                fn += len(gi)
-                fp += len(ti)
+        ass_sum = np.zeros(len(ALPHAS))  # sum over matches of their association IoU
+        any_ids = False
+        for block in blocks:
+            frames = [(gi, ti, np.clip(1.0 - d / self.max_dist, 0.0, 1.0)) for gi, ti, d in block]
+            gids = sorted({int(g) for gi, _, _ in frames for g in gi})
+            tids = sorted({int(t) for _, ti, _ in frames for t in ti})
+            any_ids = any_ids or bool(gids or tids)
+            if not gids or not tids:
+                fn += sum(len(gi) for gi, _, _ in frames)
+                fp += sum(len(ti) for _, ti, _ in frames)
                 continue
-            rows = np.array([gpos[int(g)] for g in gi])
-            cols = np.array([tpos[int(t)] for t in ti])
-            score = gas[np.ix_(rows, cols)] * s
-            r, c = linear_sum_assignment(-score)
-            for a, alpha in enumerate(ALPHAS):
-                ok = s[r, c] >= alpha - 1e-12
-                n = int(ok.sum())
-                tp[a] += n
-                fn[a] += len(gi) - n
-                fp[a] += len(ti) - n
-                match_count[a, rows[r[ok]], cols[c[ok]]] += 1
-        hota, deta, assa = [], [], []
-        for a in range(len(ALPHAS)):
-            det = tp[a] / max(tp[a] + fn[a] + fp[a], 1e-12)
-            mc = match_count[a]
-            ass_iou = mc / np.maximum(g_count + t_count - mc, 1e-12)
-            ass = float((mc * ass_iou).sum() / max(tp[a], 1e-12))
-            hota.append(np.sqrt(det * ass))
-            deta.append(det)
-            assa.append(ass)
+            gpos = {g: k for k, g in enumerate(gids)}
+            tpos = {t: k for k, t in enumerate(tids)}
+            # Global alignment score: how consistently each (truth, track) pair is similar.
+            pot = np.zeros((len(gids), len(tids)))
+            g_count = np.zeros((len(gids), 1))
+            t_count = np.zeros((1, len(tids)))
+            for gi, ti, s in frames:
+                if not len(gi) or not len(ti):
+                    g_count[[gpos[int(g)] for g in gi], 0] += 1
+                    t_count[0, [tpos[int(t)] for t in ti]] += 1
+                    continue
+                rows = np.array([gpos[int(g)] for g in gi])
+                cols = np.array([tpos[int(t)] for t in ti])
+                denom = s.sum(axis=0, keepdims=True) + s.sum(axis=1, keepdims=True) - s
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    pot[np.ix_(rows, cols)] += np.where(denom > 0, s / denom, 0.0)
+                g_count[rows, 0] += 1
+                t_count[0, cols] += 1
+            gas = pot / np.maximum(g_count + t_count - pot, 1e-12)
+            match_count = np.zeros((len(ALPHAS), len(gids), len(tids)))
+            for gi, ti, s in frames:
+                if not len(gi) or not len(ti):
+                    fn += len(gi)
+                    fp += len(ti)
+                    continue
+                rows = np.array([gpos[int(g)] for g in gi])
+                cols = np.array([tpos[int(t)] for t in ti])
+                score = gas[np.ix_(rows, cols)] * s
+                r, c = linear_sum_assignment(-score)
+                for a, alpha in enumerate(ALPHAS):
+                    ok = s[r, c] >= alpha - 1e-12
+                    n = int(ok.sum())
+                    tp[a] += n
+                    fn[a] += len(gi) - n
+                    fp[a] += len(ti) - n
+                    match_count[a, rows[r[ok]], cols[c[ok]]] += 1
+            for a in range(len(ALPHAS)):
+                mc = match_count[a]
+                ass_iou = mc / np.maximum(g_count + t_count - mc, 1e-12)
+                ass_sum[a] += float((mc * ass_iou).sum())
+        if not any_ids:
+            return {"hota": float("nan"), "deta": 0.0, "assa": 0.0}
+        det = tp / np.maximum(tp + fn + fp, 1e-12)
+        ass = ass_sum / np.maximum(tp, 1e-12)
         return {
-            "hota": float(np.mean(hota)),
-            "deta": float(np.mean(deta)),
-            "assa": float(np.mean(assa)),
+            "hota": float(np.mean(np.sqrt(det * ass))),
+            "deta": float(np.mean(det)),
+            "assa": float(np.mean(ass)),
         }
 
 
@@ -437,16 +451,15 @@ class DetectionScorer:
             right = np.zeros(len(db), bool)
             counted = np.ones(len(db), bool)
             for d in np.argsort(-ds, kind="stable"):
-                best, best_iou = -1, thr
-                for g in range(len(gb)):
-                    if used[g] and not gi[g]:
+                row = iou[d]
+                # The unused counted truth of highest IoU (>= thr); only if there is none, the
+                # ignored truth of highest IoU (ignored ones may match many). Ties: the last.
+                cand = ~gi & ~used & (row >= thr)
+                if not cand.any():
+                    cand = gi & (row >= thr)
+                    if not cand.any():
                         continue
-                    if best >= 0 and not gi[best] and gi[g]:
-                        break  # a counted match beats any ignored one
-                    if iou[d, g] >= best_iou:
-                        best, best_iou = g, float(iou[d, g])
-                if best < 0:
-                    continue
+                best = int(np.flatnonzero(cand & (row == row[cand].max()))[-1])
                 if gi[best]:
                     counted[d] = False
                 else:

@@ -485,6 +485,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
         for run in runs:
             totals[run.method].absorb(run)
     summaries = {}
+    det = _det_summary(det_scorer) if opts.source == "video" else {}  # the same for every method
     for m, tot in totals.items():
         stages = {**obs_ms, **{k: v for k, v in tot.stage_ms.items() if k != "method_total"}}
         summaries[m] = {
@@ -495,7 +496,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             "scenarios": len(tot.outcomes),
             **summarise_collisions(tot.outcomes),
             **tot.scorer.summary(),
-            **(_det_summary(det_scorer) if opts.source == "video" else {}),
+            **det,
             "ms_per_frame": float(np.mean(tot.stage_ms.get("method_total", [np.nan]))),
             "stage_ms_p50": {k: float(np.median(v)) for k, v in stages.items() if v},
             "stage_ms_p99": {k: float(np.percentile(v, 99)) for k, v in stages.items() if v},

@@ -151,3 +151,27 @@ def test_the_threshold_sweep_hand_checked() -> None:
     assert rows[0]["median_lead_s"] == 3.0 and rows[1]["median_lead_s"] == 1.0
     assert col.rises[(1, 2)] == [(2.0, 0.3), (4.0, 0.8), (6.0, 0.9)]  # rises only
     assert col.first_at((1, 2), 0.5) == 4.0 and col.first_at((1, 2), 0.95) is None
+
+
+def test_scenarios_scored_as_blocks_equal_one_scorer_with_their_ids_apart() -> None:
+    """absorb() solves each scenario's matching alone; the sums equal the global problem."""
+    rng = np.random.default_rng(3)
+    one = TrackingScorer(max_dist=3.0)
+    parts = []
+    for s in range(3):
+        part = TrackingScorer(max_dist=3.0)
+        for _ in range(15):
+            g = np.arange(4)
+            gxy = rng.uniform(0, 30, (4, 2))
+            t = np.array([0, 1, 2, 5]) + rng.integers(0, 2)
+            txy = gxy + rng.normal(0, 1.0, (4, 2))
+            part.update(g, gxy, t, txy)
+            one.update(g + 100 * s, gxy, t + 100 * s, txy)
+        parts.append(part)
+    combined = TrackingScorer(max_dist=3.0)
+    for p in parts:
+        combined.absorb(p)
+    a, b = combined.summary(), one.summary()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k] == pytest.approx(b[k], abs=1e-12), k
