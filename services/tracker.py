@@ -4,15 +4,15 @@ Subscribes ``vtwin/<site>/cam/*/detections``; aligns the frames of the live came
 time (:class:`common.alignment.FrameAligner`, bounded wait, late frames counted); projects,
 merges, tracks, associates and predicts (:class:`common.pipeline.FusionStage`); publishes
 ``vtwin/<site>/tracks``. A camera is waited for while its detector's liveliness token is alive
-(Zenoh drops the token of a silent session after the lease, 1 s by default) *and* it sent a
-frame in the last ``stall_s``; status on ``vtwin/<site>/status`` reports each camera ``up``,
-``stalled`` (token alive, no frames) or ``down`` (no token).
+(Zenoh drops the token of a silent session after the lease, 1 s by default) *and* it has not
+gone silent for ``stall_s`` after a frame (one yet to send its first is waited for); status
+on ``vtwin/<site>/status`` reports each camera ``up``, ``stalled`` (token alive, frames
+stopped) or ``down`` (no token).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import Counter
@@ -84,6 +84,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
     live_lock = threading.Lock()
     instance = instance_id()
     last_frame: dict[str, float] = {}  # camera -> wall time its latest frame arrived
+    joined: set[str] = set()  # cameras whose detector (re)declared its token since last loop
 
     def on_detections(sample: zenoh.Sample) -> None:
         inbox.put((time.time(), sample.payload.to_bytes()))
@@ -96,6 +97,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         with live_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 live.setdefault(cam, set()).add(inst)
+                joined.add(cam)
             else:
                 live.get(cam, set()).discard(inst)
 
@@ -146,8 +148,13 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                 last_frame[msg.cam] = arrived
             with live_lock:
                 alive = {c for c, inst in live.items() if inst}
+                for c in joined:  # a new detector: wait for its first frame afresh
+                    last_frame.pop(c, None)
+                joined.clear()
             now = time.time()
-            up = {c for c in alive if now - last_frame.get(c, -math.inf) <= opts.stall_s}
+            # Waited for: alive, and not silent for stall_s since its last frame (a camera yet
+            # to send its first frame is waited for, at most max_wait_s a slot, as at start-up).
+            up = {c for c in alive if now - last_frame.get(c, now) <= opts.stall_s}
             aligner.set_live(up)
             for tick in aligner.ready(time.time()):
                 publish(tick)
