@@ -208,8 +208,9 @@ class StatusMessage:
         t: wall time, seconds.
         service: ``tracker``, ``collision``, ``logger`` ...
         instance: which process of that service.
-        cams: per camera id, ``"up"``, ``"stalled"`` (alive, no frames) or ``"down"`` (the
-            tracker's view; a detector reports its own camera).
+        cams: per camera id, ``"up"``, ``"waiting"`` (alive, no frame yet), ``"stalled"``
+            (alive, frames stopped) or ``"down"`` (the tracker's view; a detector reports its
+            own camera).
         counts: counters (received, dropped, late, rejected, published, stored, ...).
         info: short free-form facts (last error, version).
     """

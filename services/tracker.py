@@ -6,8 +6,8 @@ merges, tracks, associates and predicts (:class:`common.pipeline.FusionStage`); 
 ``vtwin/<site>/tracks``. A camera is waited for while its detector's liveliness token is alive
 (Zenoh drops the token of a silent session after the lease, 1 s by default) *and* it has not
 gone silent for ``stall_s`` after a frame (one yet to send its first is waited for); status
-on ``vtwin/<site>/status`` reports each camera ``up``, ``stalled`` (token alive, frames
-stopped) or ``down`` (no token).
+on ``vtwin/<site>/status`` reports each camera ``up`` (frames flowing), ``waiting`` (token
+alive, no frame yet), ``stalled`` (token alive, frames stopped) or ``down`` (no token).
 """
 
 from __future__ import annotations
@@ -160,7 +160,12 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                 publish(tick)
                 published += 1
             cams = {
-                c: "up" if c in up else "stalled" if c in alive else "down" for c in sorted(known)
+                c: ("up" if c in last_frame else "waiting")
+                if c in up
+                else "stalled"
+                if c in alive
+                else "down"
+                for c in sorted(known)
             }
             # Once a second, and at once when a camera changes state.
             if time.time() - last_status >= opts.status_period_s or cams != last_cams:

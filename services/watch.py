@@ -79,12 +79,12 @@ class StatusBoard(StatusStore):
             stale = " (stale)" if age > 5 else ""
             if st.service == "tracker":
                 up = [c for c, v in st.cams.items() if v == "up"]
-                stalled = [c for c, v in st.cams.items() if v == "stalled"]
-                down = [c for c, v in st.cams.items() if v not in ("up", "stalled")]
+                stalled = [c for c, v in st.cams.items() if v in ("stalled", "waiting")]
+                down = [c for c, v in st.cams.items() if v not in ("up", "stalled", "waiting")]
                 c = st.counts
                 parts.append(
                     f"tracker{stale}: cams up {','.join(up) or '-'} down {','.join(down) or '-'}"
-                    + (f" stalled {','.join(stalled)}" if stalled else "")
+                    + (f" stalled/waiting {','.join(stalled)}" if stalled else "")
                     + f" ticks {c.get('ticks', 0)} late {c.get('late', 0)}"
                     f" dropped {c.get('dropped', 0)} rejected {c.get('rejected', 0)}"
                 )
