@@ -19,8 +19,8 @@ and ``n_col`` on the same input; tested):
   few hundred distances per combination, cheaper than building a tree for each;
 * the reported meeting point and ``in_s`` are those of the *earliest* colliding point pair over
   all colliding combinations (the most urgent one), not the first one the loops happen to find;
-* weighted hypotheses and the braking test (``comfortable_decel``) are ours; with uniform
-  weights and ``comfortable_decel=None`` the result is the reference's.
+* weighted hypotheses and the same-way rule (``same_way``, ``comfortable_decel``) are ours;
+  with uniform weights and ``comfortable_decel=None`` the result is the reference's.
 """
 
 from __future__ import annotations
@@ -59,13 +59,23 @@ class CollisionConfig:
             the follower could avoid it by braking at no more than this (m/s^2), the
             deceleration-rate-to-avoid-crash test of surrogate safety measures. A constant-speed
             forecast has every car that approaches a queue at a red light run into it; drivers
-            brake. None counts every combination (the paper).
+            brake. Used where ``same_way`` is "brake"; None counts every combination (the
+            paper) whatever ``same_way`` says.
+        same_way: what a same-way combination counts for: "brake" (the braking test above),
+            "count" (always, as the paper) or "ignore" (never: warnings are for crossing and
+            head-on conflicts; a standing vehicle counts as heading the other's way). Measured on the twin's tuning suite (40 scenarios, video,
+            acceleration-aware forecast, alarm 0.5): "ignore" warned in 60% of safe scenarios
+            with 85% of collisions warned, "brake" in 95% with 90% (the forecast's closing
+            speed in a queue or a roundabout's ring is mostly noise, and at 3 m/s^2 the test
+            also flags the firm braking SUMO's drivers do). Rear-end conflicts are better left
+            to a time-headway rule on the tracks.
     """
 
     d: float = 1.5
     dt: float = 0.3
     chunk: int = 8192
     comfortable_decel: float | None = 3.0
+    same_way: str = "ignore"
 
     def __post_init__(self) -> None:
         if not self.d > 0:
@@ -74,6 +84,10 @@ class CollisionConfig:
             raise ValueError(f"dt must be >= 0, got {self.dt!r}")
         if self.chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk!r}")
+        if self.same_way not in ("ignore", "brake", "count"):
+            raise ValueError(
+                f"same_way must be 'ignore', 'brake' or 'count', got {self.same_way!r}"
+            )
         if self.comfortable_decel is not None and not self.comfortable_decel > 0:
             raise ValueError(f"comfortable_decel must be > 0, got {self.comfortable_decel!r}")
 
@@ -163,9 +177,10 @@ FOLLOW_LENGTH_M = 4.5  # centre-to-centre distance at which a follower touches i
 
 
 def _avoidable_by_braking(
-    pred: Predictions, h1: IntArray, h2: IntArray, k: IntArray, l_: IntArray, decel: float
+    pred: Predictions, h1: IntArray, h2: IntArray, k: IntArray, l_: IntArray, decel: float | None
 ) -> NDArray[np.bool_]:
-    """Colliding combinations that are a following conflict the follower can brake out of."""
+    """Colliding combinations that are a following conflict the follower can brake out of
+    (``decel`` None: every same-way combination)."""
     n = pred.future.shape[1]
 
     def heading(h: IntArray, i: IntArray) -> tuple[FloatArray, NDArray[np.bool_]]:
@@ -192,6 +207,8 @@ def _avoidable_by_braking(
     v1, v2 = pred.speed[h1], pred.speed[h2]
     closing = np.where(ahead > 0, v1 - v2, v2 - v1)
     gap = np.maximum(np.abs(ahead) - FOLLOW_LENGTH_M, 0.5)
+    if decel is None:  # same_way="ignore": every same-way combination is left to the driver
+        return np.asarray(same_way, dtype=bool)
     drac = np.maximum(closing, 0.0) ** 2 / (2 * gap)
     return np.asarray(same_way & (drac <= decel), dtype=bool)
 
@@ -271,10 +288,9 @@ def assess_collisions(
         meet_t[idx], meet_k[idx], meet_l[idx] = mt, mk, ml
 
     col = meet_k >= 0
-    if cfg.comfortable_decel is not None and col.any():
-        col[col] = ~_avoidable_by_braking(
-            pred, h1[col], h2[col], meet_k[col], meet_l[col], cfg.comfortable_decel
-        )
+    if cfg.comfortable_decel is not None and cfg.same_way != "count" and col.any():
+        decel = cfg.comfortable_decel if cfg.same_way == "brake" else None
+        col[col] = ~_avoidable_by_braking(pred, h1[col], h2[col], meet_k[col], meet_l[col], decel)
     n_col = np.bincount(pair[col], minlength=len(a))
     assert pred.weight is not None
     # p: the weighted share of colliding combinations (weights sum to 1 per vehicle, so the

@@ -158,13 +158,20 @@ def predictions_from_tracks(msg: TracksMessage) -> Predictions:
         sel = owner == tid
         sums[sel] = w[sel].sum()
     w = np.where(sums > 0, w / np.where(sums > 0, sums, 1.0), 0.0)
+    future = np.stack([h.future for _, h in rows]).astype(np.float64)
+    # Speed now, as the braking test needs it: the first step of the forecast.
+    if n >= 2:
+        step = np.hypot(*(future[:, 1] - future[:, 0]).T)
+        speed = step / (times[1] - times[0])
+    else:
+        speed = np.zeros(len(rows))
     return Predictions(
         owner=owner,
         path=np.array([index_of[h.path] for _, h in rows], dtype=np.int64),
         index=np.array([h.index for _, h in rows], dtype=np.int64),
         s=np.zeros(len(rows)),
-        speed=np.zeros(len(rows)),
-        future=np.stack([h.future for _, h in rows]).astype(np.float64),
+        speed=speed,
+        future=future,
         times=times,
         path_ids=path_ids,
         weight=w,

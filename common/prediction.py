@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common.paths import Association, PathMap
 
-__all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor"]
+__all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor", "travel"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -59,6 +59,14 @@ class PredictionConfig:
             whole downsampling window). A track three frames old has no usable speed yet: at
             scenario start its slope over two or three noisy points predicted crashes between
             vehicles 20 m apart driving the same way.
+        accel_ticks: ticks of history (at least ``span``) over which each hypothesis's
+            acceleration along its path is fitted (least squares, arc length quadratic in
+            time); the forecast then brakes or speeds up at that rate, a braking vehicle
+            stopping where its speed reaches 0. 0 forecasts at constant speed (the paper). A
+            driver slowing to yield is the common case a constant-speed forecast sends into the
+            vehicle it yields to (measured on the twin: most false alarms).
+        max_decel, max_accel: the fitted acceleration is clipped to ``[-max_decel, max_accel]``
+            m/s^2; speeding up lasts at most ``horizon_s / 2``.
     """
 
     d_path: float = 2.5
@@ -70,6 +78,9 @@ class PredictionConfig:
     max_coast_s: float = 0.15
     weight_sigma: float | None = 0.75
     min_age: int | None = None
+    accel_ticks: int = 0
+    max_decel: float = 8.0
+    max_accel: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -86,6 +97,15 @@ class PredictionConfig:
             raise ValueError(f"reverse_tol must be >= 0, got {self.reverse_tol!r}")
         if self.min_age is not None and self.min_age < 1:
             raise ValueError(f"min_age must be >= 1, got {self.min_age!r}")
+        if self.accel_ticks < 0 or (0 < self.accel_ticks < max(self.span, 3)):
+            raise ValueError(
+                f"accel_ticks must be 0 or >= max(span, 3) = {max(self.span, 3)}, "
+                f"got {self.accel_ticks!r}"
+            )
+        if not (self.max_decel >= 0 and self.max_accel >= 0):
+            raise ValueError(
+                f"max_decel and max_accel must be >= 0, got {self.max_decel!r}, {self.max_accel!r}"
+            )
 
     @property
     def span(self) -> int:
@@ -175,6 +195,21 @@ class Predictions:
         return out
 
 
+def travel(speed: FloatArray, accel: FloatArray, times: FloatArray, accel_s: float) -> FloatArray:
+    """Distance covered by ``times`` ``(N,)`` at constant acceleration from ``speed``, per row
+    ``(H,)``: a braking vehicle stops where its speed reaches 0 (it does not reverse), one
+    speeding up does so for at most ``accel_s`` seconds, then keeps its speed. ``(H, N)``."""
+    v = np.asarray(speed, dtype=np.float64)[:, None]
+    a = np.asarray(accel, dtype=np.float64)[:, None]
+    t = np.asarray(times, dtype=np.float64)[None, :]
+    braking = a < 0
+    t_stop = np.where(braking, v / np.maximum(-a, 1e-12), np.inf)
+    t_acc = np.where(braking, np.minimum(t, t_stop), np.minimum(t, accel_s))
+    d = v * t_acc + 0.5 * a * t_acc**2
+    cruise = np.where(braking, 0.0, v + a * t_acc)  # speed after the acceleration phase
+    return np.asarray(d + cruise * (t - t_acc), dtype=np.float64)
+
+
 class AssociationHistory:
     """Ring buffer of per-track arc lengths along every path, one slot per tick.
 
@@ -233,8 +268,45 @@ class Predictor:
     def __init__(self, path_map: PathMap, config: PredictionConfig | None = None) -> None:
         self.path_map = path_map
         self.config = config or PredictionConfig()
-        self.history = AssociationHistory(len(path_map), self.config.span)
+        self.history = AssociationHistory(
+            len(path_map), max(self.config.span, self.config.accel_ticks)
+        )
         self._times = self.config.future_times()
+
+    def _acceleration(self, t: float, rows: IntArray, paths: IntArray) -> FloatArray:
+        """Least-squares acceleration (m/s^2) of arc length over the last ``accel_ticks`` ticks,
+        per hypothesis, clipped; 0 where fewer than half the ticks, or under 0.3 s, were
+        associated with that path."""
+        cfg, hist = self.config, self.history
+        n = min(cfg.accel_ticks, hist.ticks, hist.capacity)
+        slots = (hist.head - np.arange(n)) % hist.capacity
+        s = hist.s[rows[:, None], slots[None, :], paths[:, None]]  # (H, n)
+        tt = np.broadcast_to(hist.t[slots] - t, s.shape)
+        w = ~np.isnan(s)
+        cnt = w.sum(axis=1)
+        span = np.where(w, tt, np.inf).min(axis=1)
+        # Centred, scaled design for a well-conditioned 3x3 normal system per hypothesis.
+        tm = np.where(w, tt, 0).sum(axis=1) / np.maximum(cnt, 1)
+        x = np.where(w, tt - tm[:, None], 0.0)
+        y = np.where(w, s, 0.0)
+        ym = y.sum(axis=1) / np.maximum(cnt, 1)
+        y = np.where(w, y - ym[:, None], 0.0)
+        q = np.where(w, x * x, 0.0)
+        m = np.empty((len(rows), 3, 3))
+        cols = (w.astype(np.float64), x, q)
+        for i in range(3):
+            for j in range(3):
+                m[:, i, j] = (cols[i] * cols[j]).sum(axis=1)
+        rhs = np.stack([(c * y).sum(axis=1) for c in cols], axis=1)
+        ok = (cnt >= max(3, n // 2)) & (-span >= 0.3)
+        accel = np.zeros(len(rows))
+        if ok.any():
+            det = np.linalg.det(m[ok])
+            good = np.abs(det) > 1e-12
+            sol = np.zeros((int(ok.sum()), 3))
+            sol[good] = np.linalg.solve(m[ok][good], rhs[ok][good][..., None])[..., 0]
+            accel[ok] = 2.0 * sol[:, 2]
+        return np.clip(accel, -cfg.max_decel, cfg.max_accel)
 
     def predict(
         self, t: float, track_ids: ArrayLike, xy: ArrayLike, velocity: ArrayLike | None = None
@@ -312,7 +384,13 @@ class Predictor:
         weight = weight / total[rows]
 
         future = np.empty((len(rows), len(self._times), 2))
-        s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
+        if cfg.accel_ticks and len(rows):
+            accel = self._acceleration(t, rows, paths)
+            # The linear slope is the speed at the window's mean time; move it to now.
+            speed = np.maximum(speed - accel * tm[rows, paths], 0.0)
+            s_fut = s_now[:, None] + travel(speed, accel, self._times, cfg.horizon_s / 2)
+        else:
+            s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
         for p in np.unique(paths):
             sel = paths == p
             future[sel] = self.path_map.paths[p].at(s_fut[sel])

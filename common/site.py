@@ -69,6 +69,9 @@ class Thresholds:
     alarm_p: float = _f(0.5, "probability at which a risk is an alarm", 0, 1)
     max_missed_s: float = _f(0.5, "how long a track coasts without detections, s", 0, 10)
     min_hits: int = _f(3, "detections before a track is confirmed", 1, 50)
+    accel_ticks: int = _f(
+        20, "ticks of history the forecast's acceleration is fitted over (0: constant speed)", 0, 1000
+    )
     ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
     min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
 
@@ -86,6 +89,7 @@ class Thresholds:
             history_k=self.history_k,
             horizon_s=self.horizon_s,
             n_future=self.n_future,
+            accel_ticks=self.accel_ticks,
         )
 
     def collision(self) -> CollisionConfig:

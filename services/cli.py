@@ -146,6 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, default=1, help="scenarios run in this many processes at once"
     )
     ev.add_argument(
+        "--det-cache",
+        type=Path,
+        default=None,
+        help="--from video: keep the detector's output here per scenario, model and video, and "
+        "read it back on the next run (compare trackers or thresholds without re-detecting)",
+    )
+    ev.add_argument(
         "--out",
         type=Path,
         default=None,
@@ -532,6 +539,7 @@ def _run(args: argparse.Namespace) -> int:
                 out=args.out,
                 workers=args.workers,
                 model=args.model,
+                det_cache=args.det_cache,
             )
         )
         if args.json:

@@ -22,13 +22,16 @@ pair was warned before first contact; lead time is contact time minus first warn
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 from tqdm import tqdm
 
@@ -43,7 +46,7 @@ from common.evaluation import (
     sweep_thresholds,
 )
 from common.fusion import ground_observations
-from common.messages import decode_tracks, encode
+from common.messages import MessageError, decode_detections, decode_tracks, encode
 from common.paths import PathMap
 from common.peers import PEERS, PeerTracker, make_peer
 from common.pipeline import (
@@ -57,6 +60,7 @@ from common.prediction import Predictions
 from common.reference import ReferencePipeline
 from common.site import SiteConfig, Thresholds
 from common.tracking import TrackSnapshot
+from services.replay import DetectedFrame, detect_videos
 from twin.truth import ScenarioTruth
 
 __all__ = [
@@ -65,6 +69,7 @@ __all__ = [
     "Observation",
     "ScenarioRun",
     "WireChain",
+    "cached_detections",
     "evaluate_suite",
     "load_paths",
     "observations",
@@ -94,6 +99,7 @@ class EvalOptions:
     model: Path | None = None  # --from video: the ONNX detector (default: ours)
     out: Path | None = None  # --out: the report folder
     workers: int = 1  # scenarios run in parallel processes
+    det_cache: Path | None = None  # --det-cache: detector output kept per video and model
 
     def __post_init__(self) -> None:
         if self.source not in ("truth", "video"):
@@ -218,6 +224,50 @@ class Observation:
     stage_ms: dict[str, float]
 
 
+CACHE_FORMAT = 1
+
+
+def _cache_key(site: SiteConfig, scenario_dir: Path, model: Path, fps: float) -> str:
+    """Changes when the model's bytes, any camera's video (size, mtime) or the frame rate do."""
+    h = hashlib.sha256(f"{CACHE_FORMAT}|{fps}".encode())
+    h.update(hashlib.sha256(model.read_bytes()).digest())
+    for c in site.cameras:
+        st = (scenario_dir / f"{c.id}.mp4").stat()
+        h.update(f"|{c.id}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
+def cached_detections(
+    site: SiteConfig, scenario_dir: Path, model: Path, fps: float, cache: Path, frames: int
+) -> Iterator[DetectedFrame]:
+    """:func:`services.replay.detect_videos`, kept in ``cache`` per scenario, model and video
+    (``--det-cache``): a second evaluation of the same videos with the same model (to compare
+    trackers or thresholds) reads the detector's messages back instead of running it again.
+    The first ``frames`` frames are detected and kept; the detection time reported is the one
+    measured when the entry was made."""
+    key = _cache_key(site, scenario_dir, model, fps)
+    f = cache / f"{scenario_dir.name}-{frames}-{key}.msgpack"
+    if f.is_file():
+        try:
+            for k, t, ms, msgs in msgpack.unpackb(f.read_bytes()):
+                dets = {cam: decode_detections(b) for cam, b in msgs.items()}
+                yield DetectedFrame(int(k), float(t), dets, float(ms))
+            return
+        except (ValueError, TypeError, msgpack.UnpackException, MessageError) as e:
+            raise ValueError(f"{f}: unreadable detection cache entry ({e}); delete it") from e
+    det = Detector(model, DetectorConfig(threads=1))
+    rows = []
+    for fr in detect_videos(site, scenario_dir, det, fps):
+        if fr.k >= frames:
+            break
+        rows.append([fr.k, fr.t, fr.detection_ms, {c: encode(m) for c, m in fr.detections.items()}])
+        yield fr
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(msgpack.packb(rows))
+    tmp.replace(f)  # whole entries only, even with several workers
+
+
 def observations(
     site: SiteConfig,
     path_map: PathMap,
@@ -231,11 +281,18 @@ def observations(
     thr = site.thresholds
     if opts.source == "video":
         from services.detector import default_model
-        from services.replay import detect_videos
 
-        det = Detector(opts.model or default_model(), DetectorConfig(threads=1))
+        model = opts.model or default_model()
+        scenario_dir = opts.suite / info["id"]
+        frames: Iterator[DetectedFrame]
+        if opts.det_cache is not None:
+            n = len(truth.frame_times)
+            frames = cached_detections(site, scenario_dir, model, truth.fps, opts.det_cache, n)
+        else:
+            det = Detector(model, DetectorConfig(threads=1))
+            frames = detect_videos(site, scenario_dir, det, truth.fps)
         observer = FusionStage(site, path_map)
-        for fr in detect_videos(site, opts.suite / info["id"], det, truth.fps):
+        for fr in frames:
             if fr.k >= len(truth.frame_times):
                 return
             t0 = time.perf_counter()
@@ -363,6 +420,10 @@ class ScenarioRun:
                     out.false_pairs.add(pair)
         return to_truth
 
+    def _vid(self, i: int) -> str:
+        """A truth index's vehicle id; a track matched to no vehicle (negative) as ``track:N``."""
+        return self.truth.vehicles[i].vid if i >= 0 else f"track:{-i}"
+
     def report(self) -> dict[str, Any]:
         s = self.scorer.summary()
         out, truth = self.outcome, self.truth
@@ -382,6 +443,14 @@ class ScenarioRun:
                 for (a, b), t in sorted(out.contacts.items())
             ],
             "false_warning_pairs": len(out.false_pairs),
+            "false_pairs": [
+                {
+                    "ids": [self._vid(a), self._vid(b)],
+                    "t": out.first_warning[(a, b)],
+                    "max_p": out.max_p[(a, b)],
+                }
+                for a, b in sorted(out.false_pairs, key=lambda q: out.first_warning[q])
+            ],
             "false_warnings": out.false_warnings,
             "max_false_p": max(false_p, default=0.0),
             "mota": s["mota"],

@@ -131,6 +131,7 @@ EXPECTED = {
         "PredictionConfig",
         "Predictions",
         "Predictor",
+        "travel",
     ],
     "common.reference": [
         "ReferencePipeline",

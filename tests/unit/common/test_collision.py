@@ -179,15 +179,35 @@ def test_a_follower_that_can_brake_comfortably_is_no_risk() -> None:
     scene = predictions(_following(25.0, 10.0, 0.0), TIMES)
     scene = dataclasses.replace(scene, speed=np.array([10.0, 0.0]))
     assert assess_collisions(scene, CollisionConfig(comfortable_decel=None))[0].p == 1.0
-    assert assess_collisions(scene, CollisionConfig(comfortable_decel=3.0)) == []
+    assert assess_collisions(scene, CollisionConfig(comfortable_decel=3.0, same_way="brake")) == []
 
 
 def test_a_follower_closing_too_fast_to_brake_is_still_a_risk() -> None:
     """8 m behind, closing at 12 m/s: stopping in time needs about 20 m/s^2."""
     scene = predictions(_following(8.0, 14.0, 2.0), TIMES)
     scene = dataclasses.replace(scene, speed=np.array([14.0, 2.0]))
-    (risk,) = assess_collisions(scene, CollisionConfig(comfortable_decel=3.0))
+    (risk,) = assess_collisions(scene, CollisionConfig(comfortable_decel=3.0, same_way="brake"))
     assert risk.p == 1.0
+    assert assess_collisions(scene, CollisionConfig(same_way="count"))[0].p == 1.0
+    # The default leaves every same-way conflict to the driver behind.
+    assert assess_collisions(scene, CollisionConfig()) == []
+
+
+def test_same_way_rule_leaves_a_crossing_conflict_alone() -> None:
+    """Two vehicles crossing at right angles meet at the origin after 1 s: every same-way
+    setting warns."""
+    a = line((-10.0, 0.0), (10.0, 0.0), TIMES)
+    b = line((0.0, -10.0), (0.0, 10.0), TIMES)
+    scene = predictions({1: {"east": a}, 2: {"north": b}}, TIMES)
+    scene = dataclasses.replace(scene, speed=np.array([10.0, 10.0]))
+    for rule in ("ignore", "brake", "count"):
+        (risk,) = assess_collisions(scene, CollisionConfig(same_way=rule))
+        assert risk.p == 1.0 and risk.in_s == pytest.approx(1.0, abs=0.15)
+
+
+def test_unknown_same_way_rule_is_named() -> None:
+    with pytest.raises(ValueError, match="same_way must be"):
+        CollisionConfig(same_way="sometimes")
 
 
 def test_two_standing_vehicles_give_the_same_answer_in_either_order() -> None:
