@@ -133,6 +133,19 @@ class PathMap:
         """Path ids, in map order."""
         return [p.id for p in self.paths]
 
+    def _arc_between_points(self, k: int, i: IntArray, c: FloatArray) -> FloatArray:
+        """Arc length of ``c`` projected on path ``k`` next to its nearest point ``i``: the
+        point's own arc length moved along the local direction, up to the neighbouring points
+        (a path point every metre would otherwise quantise speeds and accelerations)."""
+        path = self.paths[k]
+        n = len(path.points)
+        lo, hi = np.maximum(i - 1, 0), np.minimum(i + 1, n - 1)
+        tan = path.points[hi] - path.points[lo]
+        tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
+        along = np.einsum("ij,ij->i", c - path.points[i], tan)
+        along = np.clip(along, path.arc[lo] - path.arc[i], path.arc[hi] - path.arc[i])
+        return np.asarray(path.arc[i] + along, dtype=np.float64)
+
     def associate(self, centroids: ArrayLike, d_path: float) -> Association:
         """Alg. 2 for a batch: every path whose nearest point is within ``d_path`` of a centroid.
 
@@ -156,7 +169,7 @@ class PathMap:
                 paths.append(np.full(len(sel), k))
                 idxs.append(i[ok])
                 dists.append(d[ok])
-                arcs.append(self.paths[k].arc[i[ok]])
+                arcs.append(self._arc_between_points(k, i[ok], c[ok]))
         if not dets:
             e = np.zeros(0, dtype=np.int64)
             return Association(e, e.copy(), e.copy(), np.zeros(0), np.zeros(0))

@@ -275,8 +275,8 @@ class Predictor:
 
     def _acceleration(self, t: float, rows: IntArray, paths: IntArray) -> FloatArray:
         """Least-squares acceleration (m/s^2) of arc length over the last ``accel_ticks`` ticks,
-        per hypothesis, clipped; 0 where fewer than half the ticks, or under 0.3 s, were
-        associated with that path."""
+        per hypothesis, clipped; 0 where it is within twice its standard error of 0, or where
+        fewer than half the ticks, or under 0.3 s, were associated with that path."""
         cfg, hist = self.config, self.history
         n = min(cfg.accel_ticks, hist.ticks, hist.capacity)
         slots = (hist.head - np.arange(n)) % hist.capacity
@@ -300,12 +300,18 @@ class Predictor:
         rhs = np.stack([(c * y).sum(axis=1) for c in cols], axis=1)
         ok = (cnt >= max(3, n // 2)) & (-span >= 0.3)
         accel = np.zeros(len(rows))
-        if ok.any():
-            det = np.linalg.det(m[ok])
-            good = np.abs(det) > 1e-12
-            sol = np.zeros((int(ok.sum()), 3))
-            sol[good] = np.linalg.solve(m[ok][good], rhs[ok][good][..., None])[..., 0]
-            accel[ok] = 2.0 * sol[:, 2]
+        sel = np.flatnonzero(ok)
+        sel = sel[np.abs(np.linalg.det(m[sel])) > 1e-12]
+        if len(sel):
+            inv = np.linalg.inv(m[sel])
+            sol = np.einsum("hij,hj->hi", inv, rhs[sel])
+            fit = sol[:, 0:1] * cols[0][sel] + sol[:, 1:2] * x[sel] + sol[:, 2:3] * q[sel]
+            rss = (np.where(w[sel], y[sel] - fit, 0.0) ** 2).sum(axis=1)
+            sigma_a = 2.0 * np.sqrt(rss / np.maximum(cnt[sel] - 3, 1) * inv[:, 2, 2])
+            a = 2.0 * sol[:, 2]
+            # Only an acceleration the samples show (beyond twice its standard error) bends
+            # the forecast: position noise would otherwise curve every steady vehicle's path.
+            accel[sel] = np.where(np.abs(a) > 2.0 * sigma_a, a, 0.0)
         return np.clip(accel, -cfg.max_decel, cfg.max_accel)
 
     def predict(

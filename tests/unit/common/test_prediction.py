@@ -2,9 +2,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.paths import PathMap, RoutePath
-from common.prediction import PredictionConfig, Predictor
+from common.prediction import PredictionConfig, Predictor, travel
 from common.reference import associate_reference, build_reference_trees, predict_reference
 from tests.helpers import straight_path
 from twin.synthetic import crossroads
@@ -162,3 +164,67 @@ def test_a_coasting_track_is_not_predicted_by_the_pipeline() -> None:
     for k in range(10, 14):  # detections stop: the track coasts
         tick = pipe.step(k / FPS, np.zeros((0, 2)))
     assert len(tick.tracks) == 1 and len(tick.predictions) == 0
+
+
+def _run_braking(pred: Predictor, route: RoutePath, v0: float, a: float, n_ticks: int):
+    """A vehicle slowing at ``a`` m/s^2 from ``v0`` (stopping where its speed reaches 0)."""
+    out = None
+    for k in range(n_ticks):
+        t = k / FPS
+        tb = min(t, v0 / -a) if a < 0 else t
+        s = 5.0 + v0 * tb + 0.5 * a * tb**2
+        out = pred.predict(t, [3], route.at(s)[None, :])
+    return out, (n_ticks - 1) / FPS
+
+
+def test_a_braking_vehicle_is_forecast_to_stop_where_it_will() -> None:
+    """12 m/s braking at 3 m/s^2, seen for 1 s: it stops 1.5 s later, 24 m - 15.75 m ahead.
+    At constant speed the forecast runs 15 m past the stop line; with the fitted
+    acceleration it stops there."""
+    route = straight_path("r", [0, 0], [300, 0])
+    v0, a, n = 12.0, -3.0, 21
+    truth_stop = route.at(5.0 + v0**2 / (2 * -a))
+    ahead = {}
+    for ticks in (0, 20):
+        cfg = PredictionConfig(horizon_s=3.0, n_future=30, accel_ticks=ticks)
+        p, _ = _run_braking(Predictor(PathMap([route]), cfg), route, v0, a, n)
+        ahead[ticks] = float(np.hypot(*(p.future[0, -1] - truth_stop)))
+    assert ahead[20] < 0.5
+    assert ahead[0] > 10.0
+
+
+def test_acceleration_fit_leaves_a_noisy_constant_speed_alone() -> None:
+    """11 m/s, 5 cm position noise: the fitted acceleration moves the 3 s forecast by well
+    under a metre."""
+    route = straight_path("r", [0, 0], [300, 0])
+    cfg = PredictionConfig(horizon_s=3.0, n_future=30, accel_ticks=20)
+    errs = []
+    for seed in range(5):
+        p, t_now = _run(Predictor(PathMap([route]), cfg), route, 11.0, 30, noise=0.05, seed=seed)
+        truth = route.at(11.0 * (t_now + p.times))
+        errs.append(np.max(np.hypot(*(p.future[0] - truth).T)))
+    assert max(errs) < 1.5
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    v=st.floats(0.0, 30.0),
+    a=st.floats(-9.0, 3.0),
+    accel_s=st.floats(0.1, 3.0),
+)
+def test_travel_never_goes_back_and_stops_or_cruises(v: float, a: float, accel_s: float) -> None:
+    times = np.linspace(0.05, 4.0, 80)
+    d = travel(np.array([v]), np.array([a]), times, accel_s)[0]
+    assert np.all(np.diff(d) >= -1e-9) and d[0] >= -1e-12
+    if a < 0:
+        assert d[-1] <= v**2 / (2 * -a) + 1e-6  # never past the stopping point
+    else:
+        vmax = v + a * accel_s
+        assert d[-1] <= vmax * times[-1] + 1e-6
+        assert d[-1] >= v * times[-1] - 1e-6
+
+
+@pytest.mark.parametrize("ticks", [-1, 2])
+def test_accel_ticks_shorter_than_the_window_is_refused(ticks: int) -> None:
+    with pytest.raises(ValueError, match="accel_ticks"):
+        PredictionConfig(accel_ticks=ticks)
