@@ -35,6 +35,8 @@ __all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor",
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+ENDING_SLACK_M = 2.0  # how far past its path's end a forecast may run and still count
+
 
 @dataclass(frozen=True)
 class PredictionConfig:
@@ -67,6 +69,9 @@ class PredictionConfig:
             vehicle it yields to (measured on the twin: most false alarms).
         max_decel, max_accel: the fitted acceleration is clipped to ``[-max_decel, max_accel]``
             m/s^2; speeding up lasts at most ``horizon_s / 2``.
+        drop_ending: a hypothesis whose path ends within the forecast is dropped when the same
+            vehicle has one that does not (it is on the next zone's path too); False keeps
+            every hypothesis (the paper).
     """
 
     d_path: float = 2.5
@@ -81,6 +86,7 @@ class PredictionConfig:
     accel_ticks: int = 0
     max_decel: float = 8.0
     max_accel: float = 2.0
+    drop_ending: bool = False
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -380,6 +386,31 @@ class Predictor:
         ok = speed >= -cfg.reverse_tol
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
+        if cfg.accel_ticks and len(rows):
+            accel = self._acceleration(t, rows, paths)
+            # The linear slope is the speed at the window's mean time; move it to now.
+            speed = np.maximum(speed - accel * tm[rows, paths], 0.0)
+            s_fut = s_now[:, None] + travel(speed, accel, self._times, cfg.horizon_s / 2)
+        else:
+            s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
+
+        if cfg.drop_ending and len(rows):
+            # A path that ends within the forecast (a zone's exit road) is extrapolated straight
+            # past its end; where the vehicle is also on a path that goes on (the next zone's
+            # approach over the same road), that straight line is no hypothesis: it cut through
+            # the next junction and warned of vehicles never met (measured on the twin).
+            length = np.array([p.length for p in self.path_map.paths])
+            ends = s_fut[:, -1] > length[paths] + ENDING_SLACK_M
+            goes_on = np.bincount(rows, weights=~ends, minlength=len(ids)) > 0
+            keep = ~ends | ~goes_on[rows]
+            rows, paths, s_now, speed, s_fut = (
+                rows[keep],
+                paths[keep],
+                s_now[keep],
+                speed[keep],
+                s_fut[keep],
+            )
+
         weight = np.ones(len(rows))
         if cfg.weight_sigma is not None and len(rows):
             d_ret = hist.dist[:, slots, :][rows, :, paths]  # (H, L)
@@ -390,13 +421,6 @@ class Predictor:
         weight = weight / total[rows]
 
         future = np.empty((len(rows), len(self._times), 2))
-        if cfg.accel_ticks and len(rows):
-            accel = self._acceleration(t, rows, paths)
-            # The linear slope is the speed at the window's mean time; move it to now.
-            speed = np.maximum(speed - accel * tm[rows, paths], 0.0)
-            s_fut = s_now[:, None] + travel(speed, accel, self._times, cfg.horizon_s / 2)
-        else:
-            s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
         for p in np.unique(paths):
             sel = paths == p
             future[sel] = self.path_map.paths[p].at(s_fut[sel])

@@ -368,6 +368,36 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
     assert figures(one) == figures(two)
 
 
+def test_eval_det_cache_gives_the_same_figures_without_the_detector(
+    small_suite: Path, tmp_path: Path
+) -> None:
+    """--det-cache: the first run keeps the detector's messages per scenario, the second reads
+    them back (same figures; keyed by the model's bytes, not its path, so a copy hits); a
+    damaged entry is an error naming the file, not a silent re-detection."""
+    cache = tmp_path / "detcache"
+    args = ["eval", str(small_suite), "--from", "video", "--scenarios", "1", "--json"]
+    first = vtwin(*args, "--det-cache", str(cache), timeout=600)
+    assert first.returncode == 0, first.stderr
+    (entry,) = cache.glob("*.msgpack")
+    model = tmp_path / "copy.onnx"
+    from services.detector import default_model
+
+    model.write_bytes(default_model().read_bytes())  # same bytes: same cache key
+    second = vtwin(*args, "--det-cache", str(cache), "--model", str(model), timeout=600)
+    assert second.returncode == 0, second.stderr
+
+    def figures(res: subprocess.CompletedProcess[str]) -> str:
+        doc = json.loads(res.stdout)
+        drop = {"ms_per_frame", "stage_ms_p50", "stage_ms_p99"}
+        return json.dumps({k: v for k, v in doc.items() if k not in drop}, sort_keys=True)
+
+    assert figures(first) == figures(second)
+    entry.write_bytes(b"\x93not a cache entry")
+    bad = vtwin(*args, "--det-cache", str(cache), timeout=600)
+    assert bad.returncode != 0
+    assert entry.name in bad.stderr and "detection cache" in bad.stderr
+
+
 def test_twin_net_writes_a_netgenerate_network(tmp_path: Path) -> None:
     out = tmp_path / "rand13.net.xml"
     res = vtwin("twin", "net", "--kind", "rand", "--seed", "13", "--out", str(out))
