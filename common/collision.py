@@ -63,12 +63,13 @@ class CollisionConfig:
             paper) whatever ``same_way`` says.
         same_way: what a same-way combination counts for: "brake" (the braking test above),
             "count" (always, as the paper) or "ignore" (never: warnings are for crossing and
-            head-on conflicts; a standing vehicle counts as heading the other's way). Measured on the twin's tuning suite (40 scenarios, video,
-            acceleration-aware forecast, alarm 0.5): "ignore" warned in 60% of safe scenarios
-            with 85% of collisions warned, "brake" in 95% with 90% (the forecast's closing
-            speed in a queue or a roundabout's ring is mostly noise, and at 3 m/s^2 the test
-            also flags the firm braking SUMO's drivers do). Rear-end conflicts are better left
-            to a time-headway rule on the tracks.
+            head-on conflicts; a standing vehicle counts as heading the other's way).
+            Measured on the twin's tuning suite (40 scenarios, video, acceleration-aware
+            forecast, alarm 0.5): with "ignore" 60% of safe scenarios had a warning and 85%
+            of collisions were warned; with "brake" 95% and 90% (the forecast's closing speed
+            in a queue or a roundabout's ring is mostly noise, and at 3 m/s^2 the test also
+            flags the firm braking SUMO's drivers do). Rear-end conflicts are better left to a
+            time-headway rule on the tracks.
     """
 
     d: float = 1.5

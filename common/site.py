@@ -70,7 +70,7 @@ class Thresholds:
     max_missed_s: float = _f(0.5, "how long a track coasts without detections, s", 0, 10)
     min_hits: int = _f(3, "detections before a track is confirmed", 1, 50)
     accel_ticks: int = _f(
-        20, "ticks of history the forecast's acceleration is fitted over (0: constant speed)", 0, 1000
+        20, "ticks of history the forecast's acceleration is fitted over (0: none)", 0, 1000
     )
     drop_ending: bool = _f(
         False, "drop a hypothesis whose path ends within the forecast if another goes on"
