@@ -11,8 +11,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from services.bus import Keys, ZenohOptions, open_session, wait_for_services
-from services.watch import StatusStore
+from benchmarks.live import live_pipeline
 
 __all__ = ["rss_kib", "run"]
 
@@ -32,52 +31,28 @@ def run(
     cache: Path | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    import json
-
-    from benchmarks.pipeline import _suite
-    from common.site import SiteConfig
-    from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
-
     cache = cache or Path.home() / ".cache" / "vtwin"
-    suite = _suite(cache)
-    info = json.loads((suite / "manifest.json").read_text())["scenarios"][0]
-    site_file = suite / "site.yaml"
-    site = SiteConfig.load(site_file)
-    db = cache / "bench-soak.sqlite"
-    for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
-        f.unlink(missing_ok=True)
-    opts = UpOptions(
-        site=site_file, listen=listen, db=db, loop=True, log_dir=cache / "bench-soak-logs"
-    )
-    group = ProcessGroup(child_env(listen), opts.log_dir)
-    store = StatusStore(site.site)
-    pairs = [(c.id, str(suite / info["id"] / f"{c.id}.mp4")) for c in site.cameras]
-    try:
-        start_services(group, opts)
-        with open_session(ZenohOptions("client", (listen,))) as session:
-            session.declare_subscriber(store.keyexpr, store.on_status)
-            wait_for_services(session, Keys(site.site), ("tracker", "collision", "logger"))
-            start_detectors(group, opts, pairs, time.time() + 2.0)
-            time.sleep(2.0 + warmup_s)
-            start = {c.name: rss_kib(c.proc.pid) for c in group.running()}
-            t0 = time.time()
-            with tqdm(total=int(duration_s), unit="s", desc="soak", disable=not progress) as bar:
-                while (left := t0 + duration_s - time.time()) > 0:
-                    time.sleep(min(1.0, left))
-                    bar.n = int(time.time() - t0)
-                    bar.refresh()
-            end = {c.name: rss_kib(c.proc.pid) for c in group.running()}
-            statuses = store.statuses()
-            alive = sorted(c.name for c in group.running())
-    finally:
-        group.stop_all()
+    with live_pipeline("bench-soak", listen, cache, loop=True, lead_s=2.0) as live:
+        group = live.group
+        time.sleep(2.0 + warmup_s)
+        start = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+        t0 = time.time()
+        with tqdm(total=int(duration_s), unit="s", desc="soak", disable=not progress) as bar:
+            while (left := t0 + duration_s - time.time()) > 0:
+                time.sleep(min(1.0, left))
+                bar.n = int(time.time() - t0)
+                bar.refresh()
+        end = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+        statuses = live.store.statuses()
+        alive = sorted(c.name for c in group.running())
+    info = live.info
     growth = {n: round((end[n] - start[n]) / start[n], 4) for n in start if n in end}
     counts = {f"{s.service}/{s.instance}": s.counts for s in statuses}
     trk = next((s for s in statuses if s.service == "tracker"), None)
     col = next((s for s in statuses if s.service == "collision"), None)
     return {
         "duration_s": duration_s,
-        "cameras": len(pairs),
+        "cameras": live.cameras,
         "fps": info["fps"],
         "processes_alive_at_end": alive,
         "rss_kib_start": start,

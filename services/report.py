@@ -200,6 +200,8 @@ def _command(opts: Any) -> str:
         parts += ["--alarm-p", str(opts.alarm_p)]
     if opts.source == "truth":
         parts += ["--noise-px", str(opts.noise_px)]
+    if getattr(opts, "det_cache", None) is not None:
+        parts += ["--det-cache", str(opts.det_cache)]
     return " ".join(parts + ["--out", str(opts.out)])
 
 
@@ -283,6 +285,12 @@ def write_report(
     lines += ["|---|---|---|"]
     for k, v in first["stage_ms_p50"].items():
         lines.append(f"| {k} | {_fmt(v)} | {_fmt(first['stage_ms_p99'][k])} |")
+    if opts.det_cache is not None and opts.source == "video":
+        lines += [
+            "",
+            f"Detection times are those measured when the `--det-cache` entries "
+            f"(`{opts.det_cache}`) were made, not in this run.",
+        ]
     lines += ["", "## Worst cases (headline method)", ""]
     cases = worst_cases(first)
     if "missed" in cases:
