@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="ground-truth boxes with noise, or the detector on rendered video",
     )
     pbuild.add_argument("--traversals", type=int, default=5, help="drives per route")
+    pbuild.add_argument(
+        "--model", type=Path, default=None, help="--from video: ONNX detector (default: ours)"
+    )
+    pbuild.add_argument(
+        "--every", type=int, default=2, help="--from video: detect every n-th frame"
+    )
     pbuild.add_argument("--noise-px", type=float, default=2.0, help="box noise (truth), pixels")
     pbuild.add_argument("--seed", type=int, default=0, help="random seed")
 
@@ -559,6 +565,8 @@ def _run(args: argparse.Namespace) -> int:
                 traversals=args.traversals,
                 noise_px=args.noise_px,
                 seed=args.seed,
+                model=args.model,
+                every=args.every,
             )
         )
         print(f"wrote {len(pmap)} paths to {args.out}")

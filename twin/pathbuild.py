@@ -7,6 +7,11 @@ video``: the detector, once it exists), projected to the ground with the camera'
 same way the tracker projects detections; boxes of one frame from several cameras are averaged.
 The time-ordered ground points of each drive are one traversal for
 :func:`common.paths.build_path`.
+
+``--from video`` renders every camera's frames of each drive (a different lighting per
+traversal) and runs the detector on them; the fused ground points of each frame are matched to
+the driven vehicles (Hungarian, within 3 m of where each is, as a person labelling the drives
+would), so the positions are the detector's and only the route label comes from the drive.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -41,12 +47,16 @@ class PathBuildOptions:
     fps: float = 20.0
     seed: int = 0
     progress: bool = True
+    model: Path | None = None  # --from video: the ONNX detector (default: ours)
+    every: int = 2  # --from video: detect every n-th frame (10 Hz at 20 fps)
 
     def __post_init__(self) -> None:
         if self.source not in ("truth", "video"):
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
         if self.traversals < 1:
             raise ValueError(f"traversals must be >= 1, got {self.traversals!r}")
+        if self.every < 1:
+            raise ValueError(f"every must be >= 1, got {self.every!r}")
 
 
 _BODY = [(0.0, 1.0, 1.0, 0.0, 1.0)]
@@ -87,16 +97,97 @@ def observe_boxes(
     return np.concatenate([clo, chi], axis=1), frac
 
 
+MATCH_M = 3.0  # --from video: a fused point further than this from every driven car is not one
+
+
+class _VideoObserver:
+    """--from video: renders each camera's frames, detects and fuses them, labels the points."""
+
+    def __init__(self, site: SiteConfig, world: Any, scene: Any, opts: PathBuildOptions) -> None:
+        from common.detection import Detector, DetectorConfig
+        from common.pipeline import camera_views
+        from services.detector import default_model
+
+        model = opts.model or default_model()
+        if not model.is_file():
+            raise ValueError(f"model file {model} does not exist")
+        self.detector = Detector(model, DetectorConfig())
+        self.views = camera_views(site)
+        self.site, self.world, self.scene = site, world, scene
+        self.every = opts.every
+
+    def traversals(
+        self, k: int, t: np.ndarray, poses: list[np.ndarray], rows: list[list[tuple[Any, ...]]]
+    ) -> list[list[np.ndarray]]:
+        """Per driven car ``j``: its detected ground points, one per frame it was matched.
+
+        ``poses[f]`` ``(V, 2)`` where each car is at frame ``f``; ``rows[f]`` the renderer's
+        rows of that frame (car ``j`` has index ``j``)."""
+        from common.evaluation import assign_frame
+        from common.fusion import ground_observations
+        from twin.render import LIGHTINGS, CameraRenderer
+
+        lighting = sorted(LIGHTINGS)[k % len(LIGHTINGS)]
+        cams = self.world.layout.cameras
+        renderers = [
+            CameraRenderer(c.model, self.scene, LIGHTINGS[lighting], seed=1000 * ci + k)
+            for ci, c in enumerate(cams)
+        ]
+        out: list[list[np.ndarray]] = [[] for _ in range(len(poses[0]) if poses else 0)]
+        thr = self.site.thresholds
+        for f in range(0, len(t), self.every):
+            boxes = []
+            for r in renderers:
+                seen = r.render(rows[f], draw=False).boxes
+                if not len(seen):
+                    boxes.append(np.zeros((0, 4)))
+                    continue
+                d = self.detector(np.asarray(r.render(rows[f]).image, dtype=np.uint8))
+                boxes.append(np.asarray(d.boxes, dtype=np.float64))
+            pts, _ = ground_observations(
+                self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
+            )
+            here = np.flatnonzero(~np.isnan(poses[f][:, 0]))
+            ri, ci = assign_frame(poses[f][here], pts, MATCH_M)
+            for a, b in zip(ri, ci, strict=True):
+                out[int(here[a])].append(pts[b])
+        return out
+
+
+def _drives(
+    sim: Any, man: Any, offsets: np.ndarray
+) -> tuple[np.ndarray, list[np.ndarray], list[list[tuple[Any, ...]]]]:
+    """Frame times, each driven car's position per frame (NaN where not driving; car ``j``
+    drove manoeuvre ``j``, moved ``offsets[j]`` sideways) and the renderer's rows per frame."""
+    car = TYPE_BY_ID["car"]
+    index = {f"p{j}": j for j in range(len(man))}
+    t = np.asarray(sim.times, dtype=np.float64)
+    poses, rows = [], []
+    for st in sim.states:
+        xy = np.full((len(man), 2), np.nan)
+        frame = []
+        for row in st:
+            j = index.get(sim.vids[int(row[0])])
+            if j is None:
+                continue
+            h = float(row[3])
+            p = row[1:3] + offsets[j] * np.array([-np.sin(h), np.cos(h)])
+            xy[j] = p
+            colour = (60 + 37 * j % 180, 90 + 53 * j % 150, 200 - 29 * j % 160)
+            frame.append(
+                (j, "car", colour, float(p[0]), float(p[1]), h, car.length, car.width, car.height)
+            )
+        poses.append(xy)
+        rows.append(frame)
+    return t, poses, rows
+
+
 def build_paths(opts: PathBuildOptions) -> PathMap:
     """Drive, observe and fuse every manoeuvre; writes and returns the path map."""
-    if opts.source == "video":
-        raise NotImplementedError(
-            "paths from detector output on rendered traversals is not implemented yet; "
-            "use --from truth"
-        )
     site = SiteConfig.load(opts.site)
     suite = opts.site.parent
-    world, _ = load_world(suite)
+    world, scene = load_world(suite)
+    video = _VideoObserver(site, world, scene, opts) if opts.source == "video" else None
     rng = np.random.default_rng(opts.seed)
     man = world.layout.manoeuvres
     cams = world.layout.cameras
@@ -126,6 +217,11 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
         sim = run_sumo(
             world.net, specs, longest + 3.0, opts.fps, seed=opts.seed + k, collisions=False
         )
+        if video is not None:
+            for j, pts in enumerate(video.traversals(k, *_drives(sim, man, offsets))):
+                if len(pts) >= 2:
+                    runs[man[j].id].append(np.array(pts))
+            continue
         for j, m in enumerate(man):
             vid = f"p{j}"
             if vid not in sim.vids:

@@ -178,31 +178,6 @@ def test_preview_and_paths_build_from_the_command_line(small_suite: Path) -> Non
     assert np.median(dev) < 0.5  # observed through cameras, projected, fused (Alg. 1)
 
 
-def test_paths_from_video_says_what_is_missing(small_suite: Path) -> None:
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "paths",
-            "build",
-            "--site",
-            str(small_suite / "site.yaml"),
-            "--out",
-            "/dev/null",
-            "--from",
-            "video",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
-    assert res.returncode != 0
-    assert "detector" in res.stderr
-
-
-@pytest.mark.parametrize("kind", ["grid", "spider"])
 def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_path: Path) -> None:
     net = netgenerate(kind, tmp_path / f"{kind}.net.xml")
     out = tmp_path / "suite"
@@ -396,6 +371,39 @@ def test_eval_det_cache_gives_the_same_figures_without_the_detector(
     bad = vtwin(*args, "--det-cache", str(cache), timeout=600)
     assert bad.returncode != 0
     assert entry.name in bad.stderr and "detection cache" in bad.stderr
+
+
+def test_paths_from_video_follow_the_paths_from_truth(small_suite: Path, tmp_path: Path) -> None:
+    """Alg. 1 through the cameras: one rendered drive per route, the committed detector on
+    every other frame, fused ground points labelled by the drive. Every route the truth
+    build has comes out, nearly all within a metre of it. At 1280x720 the lengths agree within 3% and the
+    median deviation is 0.1-0.6 m; at this suite's 640x360 far vehicles are under the 14 px
+    the fusion keeps, so the video paths cover the near part of each route only."""
+    truth_file, video_file = tmp_path / "truth.json", tmp_path / "video.json"
+    site = str(small_suite / "site.yaml")
+    common = ["paths", "build", "--site", site, "--traversals", "1"]
+    res = vtwin(*common, "--out", str(truth_file), timeout=600)
+    assert res.returncode == 0, res.stderr
+    res = vtwin(*common, "--out", str(video_file), "--from", "video", timeout=900)
+    assert res.returncode == 0, res.stderr
+    truth = {p.id: p for p in PathMap.load(truth_file).paths}
+    video = PathMap.load(video_file)
+    assert sorted(p.id for p in video.paths) == sorted(truth)
+    medians = {}
+    for p in video.paths:
+        d, _ = cKDTree(truth[p.id].points).query(p.points)
+        medians[p.id] = float(np.median(d))
+        covered, _ = cKDTree(p.points).query(truth[p.id].points)
+        assert np.mean(covered < 1.5) > 0.2, p.id
+    # One drive per route: where the detector lost a car on a curve (here one route of 31)
+    # the fused path bridges the gap and runs a few metres wide of the lane there.
+    assert np.median(list(medians.values())) < 0.5
+    assert np.mean([m < 1.0 for m in medians.values()]) >= 0.9, medians
+    missing = tmp_path / "none.onnx"
+    bad = vtwin(*common, "--out", str(tmp_path / "x.json"), "--from", "video", "--model",
+                str(missing), timeout=300)  # fmt: skip
+    assert bad.returncode == 1 and str(missing) in bad.stderr
+    assert not (tmp_path / "x.json").exists()
 
 
 def test_twin_net_writes_a_netgenerate_network(tmp_path: Path) -> None:
