@@ -376,9 +376,9 @@ def test_eval_det_cache_gives_the_same_figures_without_the_detector(
 def test_paths_from_video_follow_the_paths_from_truth(small_suite: Path, tmp_path: Path) -> None:
     """Alg. 1 through the cameras: one rendered drive per route, the committed detector on
     every other frame, fused ground points labelled by the drive. Every route the truth
-    build has comes out, nearly all within a metre of it. At 1280x720 the lengths agree within 3% and the
-    median deviation is 0.1-0.6 m; at this suite's 640x360 far vehicles are under the 14 px
-    the fusion keeps, so the video paths cover the near part of each route only."""
+    build has comes out, nearly all within a metre of it. At 1280x720 the lengths agree
+    within 3% and the median deviation is 0.1-0.6 m; at this suite's 640x360 far vehicles are
+    under the 14 px the fusion keeps, so the video paths cover the near part of each route."""
     truth_file, video_file = tmp_path / "truth.json", tmp_path / "video.json"
     site = str(small_suite / "site.yaml")
     common = ["paths", "build", "--site", site, "--traversals", "1"]
