@@ -178,6 +178,7 @@ def test_preview_and_paths_build_from_the_command_line(small_suite: Path) -> Non
     assert np.median(dev) < 0.5  # observed through cameras, projected, fused (Alg. 1)
 
 
+@pytest.mark.parametrize("kind", ["grid", "spider"])
 def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_path: Path) -> None:
     net = netgenerate(kind, tmp_path / f"{kind}.net.xml")
     out = tmp_path / "suite"
