@@ -205,11 +205,11 @@ def _avoidable_by_braking(
     u = u1 + u2
     u /= np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-9)[:, None]
     ahead = np.einsum("ij,ij->i", pred.future[h2, 0] - pred.future[h1, 0], u)  # >0: 2 leads
+    if decel is None:  # same_way="ignore": every same-way combination is left to the driver
+        return np.asarray(same_way, dtype=bool)
     v1, v2 = pred.speed[h1], pred.speed[h2]
     closing = np.where(ahead > 0, v1 - v2, v2 - v1)
     gap = np.maximum(np.abs(ahead) - FOLLOW_LENGTH_M, 0.5)
-    if decel is None:  # same_way="ignore": every same-way combination is left to the driver
-        return np.asarray(same_way, dtype=bool)
     drac = np.maximum(closing, 0.0) ** 2 / (2 * gap)
     return np.asarray(same_way & (drac <= decel), dtype=bool)
 

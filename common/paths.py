@@ -136,7 +136,8 @@ class PathMap:
     def _arc_between_points(self, k: int, i: IntArray, c: FloatArray) -> FloatArray:
         """Arc length of ``c`` projected on path ``k`` next to its nearest point ``i``: the
         point's own arc length moved along the local direction, up to the neighbouring points
-        (a path point every metre would otherwise quantise speeds and accelerations)."""
+        (the nearest point's alone steps by the path's spacing, which quantised speeds and
+        accelerations)."""
         path = self.paths[k]
         n = len(path.points)
         lo, hi = np.maximum(i - 1, 0), np.minimum(i + 1, n - 1)

@@ -17,7 +17,9 @@ Every tick, each live track's position is associated with the paths within ``d_p
 Intended differences from :func:`common.reference.predict_reference`: m/s and seconds instead of
 index steps per history step; a hypothesis on which the vehicle moves backwards faster than
 ``reverse_tol`` m/s is dropped (it is the opposite lane of a two-way road; vehicles here do not
-reverse), and small negative speeds are clamped to 0.
+reverse), and small negative speeds are clamped to 0; with ``accel_ticks`` the forecast also
+follows the acceleration the longer history shows (:func:`travel`), where the paper keeps the
+speed constant.
 """
 
 from __future__ import annotations
@@ -34,8 +36,6 @@ __all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor",
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-
-ENDING_SLACK_M = 2.0  # how far past its path's end a forecast may run and still count
 
 
 @dataclass(frozen=True)
@@ -65,13 +65,11 @@ class PredictionConfig:
             acceleration along its path is fitted (least squares, arc length quadratic in
             time); the forecast then brakes or speeds up at that rate, a braking vehicle
             stopping where its speed reaches 0. 0 forecasts at constant speed (the paper). A
-            driver slowing to yield is the common case a constant-speed forecast sends into the
-            vehicle it yields to (measured on the twin: most false alarms).
+            constant-speed forecast sends a driver slowing to yield into the vehicle it yields
+            to; on the twin's tuning suite this took the safe scenarios with a false warning
+            from 75% to 60% at the same detection rate.
         max_decel, max_accel: the fitted acceleration is clipped to ``[-max_decel, max_accel]``
             m/s^2; speeding up lasts at most ``horizon_s / 2``.
-        drop_ending: a hypothesis whose path ends within the forecast is dropped when the same
-            vehicle has one that does not (it is on the next zone's path too); False keeps
-            every hypothesis (the paper).
     """
 
     d_path: float = 2.5
@@ -86,7 +84,6 @@ class PredictionConfig:
     accel_ticks: int = 0
     max_decel: float = 8.0
     max_accel: float = 2.0
-    drop_ending: bool = False
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -291,7 +288,7 @@ class Predictor:
         w = ~np.isnan(s)
         cnt = w.sum(axis=1)
         span = np.where(w, tt, np.inf).min(axis=1)
-        # Centred, scaled design for a well-conditioned 3x3 normal system per hypothesis.
+        # Times centred per hypothesis: a well-conditioned 3x3 normal system each.
         tm = np.where(w, tt, 0).sum(axis=1) / np.maximum(cnt, 1)
         x = np.where(w, tt - tm[:, None], 0.0)
         y = np.where(w, s, 0.0)
@@ -393,23 +390,6 @@ class Predictor:
             s_fut = s_now[:, None] + travel(speed, accel, self._times, cfg.horizon_s / 2)
         else:
             s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
-
-        if cfg.drop_ending and len(rows):
-            # A path that ends within the forecast (a zone's exit road) is extrapolated straight
-            # past its end; where the vehicle is also on a path that goes on (the next zone's
-            # approach over the same road), that straight line is no hypothesis: it cut through
-            # the next junction and warned of vehicles never met (measured on the twin).
-            length = np.array([p.length for p in self.path_map.paths])
-            ends = s_fut[:, -1] > length[paths] + ENDING_SLACK_M
-            goes_on = np.bincount(rows, weights=~ends, minlength=len(ids)) > 0
-            keep = ~ends | ~goes_on[rows]
-            rows, paths, s_now, speed, s_fut = (
-                rows[keep],
-                paths[keep],
-                s_now[keep],
-                speed[keep],
-                s_fut[keep],
-            )
 
         weight = np.ones(len(rows))
         if cfg.weight_sigma is not None and len(rows):

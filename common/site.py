@@ -72,9 +72,6 @@ class Thresholds:
     accel_ticks: int = _f(
         20, "ticks of history the forecast's acceleration is fitted over (0: none)", 0, 1000
     )
-    drop_ending: bool = _f(
-        False, "drop a hypothesis whose path ends within the forecast if another goes on"
-    )
     ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
     min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
 
@@ -93,7 +90,6 @@ class Thresholds:
             horizon_s=self.horizon_s,
             n_future=self.n_future,
             accel_ticks=self.accel_ticks,
-            drop_ending=self.drop_ending,
         )
 
     def collision(self) -> CollisionConfig:
@@ -291,10 +287,6 @@ def _value(tp: Any, v: Any, where: str, key: str, meta: Mapping[str, Any]) -> An
             raise _err(where, key, f"must be a list, got {type(v).__name__}")
         (inner,) = get_args(tp)
         return [_value(inner, x, where, f"{key}[{k}]", {}) for k, x in enumerate(v)]
-    if tp is bool:
-        if not isinstance(v, bool):
-            raise _err(where, key, f"must be true or false, got {v!r}")
-        return v
     if tp is str:
         if not isinstance(v, str | int) or isinstance(v, bool):
             raise _err(where, key, f"must be a string, got {type(v).__name__}")

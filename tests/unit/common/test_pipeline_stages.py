@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from common.collision import CollisionConfig, assess_collisions
@@ -61,3 +63,21 @@ def test_a_risk_is_published_while_it_lasts_and_cleared_once() -> None:
     cleared, _ = stage.step(empty)
     assert [(m.ids, m.p) for m in cleared] == [((1, 2), 0.0)]
     assert stage.step(empty)[0] == []
+
+
+def test_the_braking_test_gets_the_speeds_through_the_wire() -> None:
+    """Regression: the tracks message carries future points only and the decoded hypotheses
+    had speed 0, so the braking test saw no closing speed and passed every follower. A car
+    8 m behind another closing at 12 m/s cannot brake in time: a risk on both sides."""
+    t = 3.0 * np.arange(1, 31) / 30
+    pred = predictions(
+        {1: {"lane": line([0, 0], [14, 0], t)}, 2: {"lane": line([8, 0], [2, 0], t)}}, t
+    )
+    pred = dataclasses.replace(pred, speed=np.array([14.0, 2.0]))
+    got = predictions_from_tracks(
+        decode_tracks(encode(tracks_message(0, _tick(pred), [(), ()], 3.0)))
+    )
+    np.testing.assert_allclose(got.speed, [14.0, 2.0], atol=1e-6)
+    cfg = CollisionConfig(same_way="brake")
+    assert [r.ids for r in assess_collisions(got, cfg)] == [(1, 2)]
+    assert assess_collisions(got, cfg) == assess_collisions(pred, cfg)

@@ -62,7 +62,6 @@ def _bad(doc: dict, tmp_path: Path) -> str:
         (lambda d: d["thresholds"].update(alarm_p=1.5), "thresholds.alarm_p", "must be <= 1"),
         (lambda d: d["thresholds"].update(n_future=2.5), "thresholds.n_future", "integer"),
         (lambda d: d["thresholds"].update(dt="fast"), "thresholds.dt", "number"),
-        (lambda d: d["thresholds"].update(drop_ending=1), "thresholds.drop_ending", "true or"),
         (
             lambda d: d["cameras"][0].update(homography=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
             "cameras[0].homography",
