@@ -380,12 +380,26 @@ def _build_track(tr: Any, where: str) -> TrackMessage:
 
 def _build_tracks(d: Mapping[str, Any]) -> TracksMessage:
     tracks = _list(_get(d, "tracks", ""), "tracks", MAX_TRACKS)
-    return TracksMessage(
+    msg = TracksMessage(
         seq=_int(_get(d, "seq", ""), "seq"),
         t=_num(_get(d, "t", ""), "t", 0.0),
         horizon_s=_num(_get(d, "horizon_s", ""), "horizon_s", 0.0, 3600.0),
         tracks=tuple(_build_track(tr, f"tracks[{k}]") for k, tr in enumerate(tracks)),
     )
+    # Futures are evenly spaced over horizon_s: one point count for the whole message.
+    n = None
+    for k, tr in enumerate(msg.tracks):
+        for j, h in enumerate(tr.hyps):
+            where = f"tracks[{k}].hyps[{j}].future"
+            if len(h.future) < 1:
+                raise MessageError(where, "must have at least 1 point")
+            if n is None:
+                n = len(h.future)
+            elif len(h.future) != n:
+                raise MessageError(
+                    where, f"has {len(h.future)} points, the message's first hypothesis {n}"
+                )
+    return msg
 
 
 def _build_collision(d: Mapping[str, Any]) -> CollisionMessage:

@@ -141,6 +141,20 @@ def test_malformed_track_names_the_nested_field() -> None:
     assert err.value.field == "tracks[0].hyps[0].future[1][0]"
 
 
+def test_hypotheses_of_one_tracks_message_share_their_point_count() -> None:
+    """Futures are evenly spaced over horizon_s: a hypothesis with another number of points
+    (or none) cannot be placed in time, so the message is rejected naming it."""
+    d = TRK.to_wire()
+    hyp = d["tracks"][0]["hyps"][0]
+    d["tracks"][0]["hyps"].append({**hyp, "future": hyp["future"][:1]})
+    with pytest.raises(MessageError) as err:
+        decode_tracks(msgpack.packb(d))
+    assert err.value.field == "tracks[0].hyps[1].future" and "1 points" in str(err.value)
+    hyp["future"] = []
+    with pytest.raises(MessageError, match="at least 1 point"):
+        decode_tracks(msgpack.packb(d))
+
+
 json_like = st.recursive(
     st.none()
     | st.booleans()
