@@ -108,21 +108,15 @@ class _VideoObserver:
         from common.pipeline import camera_views
         from services.detector import default_model
 
-        model = opts.model or default_model()
-        if not model.is_file():
-            raise ValueError(f"model file {model} does not exist")
-        self.detector = Detector(model, DetectorConfig())
+        # A missing or unusable model: DetectorError (a ValueError) naming the file.
+        self.detector = Detector(opts.model or default_model(), DetectorConfig())
         self.views = camera_views(site)
         self.site, self.world, self.scene = site, world, scene
         self.every = opts.every
 
-    def traversals(
-        self, k: int, t: np.ndarray, poses: list[np.ndarray], rows: list[list[tuple[Any, ...]]]
-    ) -> list[list[np.ndarray]]:
-        """Per driven car ``j``: its detected ground points, one per frame it was matched.
-
-        ``poses[f]`` ``(V, 2)`` where each car is at frame ``f``; ``rows[f]`` the renderer's
-        rows of that frame (car ``j`` has index ``j``)."""
+    def traversals(self, k: int, poses: np.ndarray) -> list[list[np.ndarray]]:
+        """Per driven car ``j``: its detected ground points, one per frame it was matched, for
+        traversal ``k`` with ``poses`` as :func:`_drives` gives them."""
         from common.evaluation import assign_frame
         from common.fusion import ground_observations
         from twin.render import LIGHTINGS, CameraRenderer
@@ -133,53 +127,51 @@ class _VideoObserver:
             CameraRenderer(c.model, self.scene, LIGHTINGS[lighting], seed=1000 * ci + k)
             for ci, c in enumerate(cams)
         ]
-        out: list[list[np.ndarray]] = [[] for _ in range(len(poses[0]) if poses else 0)]
+        car = TYPE_BY_ID["car"]
+        out: list[list[np.ndarray]] = [[] for _ in range(poses.shape[1])]
         thr = self.site.thresholds
-        for f in range(0, len(t), self.every):
+        for f in range(0, len(poses), self.every):
+            here = np.flatnonzero(~np.isnan(poses[f, :, 0]))
+            rows = [
+                (int(j), "car", _colour(int(j)), float(x), float(y), float(h), car.length,
+                 car.width, car.height)
+                for j, (x, y, h) in zip(here, poses[f, here], strict=True)
+            ]  # fmt: skip
             boxes = []
             for r in renderers:
-                seen = r.render(rows[f], draw=False).boxes
+                seen = r.render(rows, draw=False).boxes
                 if not len(seen):
                     boxes.append(np.zeros((0, 4)))
                     continue
-                d = self.detector(np.asarray(r.render(rows[f]).image, dtype=np.uint8))
+                d = self.detector(np.asarray(r.render(rows).image, dtype=np.uint8))
                 boxes.append(np.asarray(d.boxes, dtype=np.float64))
             pts, _ = ground_observations(
                 self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
             )
-            here = np.flatnonzero(~np.isnan(poses[f][:, 0]))
-            ri, ci = assign_frame(poses[f][here], pts, MATCH_M)
+            ri, ci = assign_frame(poses[f, here, :2], pts, MATCH_M)
             for a, b in zip(ri, ci, strict=True):
                 out[int(here[a])].append(pts[b])
         return out
 
 
-def _drives(
-    sim: Any, man: Any, offsets: np.ndarray
-) -> tuple[np.ndarray, list[np.ndarray], list[list[tuple[Any, ...]]]]:
-    """Frame times, each driven car's position per frame (NaN where not driving; car ``j``
-    drove manoeuvre ``j``, moved ``offsets[j]`` sideways) and the renderer's rows per frame."""
-    car = TYPE_BY_ID["car"]
-    index = {f"p{j}": j for j in range(len(man))}
-    t = np.asarray(sim.times, dtype=np.float64)
-    poses, rows = [], []
-    for st in sim.states:
-        xy = np.full((len(man), 2), np.nan)
-        frame = []
+def _colour(j: int) -> tuple[int, int, int]:
+    """Car ``j``'s body colour (BGR), fixed per manoeuvre."""
+    return (60 + 37 * j % 180, 90 + 53 * j % 150, 200 - 29 * j % 160)
+
+
+def _drives(sim: Any, n_cars: int, offsets: np.ndarray) -> np.ndarray:
+    """``(F, n_cars, 3)``: per frame, each driven car's ``x, y`` (car ``j`` drove manoeuvre
+    ``j`` as ``p{j}``, moved ``offsets[j]`` to its left) and heading; NaN where not driving."""
+    index = {f"p{j}": j for j in range(n_cars)}
+    poses = np.full((len(sim.states), n_cars, 3), np.nan)
+    for f, st in enumerate(sim.states):
         for row in st:
             j = index.get(sim.vids[int(row[0])])
-            if j is None:
-                continue
-            h = float(row[3])
-            p = row[1:3] + offsets[j] * np.array([-np.sin(h), np.cos(h)])
-            xy[j] = p
-            colour = (60 + 37 * j % 180, 90 + 53 * j % 150, 200 - 29 * j % 160)
-            frame.append(
-                (j, "car", colour, float(p[0]), float(p[1]), h, car.length, car.width, car.height)
-            )
-        poses.append(xy)
-        rows.append(frame)
-    return t, poses, rows
+            if j is not None:
+                h = float(row[3])
+                poses[f, j, :2] = row[1:3] + offsets[j] * np.array([-np.sin(h), np.cos(h)])
+                poses[f, j, 2] = h
+    return poses
 
 
 def build_paths(opts: PathBuildOptions) -> PathMap:
@@ -217,32 +209,22 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
         sim = run_sumo(
             world.net, specs, longest + 3.0, opts.fps, seed=opts.seed + k, collisions=False
         )
+        poses = _drives(sim, len(man), offsets)
         if video is not None:
-            for j, pts in enumerate(video.traversals(k, *_drives(sim, man, offsets))):
+            for j, pts in enumerate(video.traversals(k, poses)):
                 if len(pts) >= 2:
                     runs[man[j].id].append(np.array(pts))
             continue
         for j, m in enumerate(man):
-            vid = f"p{j}"
-            if vid not in sim.vids:
+            driving = ~np.isnan(poses[:, j, 0])
+            if driving.sum() < 2:
                 continue
-            vi = sim.vids.index(vid)
-            rows = [
-                (t, st[st[:, 0] == vi][0])
-                for t, st in zip(sim.times, sim.states, strict=True)
-                if np.any(st[:, 0] == vi)
-            ]
-            if len(rows) < 2:
-                continue
-            t = np.array([r[0] for r in rows])
-            pose = np.array([r[1] for r in rows])
-            normal = np.stack([-np.sin(pose[:, 3]), np.cos(pose[:, 3])], axis=1)
-            xy = pose[:, 1:3] + offsets[j] * normal
-            obs = np.full((len(t), 2), np.nan)
-            count = np.zeros(len(t))
+            xy, heading = poses[driving, j, :2], poses[driving, j, 2]
+            obs = np.full((len(xy), 2), np.nan)
+            count = np.zeros(len(xy))
             for cam in cams:
                 boxes, frac = observe_boxes(
-                    cam.model, xy, pose[:, 3], car.length, car.width, car.height
+                    cam.model, xy, heading, car.length, car.width, car.height
                 )
                 # The same boxes the runtime fusion keeps (common.fusion.ground_observations).
                 seen = (
