@@ -7,6 +7,7 @@ numbers taken side by side. A *tick* is association + prediction + collision for
 
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Callable
 from typing import Any
@@ -14,17 +15,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common.collision import CollisionConfig, assess_collisions
-from common.paths import PathMap, RoutePath
-from common.prediction import PredictionConfig, Predictor
-from common.reference import (
+from vtwin.benchmarks import add_json_argument, print_result
+from vtwin.common.collision import CollisionConfig, assess_collisions
+from vtwin.common.paths import PathMap, RoutePath
+from vtwin.common.prediction import PredictionConfig, Predictor
+from vtwin.common.reference import (
     associate_linear,
     associate_reference,
     build_reference_trees,
     collision_reference,
     predict_reference,
 )
-from twin.synthetic import crossroads
+from vtwin.twin.synthetic import crossroads
 
 FloatArray = NDArray[np.float64]
 
@@ -177,7 +179,7 @@ def reference_tick_ms(n_vehicles: int, ticks: int = 5, seed: int = 0) -> float:
     return float(np.median(times)) * 1e3
 
 
-def run(quick: bool = False) -> dict[str, Any]:
+def measure(quick: bool = False) -> dict[str, Any]:
     """All core figures as one JSON-ready dict."""
     kd = kdtree_vs_linear(repeat=3 if quick else 7)
     ticks = {str(n): tick_ms(n, ticks=5 if quick else 30) for n in (10, 50, 200)}
@@ -190,3 +192,18 @@ def run(quick: bool = False) -> dict[str, Any]:
         "kdtree": kd,
         "quick": quick,
     }
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "core",
+        help="K-D tree vs linear search; tick cost at 10/50/200 vehicles vs the paper's algorithms",
+    )
+    add_json_argument(p)
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    print_result(measure(quick=args.quick), args.json)
+    return 0

@@ -5,6 +5,7 @@ mAP@0.5 on held-out renders."""
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -12,9 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from common.detection import Detector, DetectorConfig
+from vtwin.benchmarks import add_json_argument, print_result
+from vtwin.common.detection import Detector, DetectorConfig
 
-__all__ = ["run"]
+__all__ = ["add_parser", "measure", "run"]
 
 
 def _fps(det: Detector, frames: list[np.ndarray], n: int) -> tuple[float, float]:
@@ -32,12 +34,15 @@ def _fps(det: Detector, frames: list[np.ndarray], n: int) -> tuple[float, float]
     return 1.0 / full, 1000.0 * infer
 
 
-def run(model: Path, frames: int = 100, quick: bool = False) -> dict[str, Any]:
+FRAMES = 100
+
+
+def measure(model: Path, frames: int = FRAMES, quick: bool = False) -> dict[str, Any]:
     import dataclasses
 
-    from benchmarks.yolo11n import build_yolo11n
-    from training.dataset import HELD_OUT, build_dataset
-    from training.heldout import score_detector
+    from vtwin.benchmarks.yolo11n import build_yolo11n
+    from vtwin.training.dataset import HELD_OUT, build_dataset
+    from vtwin.training.heldout import score_detector
 
     cfg = DetectorConfig(threads=1)
     ours = Detector(model, cfg)
@@ -75,3 +80,25 @@ def run(model: Path, frames: int = 100, quick: bool = False) -> dict[str, Any]:
         "held_out_images": scores["images"],
         "held_out_truths": scores["truths"],
     }
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "detector",
+        help="our detector vs a YOLO11n-shaped network on one onnxruntime thread; held-out mAP",
+    )
+    add_json_argument(p)
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: ours)")
+    p.add_argument("--frames", type=int, default=FRAMES, help="frames to time per model")
+    p.add_argument(
+        "--quick", action="store_true", help="a small held-out set and fewer frames (for tests)"
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtwin.models import default_model
+
+    model = args.model or default_model()
+    print_result(measure(model, frames=args.frames, quick=args.quick), args.json)
+    return 0

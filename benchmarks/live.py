@@ -13,17 +13,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.site import SiteConfig
-from services.bus import Keys, ZenohOptions, open_session, wait_for_services
-from services.watch import StatusStore
+from vtwin.common.site import SiteConfig
+from vtwin.services.bus import Keys, ZenohOptions, open_session, wait_for_services
+from vtwin.services.watch import StatusStore
 
 __all__ = ["LivePipeline", "bench_suite", "live_pipeline"]
 
 
 def bench_suite(cache: Path) -> Path:
     """The one-scenario, 12 s collision suite the live benchmarks replay (made once)."""
-    from services.evaluate import EvalOptions, load_paths
-    from twin.suite import SuiteOptions, generate_suite
+    from vtwin.twin.pathbuild import suite_paths
+    from vtwin.twin.suite import SuiteOptions, generate_suite
 
     out = cache / "bench-pipeline-suite"
     if not (out / "manifest.json").is_file():
@@ -31,7 +31,7 @@ def bench_suite(cache: Path) -> Path:
             SuiteOptions(out=out, scenarios=1, seed=7, duration=12.0, fps=20.0,
                          collision_share=1.0, progress=False)
         )  # fmt: skip
-    load_paths(EvalOptions(suite=out, progress=False))
+    suite_paths(out, progress=False)
     return out
 
 
@@ -52,7 +52,13 @@ def live_pipeline(
 ) -> Iterator[LivePipeline]:
     """Start everything (database and logs under ``cache`` named ``name``), the detectors
     starting their replay ``lead_s`` seconds from now; stop every process on exit."""
-    from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+    from vtwin.services.up import (
+        ProcessGroup,
+        UpOptions,
+        child_env,
+        start_detectors,
+        start_services,
+    )
 
     suite = bench_suite(cache)
     info = json.loads((suite / "manifest.json").read_text())["scenarios"][0]

@@ -6,16 +6,21 @@ late for the tracker."""
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.live import live_pipeline
+from vtwin.benchmarks import add_json_argument, print_result
+from vtwin.benchmarks.live import live_pipeline
 
-__all__ = ["run"]
+__all__ = ["add_parser", "measure", "run"]
 
 
-def run(listen: str = "tcp/127.0.0.1:7460", cache: Path | None = None) -> dict[str, Any]:
+LISTEN = "tcp/127.0.0.1:7460"  # its own router, away from a running `vtwin up`
+
+
+def measure(listen: str = LISTEN, cache: Path | None = None) -> dict[str, Any]:
     cache = cache or Path.home() / ".cache" / "vtwin"
     with live_pipeline("bench-pipeline", listen, cache, lead_s=4.0) as live:
         while live.group.running("detector"):
@@ -46,3 +51,18 @@ def run(listen: str = "tcp/127.0.0.1:7460", cache: Path | None = None) -> dict[s
         "latency_ticks": col.counts.get("latency_n", 0),
         "collision_messages": col.counts.get("published", 0),
     }
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "pipeline",
+        help="a 4-camera scenario at 20 fps in real time through the distributed pipeline",
+    )
+    add_json_argument(p)
+    p.add_argument("--listen", default=LISTEN, help="the bench's router")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    print_result(measure(args.listen), args.json)
+    return 0

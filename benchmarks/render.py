@@ -7,6 +7,7 @@ separately (mp4v), as it is the codec's cost, not the renderer's.
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -15,15 +16,24 @@ from typing import Any
 import cv2
 import numpy as np
 
-from twin.layout import TwinLayout, default_zones, manoeuvres, place_cameras
-from twin.network import Network, build_default_network
-from twin.render import LIGHTINGS, CameraRenderer, StaticScene
-from twin.scenario import TwinWorld
-from twin.traffic import VEHICLE_TYPES
+from vtwin.benchmarks import add_json_argument, print_result
+from vtwin.twin.layout import TwinLayout, default_zones, manoeuvres, place_cameras
+from vtwin.twin.network import Network, build_default_network
+from vtwin.twin.render import LIGHTINGS, CameraRenderer, StaticScene
+from vtwin.twin.scenario import TwinWorld
+from vtwin.twin.traffic import VEHICLE_TYPES
+
+SIZE = (1280, 720)
+VEHICLES = 30
+FRAMES = 100
 
 
-def run(
-    width: int = 1280, height: int = 720, n_vehicles: int = 30, frames: int = 100, seed: int = 0
+def measure(
+    width: int = SIZE[0],
+    height: int = SIZE[1],
+    n_vehicles: int = VEHICLES,
+    frames: int = FRAMES,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """Median per-frame render and encode times, as frames per second."""
     cv2.setNumThreads(1)
@@ -89,3 +99,20 @@ def run(
         "render_ms_p50": float(np.median(render_t)) * 1e3,
         "render_ms_p95": float(np.percentile(render_t, 95)) * 1e3,
     }
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from vtwin.twin.suite import image_size
+
+    p = sub.add_parser("render", help="virtual camera frames per second on one core")
+    add_json_argument(p)
+    p.add_argument("--size", type=image_size, default=SIZE, help="image size WxH")
+    p.add_argument("--vehicles", type=int, default=VEHICLES, help="vehicles placed in view")
+    p.add_argument("--frames", type=int, default=FRAMES, help="frames to time")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    width, height = args.size
+    print_result(measure(width, height, args.vehicles, args.frames), args.json)
+    return 0

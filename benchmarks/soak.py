@@ -5,15 +5,17 @@ its growth, and the services' queue and drop counters; the target is < 10% growt
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from benchmarks.live import live_pipeline
+from vtwin.benchmarks import add_json_argument, print_result
+from vtwin.benchmarks.live import live_pipeline
 
-__all__ = ["rss_kib", "run"]
+__all__ = ["add_parser", "measure", "rss_kib", "run"]
 
 
 def rss_kib(pid: int) -> int:
@@ -24,10 +26,15 @@ def rss_kib(pid: int) -> int:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
-def run(
-    duration_s: float = 300.0,
-    warmup_s: float = 20.0,
-    listen: str = "tcp/127.0.0.1:7461",
+LISTEN = "tcp/127.0.0.1:7461"  # its own router, away from a running `vtwin up`
+DURATION_S = 300.0
+WARMUP_S = 20.0
+
+
+def measure(
+    duration_s: float = DURATION_S,
+    warmup_s: float = WARMUP_S,
+    listen: str = LISTEN,
     cache: Path | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -69,3 +76,21 @@ def run(
         "collision_latency_ms_p99": col.counts.get("latency_us_p99", 0) / 1000 if col else None,
         "queues_and_counters": counts,
     }
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "soak",
+        help="the pipeline on looping 4-camera videos for minutes: memory growth and queues",
+    )
+    add_json_argument(p)
+    p.add_argument("--duration", type=float, default=DURATION_S, help="seconds measured")
+    p.add_argument("--warmup", type=float, default=WARMUP_S, help="seconds before the first RSS")
+    p.add_argument("--listen", default=LISTEN, help="the bench's router")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = measure(args.duration, args.warmup, args.listen, progress=not args.json)
+    print_result(result, args.json)
+    return 0

@@ -25,7 +25,7 @@ P = TypeVar("P")
 class AlignConfig:
     """Slot length and how long a slot waits for the slowest live camera."""
 
-    period_s: float = 0.1
+    period_s: float = 0.05  # one frame per camera per slot at 20 fps
     max_wait_s: float = 0.1
     max_pending: int = 64  # slots held at most; the oldest is emitted when more arrive
 

@@ -4,10 +4,10 @@ For every unordered pair of vehicles and every pair of their path hypotheses, th
 predicted trajectories *collides* when some point of one lies within ``d`` metres of some point
 of the other at times no more than ``dt`` seconds apart. The probability for the vehicle pair is
 the share of hypothesis combinations that collide, each combination weighted by its two
-hypotheses' weights (:class:`common.prediction.Predictions`); with uniform weights, the paper's
-``n_col / n_comb``.
+hypotheses' weights (:class:`vtwin.common.prediction.Predictions`); with uniform weights,
+the paper's ``n_col / n_comb``.
 
-How this differs from the literal algorithm in :mod:`common.reference` (same ``p``, ``n_comb``
+How this differs from the literal algorithm in :mod:`vtwin.common.reference` (same ``p``, ``n_comb``
 and ``n_col`` on the same input; tested):
 
 * vehicle pairs, then hypothesis pairs, whose trajectories' bounding boxes are more than ``d``
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common.prediction import Predictions
+from vtwin.common.prediction import Predictions
 
 __all__ = [
     "CollisionConfig",
@@ -63,13 +63,8 @@ class CollisionConfig:
             paper) whatever ``same_way`` says.
         same_way: what a same-way combination counts for: "brake" (the braking test above),
             "count" (always, as the paper) or "ignore" (never: warnings are for crossing and
-            head-on conflicts; a standing vehicle counts as heading the other's way).
-            Measured on the twin's tuning suite (40 scenarios, video, acceleration-aware
-            forecast, alarm 0.5): with "ignore" 60% of safe scenarios had a warning and 85%
-            of collisions were warned; with "brake" 95% and 90% (the forecast's closing speed
-            in a queue or a roundabout's ring is mostly noise, and at 3 m/s^2 the test also
-            flags the firm braking SUMO's drivers do). Rear-end conflicts are better left to a
-            time-headway rule on the tracks.
+            head-on conflicts; a standing vehicle counts as heading the other's way). Why
+            "ignore" is the default, with the figures: docs/design.md, "Collision".
     """
 
     d: float = 1.5

@@ -11,7 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from common.geometry import box_ground_points, boxes_truncated
+from vtwin.common.geometry import box_ground_points, boxes_truncated
 
 __all__ = ["CameraView", "ground_observations", "merge_observations"]
 
@@ -88,7 +88,7 @@ def ground_observations(
     Args:
         views: the cameras, in the order of ``boxes``.
         boxes: per camera ``(M_i, >=4)`` boxes in pixels.
-        depth_m: see :func:`common.geometry.box_ground_points`.
+        depth_m: see :func:`vtwin.common.geometry.box_ground_points`.
         merge_radius: points of different cameras closer than this are one vehicle, metres.
         min_box_px: boxes less tall than this (pixels) are dropped.
 

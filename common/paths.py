@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from common.geometry import (
+from vtwin.common.geometry import (
     as_points,
     cumulative_arc_length,
     point_at_arc,
@@ -251,13 +251,6 @@ class PathMap:
         except json.JSONDecodeError as exc:
             raise PathMapError(f"{file}: not valid JSON: {exc}") from None
         return cls.from_dict(doc, str(file))
-
-
-def _project_to_reference(ref: FloatArray, pts: FloatArray) -> FloatArray:
-    """Arc coordinate of each point on a densely sampled reference polyline."""
-    arc = cumulative_arc_length(ref)
-    _, i = cKDTree(ref).query(pts)
-    return np.asarray(arc[i], dtype=np.float64)
 
 
 def build_path(

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from common.tracking import TrackerConfig, TrackSnapshot
+from vtwin.common.tracking import TrackerConfig, TrackSnapshot
 
 __all__ = ["PEERS", "NorfairPeer", "PeerTracker", "TrackersPeer", "VelocityEstimate", "make_peer"]
 
@@ -32,7 +32,7 @@ INSTALL = "pip install --no-deps -r requirements-peers.txt (see README, Peers)"
 
 
 class PeerTracker(Protocol):
-    """What :class:`common.pipeline.SitePipeline` needs of a tracker."""
+    """What :class:`vtwin.common.pipeline.SitePipeline` needs of a tracker."""
 
     def update(self, t: float, centroids: ArrayLike) -> TrackSnapshot: ...
 

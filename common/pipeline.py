@@ -13,20 +13,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
-from common.collision import CollisionConfig, CollisionRisk, assess_collisions
-from common.fusion import CameraView, ground_observations
-from common.messages import (
+from vtwin.common.collision import CollisionConfig, CollisionRisk, assess_collisions
+from vtwin.common.fusion import CameraView, ground_observations
+from vtwin.common.messages import (
     CollisionMessage,
     DetectionsMessage,
     HypothesisMessage,
     TrackMessage,
     TracksMessage,
 )
-from common.paths import PathMap
-from common.peers import PeerTracker
-from common.prediction import PredictionConfig, Predictions, Predictor
-from common.site import SiteConfig
-from common.tracking import Tracker, TrackerConfig, TrackSnapshot
+from vtwin.common.paths import PathMap
+from vtwin.common.peers import PeerTracker
+from vtwin.common.prediction import PredictionConfig, Predictions, Predictor
+from vtwin.common.site import SiteConfig
+from vtwin.common.tracking import Tracker, TrackerConfig, TrackSnapshot
 
 __all__ = [
     "CollisionStage",
@@ -63,7 +63,7 @@ class SitePipeline:
         peer: PeerTracker | None = None,
     ) -> None:
         """``peer`` replaces our tracker (``tracker`` settings are then unused): see
-        :mod:`common.peers`."""
+        :mod:`vtwin.common.peers`."""
         self.tracker: PeerTracker = peer if peer is not None else Tracker(tracker)
         self.predictor = Predictor(path_map, prediction)
         self.collision = collision or CollisionConfig()
@@ -238,6 +238,11 @@ class CollisionStage:
         self.config = config
         self.zone_of = zone_of
         self._active: dict[tuple[int, int], CollisionMessage] = {}
+
+    @classmethod
+    def for_site(cls, site: SiteConfig) -> CollisionStage:
+        """The stage as the collision service runs it on ``site``: its thresholds and zones."""
+        return cls(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
 
     def step(self, msg: TracksMessage) -> tuple[list[CollisionMessage], list[CollisionRisk]]:
         risks = assess_collisions(predictions_from_tracks(msg), self.config)

@@ -14,13 +14,12 @@ Every tick, each live track's position is associated with the paths within ``d_p
    frame timing);
 4. places ``n_future`` points at fixed time steps ``horizon_s * n / n_future`` ahead.
 
-Intended differences from :func:`common.reference.predict_reference`: m/s and seconds instead of
-index steps per history step; a hypothesis on which the vehicle moves backwards faster than
-``reverse_tol`` m/s is dropped (it is the opposite lane of a two-way road; vehicles here do not
-reverse), and small negative speeds are clamped to 0; with ``accel_ticks`` the forecast also
-follows the acceleration the longer history shows (:func:`travel`), where the paper keeps the
-speed constant.
-"""
+Intended differences from :func:`vtwin.common.reference.predict_reference`: m/s and seconds
+instead of index steps per history step; a hypothesis on which the vehicle moves backwards
+faster than ``reverse_tol`` m/s is dropped (it is the opposite lane of a two-way road; vehicles
+here do not reverse), and small negative speeds are clamped to 0; with ``accel_ticks`` the
+forecast also follows the acceleration the longer history shows (:func:`travel`), where the
+paper keeps the speed constant."""
 
 from __future__ import annotations
 
@@ -30,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from common.paths import Association, PathMap
+from vtwin.common.paths import Association, PathMap
 
 __all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor", "travel"]
 
@@ -66,8 +65,7 @@ class PredictionConfig:
             time); the forecast then brakes or speeds up at that rate, a braking vehicle
             stopping where its speed reaches 0. 0 forecasts at constant speed (the paper). A
             constant-speed forecast sends a driver slowing to yield into the vehicle it yields
-            to; on the twin's tuning suite this took the safe scenarios with a false warning
-            from 75% to 60% at the same detection rate.
+            to (measured: docs/design.md, "Prediction").
         max_decel, max_accel: the fitted acceleration is clipped to ``[-max_decel, max_accel]``
             m/s^2; speeding up lasts at most ``horizon_s / 2``.
     """
@@ -81,7 +79,7 @@ class PredictionConfig:
     max_coast_s: float = 0.15
     weight_sigma: float | None = 0.75
     min_age: int | None = None
-    accel_ticks: int = 0
+    accel_ticks: int = 20
     max_decel: float = 8.0
     max_accel: float = 2.0
 

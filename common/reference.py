@@ -4,8 +4,8 @@ Kept deliberately close to the pseudocode: per-centroid loops, uniform probabili
 nearest-centroid tracking with ID recycling, index-space velocity per history step, a K-D tree
 built for every second trajectory inside the pair loop. The only changes are units (metres, not
 pixels) and that the meeting point is not rounded (rounding snapped it to a pixel). Nothing in
-the pipeline uses this module; :mod:`common.paths`, :mod:`common.tracking`,
-:mod:`common.prediction` and :mod:`common.collision` are the shipped versions.
+the pipeline uses this module; :mod:`vtwin.common.paths`, :mod:`vtwin.common.tracking`,
+:mod:`vtwin.common.prediction` and :mod:`vtwin.common.collision` are the shipped versions.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import KDTree
 
-from common.collision import CollisionRisk
+from vtwin.common.collision import CollisionRisk
 
 __all__ = [
     "ReferencePipeline",
@@ -231,7 +231,8 @@ def collision_reference(
 
 
 class ReferencePipeline:
-    """Algorithms 2-5 as written, chained per frame like :class:`common.pipeline.SitePipeline`.
+    """Algorithms 2-5 as written, chained per frame like
+    :class:`vtwin.common.pipeline.SitePipeline`.
 
     The paper's tracker recycles IDs; here a vehicle's association history is cleared when its
     ID leaves the active set, so a recycled ID starts clean (kinder than literal, which would

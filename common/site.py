@@ -18,10 +18,10 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike, NDArray
 
-from common.collision import CollisionConfig
-from common.geometry import PinholeCamera
-from common.prediction import PredictionConfig
-from common.tracking import TrackerConfig
+from vtwin.common.collision import CollisionConfig
+from vtwin.common.geometry import PinholeCamera
+from vtwin.common.prediction import PredictionConfig
+from vtwin.common.tracking import TrackerConfig
 
 __all__ = [
     "CameraConfig",
@@ -56,33 +56,44 @@ def _f(
 
 @dataclass(frozen=True)
 class Thresholds:
-    """Algorithm thresholds, metres and seconds (paper symbols in brackets)."""
+    """Algorithm thresholds, metres and seconds (paper symbols in brackets). The defaults are
+    those of the stages' own configs (:class:`TrackerConfig`, :class:`PredictionConfig`,
+    :class:`CollisionConfig`), so a site that sets nothing runs as the bare stages do."""
 
-    d_path: float = _f(2.5, "path association radius [D_path], m", 0, 50, lo_open=True)
-    d_trk: float = _f(3.0, "tracking gate [D_trk], m", 0, 50, lo_open=True)
-    d: float = _f(1.5, "collision distance [D], m", 0, 50, lo_open=True)
-    dt: float = _f(0.3, "collision time tolerance [dt], s", 0, 10)
-    horizon_s: float = _f(3.0, "prediction horizon [T], s", 0, 30, lo_open=True)
-    n_future: int = _f(30, "future points per hypothesis [N]", 2, 1000)
-    history_l: int = _f(5, "retained history samples [L]", 1, 100)
-    history_k: int = _f(2, "ticks between retained samples [K]", 1, 100)
+    d_path: float = _f(
+        PredictionConfig.d_path, "path association radius [D_path], m", 0, 50, lo_open=True
+    )
+    d_trk: float = _f(TrackerConfig.d_trk, "tracking gate [D_trk], m", 0, 50, lo_open=True)
+    d: float = _f(CollisionConfig.d, "collision distance [D], m", 0, 50, lo_open=True)
+    dt: float = _f(CollisionConfig.dt, "collision time tolerance [dt], s", 0, 10)
+    horizon_s: float = _f(
+        PredictionConfig.horizon_s, "prediction horizon [T], s", 0, 30, lo_open=True
+    )
+    n_future: int = _f(PredictionConfig.n_future, "future points per hypothesis [N]", 2, 1000)
+    history_l: int = _f(PredictionConfig.history_l, "retained history samples [L]", 1, 100)
+    history_k: int = _f(PredictionConfig.history_k, "ticks between retained samples [K]", 1, 100)
     alarm_p: float = _f(0.5, "probability at which a risk is an alarm", 0, 1)
-    max_missed_s: float = _f(0.5, "how long a track coasts without detections, s", 0, 10)
-    min_hits: int = _f(3, "detections before a track is confirmed", 1, 50)
+    max_missed_s: float = _f(
+        TrackerConfig.max_missed_s, "how long a track coasts without detections, s", 0, 10
+    )
+    min_hits: int = _f(TrackerConfig.min_hits, "detections before a track is confirmed", 1, 50)
     accel_ticks: int = _f(
-        20, "ticks of history the forecast's acceleration is fitted over (0: none)", 0, 1000
+        PredictionConfig.accel_ticks,
+        "ticks of history the forecast's acceleration is fitted over (0: none)",
+        0,
+        1000,
     )
     ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
     min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
 
     def tracker(self) -> TrackerConfig:
-        """Settings for :class:`common.tracking.Tracker`."""
+        """Settings for :class:`vtwin.common.tracking.Tracker`."""
         return TrackerConfig(
             d_trk=self.d_trk, max_missed_s=self.max_missed_s, min_hits=self.min_hits
         )
 
     def prediction(self) -> PredictionConfig:
-        """Settings for :class:`common.prediction.Predictor`."""
+        """Settings for :class:`vtwin.common.prediction.Predictor`."""
         return PredictionConfig(
             d_path=self.d_path,
             history_l=self.history_l,
@@ -93,7 +104,7 @@ class Thresholds:
         )
 
     def collision(self) -> CollisionConfig:
-        """Settings for :func:`common.collision.assess_collisions`."""
+        """Settings for :func:`vtwin.common.collision.assess_collisions`."""
         return CollisionConfig(d=self.d, dt=self.dt)
 
 

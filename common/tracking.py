@@ -1,6 +1,6 @@
 """Multi-object tracking of ground-plane centroids (the improved Alg. 3 we ship by default).
 
-Differences from the paper's greedy tracker (kept as written in :mod:`common.reference`):
+Differences from the paper's greedy tracker (kept as written in :mod:`vtwin.common.reference`):
 
 * global assignment (Hungarian, :func:`scipy.optimize.linear_sum_assignment`) with a gate of
   ``d_trk`` metres, so two detections never claim the same track;

@@ -1,23 +1,25 @@
 # One image for every vtwin service; the service is chosen by the command (see compose.yaml).
-# CPU onnxruntime only; no torch, no SUMO (build sites and videos with `vtwin twin` outside).
+# CPU onnxruntime only; no torch, no SUMO, no plotting (build sites and videos with `vtwin twin`
+# outside). A plain (non-editable) install: the committed model ships inside the package.
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    VTWIN_MODEL=/app/models/vtwin-detector.onnx
+    PIP_NO_CACHE_DIR=1
 
-WORKDIR /app
+WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY models ./models
 COPY common ./common
-COPY services ./services
 COPY twin ./twin
+COPY services ./services
+COPY harness ./harness
 COPY training ./training
 COPY benchmarks ./benchmarks
-COPY models ./models
+COPY cli ./cli
 # Zenoh configs (plain and TLS) for --zenoh-config / $VTWIN_ZENOH_CONFIG.
 COPY deploy/zenoh /etc/vtwin/zenoh
-# Editable, so the committed model next to the sources is found as in a checkout.
-RUN pip install -e . && useradd --create-home vtwin
+RUN pip install . && rm -rf /src/build && useradd --create-home vtwin
+WORKDIR /home/vtwin
 USER vtwin
 ENTRYPOINT []
 CMD ["vtwin", "--help"]

@@ -37,6 +37,7 @@ __all__ = [
     "Keys",
     "StopFlag",
     "ZenohOptions",
+    "add_site_argument",
     "add_zenoh_arguments",
     "instance_id",
     "open_session",
@@ -204,6 +205,19 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_site_argument(parser: argparse.ArgumentParser, required: bool = True) -> None:
+    """``--site site.yaml``, from ``$VTWIN_SITE`` when not given (read when the parser is
+    built, in ``main()``)."""
+    env = os.environ.get("VTWIN_SITE") or None
+    parser.add_argument(
+        "--site",
+        type=Path,
+        default=env,
+        required=required and env is None,
+        help="site.yaml ($VTWIN_SITE)",
+    )
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session (close it, or use it in ``with``: an unclosed session hangs at exit)."""
     zenoh.try_init_log_from_env()
@@ -212,7 +226,7 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 @dataclass(frozen=True)
 class Keys:
-    """The key space of one site (see design.md)."""
+    """The key space of one site (see docs/design.md)."""
 
     site: str
 

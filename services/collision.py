@@ -11,6 +11,7 @@ in status (p50, p99 over the last 1000 ticks).
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
 from collections import Counter, deque
@@ -22,20 +23,22 @@ import numpy as np
 import zenoh
 import zenoh.ext as zext
 
-from common.messages import MessageError, StatusMessage, TracksMessage, decode_tracks, encode
-from common.pipeline import CollisionStage
-from common.site import SiteConfig
-from services.bus import (
+from vtwin.common.messages import MessageError, StatusMessage, TracksMessage, decode_tracks, encode
+from vtwin.common.pipeline import CollisionStage
+from vtwin.common.site import SiteConfig
+from vtwin.services.bus import (
     BoundedQueue,
     Heartbeat,
     Keys,
     StopFlag,
     ZenohOptions,
+    add_site_argument,
+    add_zenoh_arguments,
     instance_id,
     open_session,
 )
 
-__all__ = ["CollisionOptions", "collision_publisher", "run_collision"]
+__all__ = ["CollisionOptions", "add_parser", "collision_publisher", "run", "run_collision"]
 
 log = logging.getLogger("vtwin.collision")
 
@@ -51,7 +54,7 @@ class CollisionOptions:
 
 
 def collision_publisher(session: zenoh.Session, key: str) -> Any:
-    """The AdvancedPublisher collision messages go through (see design.md)."""
+    """The AdvancedPublisher collision messages go through (see docs/design.md)."""
     return zext.declare_advanced_publisher(
         session,
         key,
@@ -67,7 +70,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
     site = SiteConfig.load(opts.site)
     keys = Keys(site.site)
-    stage = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+    stage = CollisionStage.for_site(site)
     inbox: BoundedQueue[bytes] = BoundedQueue(opts.queue)
     rejected: Counter[str] = Counter()
     latency: deque[float] = deque(maxlen=1000)
@@ -164,3 +167,15 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
             p.undeclare()
         token.undeclare()
     return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("collision", help="collision probabilities from tracks")
+    add_site_argument(p)
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    return run_collision(CollisionOptions(site=args.site, zenoh=ZenohOptions.from_args(args)), stop)

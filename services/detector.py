@@ -15,7 +15,9 @@ the same camera at once keep the one with the smaller instance id, the other mov
 
 from __future__ import annotations
 
+import argparse
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -25,27 +27,25 @@ import cv2
 import numpy as np
 import zenoh
 
-from common.detection import Detector, DetectorConfig
-from common.messages import DetectionsMessage, StatusMessage, encode
-from common.site import SiteConfig
-from services.bus import (
+from vtwin.common.detection import Detector, DetectorConfig
+from vtwin.common.messages import DetectionsMessage, StatusMessage, encode
+from vtwin.common.site import SiteConfig
+from vtwin.models import default_model
+from vtwin.services.bus import (
     BoundedQueue,
     Heartbeat,
     Keys,
     StopFlag,
     ZenohOptions,
+    add_site_argument,
+    add_zenoh_arguments,
     instance_id,
     open_session,
 )
 
-__all__ = ["DetectorOptions", "camera_source", "claim_camera", "default_model", "run_detector"]
+__all__ = ["DetectorOptions", "add_parser", "camera_source", "claim_camera", "run", "run_detector"]
 
 log = logging.getLogger("vtwin.detector")
-
-
-def default_model() -> Path:
-    """The committed model: next to the sources in a checkout or an editable install."""
-    return Path(__file__).resolve().parent.parent / "models" / "vtwin-detector.onnx"
 
 
 @dataclass(frozen=True)
@@ -60,8 +60,8 @@ class DetectorOptions:
     replay_speed: float = 1.0  # files: multiple of real time; capture times stay the video's
     start_at: float | None = None  # epoch of frame 0 for file replays; default: now
     fps: float | None = None  # override the source's frame rate
-    threads: int = 1
-    score: float = 0.35
+    threads: int = DetectorConfig.threads
+    score: float = DetectorConfig.score_threshold
     queue: int = 2
     instance: str = ""
     status_period_s: float = 1.0
@@ -83,7 +83,7 @@ def claim_camera(
     session: zenoh.Session, keys: Keys, cameras: list[str], instance: str, settle_s: float = 0.3
 ) -> tuple[str, zenoh.LivelinessToken]:
     """Claim the first camera no other live detector holds; returns it and the held token."""
-    from services.bus import liveliness_names
+    from vtwin.services.bus import liveliness_names
 
     skip: set[str] = set()
     while True:
@@ -251,3 +251,71 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
         )
         token.undeclare()
         return 1 if read_error else 0
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("detector", help="one camera: frames -> detections on the bus")
+    d = DetectorOptions
+    add_site_argument(p)
+    p.add_argument(
+        "--camera",
+        default=os.environ.get("VTWIN_CAMERA", "auto"),
+        help="camera id of the site, or 'auto' to claim a free one ($VTWIN_CAMERA)",
+    )
+    p.add_argument(
+        "--source",
+        default=os.environ.get("VTWIN_SOURCE") or None,
+        help="video file, RTSP URL or device number; '{camera}' is replaced by the camera id "
+        "($VTWIN_SOURCE; default: the camera's source in the site file)",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=os.environ.get("VTWIN_MODEL") or None,
+        help="ONNX detect model, ours or a YOLO11/YOLOv8 export ($VTWIN_MODEL; default ours)",
+    )
+    p.add_argument(
+        "--as-fast-as-possible",
+        action="store_true",
+        help="replay files without real-time pacing and without dropping frames",
+    )
+    p.add_argument(
+        "--start-at", type=float, default=d.start_at, help="epoch time of frame 0 (files)"
+    )
+    p.add_argument("--fps", type=float, default=d.fps, help="override the source's frame rate")
+    p.add_argument(
+        "--replay-speed",
+        type=float,
+        default=d.replay_speed,
+        help="files: play at this multiple of real time (capture times stay the video's)",
+    )
+    p.add_argument(
+        "--loop", action="store_true", help="files: start again at the end (soak runs, kiosks)"
+    )
+    p.add_argument("--threads", type=int, default=d.threads, help="onnxruntime intra-op threads")
+    p.add_argument("--score", type=float, default=d.score, help="detection score threshold")
+    p.add_argument(
+        "--queue", type=int, default=d.queue, help="frames buffered before the oldest drop"
+    )
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    opts = DetectorOptions(
+        site=args.site,
+        camera=args.camera,
+        source=args.source,
+        model=args.model or default_model(),
+        zenoh=ZenohOptions.from_args(args),
+        realtime=not args.as_fast_as_possible,
+        replay_speed=args.replay_speed,
+        loop=args.loop,
+        start_at=args.start_at,
+        fps=args.fps,
+        threads=args.threads,
+        score=args.score,
+        queue=args.queue,
+    )
+    return run_detector(opts, stop)

@@ -13,7 +13,9 @@ order.
 
 from __future__ import annotations
 
+import argparse
 import logging
+import os
 import sqlite3
 import threading
 import time
@@ -26,18 +28,35 @@ import msgpack
 import zenoh
 import zenoh.ext as zext
 
-from common.messages import CollisionMessage, MessageError, StatusMessage, decode_collision, encode
-from services.bus import (
+from vtwin.common.messages import (
+    CollisionMessage,
+    MessageError,
+    StatusMessage,
+    decode_collision,
+    encode,
+)
+from vtwin.common.site import SiteConfig
+from vtwin.services.bus import (
     BoundedQueue,
     Heartbeat,
     Keys,
     StopFlag,
     ZenohOptions,
+    add_site_argument,
+    add_zenoh_arguments,
     instance_id,
     open_session,
 )
 
-__all__ = ["CollisionLog", "LoggerOptions", "parse_history_parameters", "run_logger"]
+__all__ = [
+    "DEFAULT_DB",
+    "CollisionLog",
+    "LoggerOptions",
+    "add_parser",
+    "parse_history_parameters",
+    "run",
+    "run_logger",
+]
 
 log = logging.getLogger("vtwin.logger")
 
@@ -52,6 +71,9 @@ CREATE TABLE IF NOT EXISTS collision (
 CREATE INDEX IF NOT EXISTS collision_time ON collision (site, t);
 """
 HISTORY_LIMIT = 100_000
+
+
+DEFAULT_DB = Path("vtwin-collisions.sqlite")
 
 
 @dataclass(frozen=True)
@@ -303,3 +325,23 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
     answerer.join(timeout=1.0)
     store.close()
     return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("logger", help="store collision messages in SQLite; serve history")
+    p.add_argument(
+        "--db",
+        type=Path,
+        default=Path(os.environ.get("VTWIN_DB") or DEFAULT_DB),
+        help="SQLite file ($VTWIN_DB)",
+    )
+    add_site_argument(p, required=False)
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    name = SiteConfig.load(args.site).site if args.site else LoggerOptions.site
+    opts = LoggerOptions(db=args.db, zenoh=ZenohOptions.from_args(args), site=name)
+    return run_logger(opts, stop)

@@ -3,14 +3,22 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 import socket
 import time
 
-from services.bus import DEFAULT_ROUTER, Heartbeat, StopFlag, ZenohOptions, open_session
+from vtwin.services.bus import (
+    DEFAULT_ROUTER,
+    Heartbeat,
+    StopFlag,
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+)
 
-__all__ = ["run_router", "wait_for_endpoint"]
+__all__ = ["add_parser", "run", "run_router", "wait_for_endpoint"]
 
 log = logging.getLogger("vtwin.router")
 
@@ -45,3 +53,13 @@ def wait_for_endpoint(endpoint: str, timeout: float = 10.0) -> bool:
         except OSError:
             time.sleep(0.1)
     return False
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("router", help="a Zenoh router for the services to connect to")
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    return run_router(ZenohOptions.from_args(args, mode="router"), StopFlag().install())

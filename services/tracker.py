@@ -1,8 +1,8 @@
 """``vtwin tracker``: detections of every camera -> fused tracks with path hypotheses.
 
 Subscribes ``vtwin/<site>/cam/*/detections``; aligns the frames of the live cameras by capture
-time (:class:`common.alignment.FrameAligner`, bounded wait, late frames counted); projects,
-merges, tracks, associates and predicts (:class:`common.pipeline.FusionStage`); publishes
+time (:class:`vtwin.common.alignment.FrameAligner`, bounded wait, late frames counted); projects,
+merges, tracks, associates and predicts (:class:`vtwin.common.pipeline.FusionStage`); publishes
 ``vtwin/<site>/tracks``. A camera is waited for while its detector's liveliness token is alive
 (Zenoh drops the token of a silent session after the lease, 1 s by default) *and* it has not
 gone silent for ``stall_s`` after a frame (one yet to send its first is waited for); status
@@ -12,6 +12,7 @@ alive, no frame yet), ``stalled`` (token alive, frames stopped) or ``down`` (no 
 
 from __future__ import annotations
 
+import argparse
 import logging
 import threading
 import time
@@ -21,28 +22,30 @@ from pathlib import Path
 
 import zenoh
 
-from common.alignment import AlignConfig, FrameAligner, Tick
-from common.messages import (
+from vtwin.common.alignment import AlignConfig, FrameAligner, Tick
+from vtwin.common.messages import (
     DetectionsMessage,
     MessageError,
     StatusMessage,
     decode_detections,
     encode,
 )
-from common.paths import PathMap
-from common.pipeline import FusionStage
-from common.site import SiteConfig
-from services.bus import (
+from vtwin.common.paths import PathMap
+from vtwin.common.pipeline import FusionStage
+from vtwin.common.site import SiteConfig
+from vtwin.services.bus import (
     BoundedQueue,
     Heartbeat,
     Keys,
     StopFlag,
     ZenohOptions,
+    add_site_argument,
+    add_zenoh_arguments,
     instance_id,
     open_session,
 )
 
-__all__ = ["TrackerOptions", "run_tracker"]
+__all__ = ["TrackerOptions", "add_parser", "run", "run_tracker"]
 
 log = logging.getLogger("vtwin.tracker")
 
@@ -52,8 +55,8 @@ class TrackerOptions:
     site: Path
     zenoh: ZenohOptions
     paths: Path | None = None
-    tick_s: float = 0.05
-    max_wait_s: float = 0.1
+    tick_s: float = AlignConfig.period_s
+    max_wait_s: float = AlignConfig.max_wait_s
     queue: int = 1024
     status_period_s: float = 1.0
     stall_s: float = 1.0
@@ -196,3 +199,43 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         alive_sub.undeclare()
         token.undeclare()
     return 0
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("tracker", help="fuse all cameras, track, associate, predict")
+    d = TrackerOptions
+    add_site_argument(p)
+    p.add_argument("--paths", type=Path, default=d.paths, help="path map (default: the site's)")
+    p.add_argument(
+        "--tick-s",
+        type=float,
+        default=d.tick_s,
+        help="tick length, seconds: one frame per camera per tick (0.05 suits 20 fps cameras)",
+    )
+    p.add_argument(
+        "--max-wait-ms",
+        type=float,
+        default=d.max_wait_s * 1000.0,
+        help="longest wait for a slow camera",
+    )
+    p.add_argument(
+        "--stall-s",
+        type=float,
+        default=d.stall_s,
+        help="stop waiting for a camera whose frames stopped this long ago (status: stalled)",
+    )
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    opts = TrackerOptions(
+        site=args.site,
+        zenoh=ZenohOptions.from_args(args),
+        paths=args.paths,
+        tick_s=args.tick_s,
+        max_wait_s=args.max_wait_ms / 1000.0,
+        stall_s=args.stall_s,
+    )
+    return run_tracker(opts, stop)

@@ -1,7 +1,7 @@
 """``vtwin up``: router, detectors, tracker, collision service and logger as separate processes.
 
 Children are started with ``subprocess`` (fork and exec at once: no child ever inherits an open
-Zenoh session) running ``python -m services.cli <service> ...``, and connect to the router
+Zenoh session) running ``python -m vtwin.cli <service> ...``, and connect to the router
 through ``VTWIN_ZENOH_CONNECT``. ``vtwin up`` shows the site's status while they run and on
 Ctrl-C or SIGTERM stops them in order (detectors first, router last): SIGTERM, then SIGKILL
 after a grace period, and waits for every one, so nothing is left behind.
@@ -9,6 +9,7 @@ after a grace period, and waits for every one, so nothing is left behind.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import signal
@@ -19,10 +20,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.site import SiteConfig
-from services.bus import DEFAULT_ROUTER, StopFlag
+from vtwin.common.site import SiteConfig
+from vtwin.services.bus import DEFAULT_ROUTER, StopFlag, add_site_argument
+from vtwin.services.logger import DEFAULT_DB
 
-__all__ = ["ProcessGroup", "UpOptions", "resolve_sources", "run_up"]
+__all__ = ["ProcessGroup", "UpOptions", "add_parser", "resolve_sources", "run", "run_up"]
 
 log = logging.getLogger("vtwin.up")
 
@@ -44,7 +46,7 @@ class ProcessGroup:
     children: list[Child] = field(default_factory=list)
 
     def start(self, name: str, args: Sequence[str], role: str | None = None) -> Child:
-        argv = [sys.executable, "-m", "services.cli", *args]
+        argv = [sys.executable, "-m", "vtwin.cli", *args]
         out = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -98,7 +100,7 @@ class UpOptions:
     sources: tuple[str, ...] = ()
     cameras: int | None = None
     listen: str = DEFAULT_ROUTER
-    db: Path = Path("vtwin-collisions.sqlite")
+    db: Path = DEFAULT_DB
     model: Path | None = None
     realtime: bool = True
     replay_speed: float = 1.0
@@ -144,7 +146,7 @@ def child_env(connect: str) -> dict[str, str]:
 
 def start_services(group: ProcessGroup, opts: UpOptions) -> None:
     """Router, logger, collision service and tracker; returns once the router listens."""
-    from services.router import wait_for_endpoint
+    from vtwin.services.router import wait_for_endpoint
 
     group.start("router", ["router", "--listen", opts.listen])
     if not wait_for_endpoint(opts.listen, 15.0):
@@ -173,16 +175,16 @@ def start_detectors(
 
 
 def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
-    from services.watch import StatusBoard
+    from vtwin.services.watch import StatusBoard
 
     stop = stop or StopFlag()
     site = SiteConfig.load(opts.site)
     if not site.paths_file.is_file():
         raise ValueError(f"{opts.site}: paths file {site.paths_file} not found")
     # Everything the children will read is checked first: a bad file starts nothing.
-    from common.detection import Detector
-    from common.paths import PathMap
-    from services.detector import default_model
+    from vtwin.common.detection import Detector
+    from vtwin.common.paths import PathMap
+    from vtwin.models import default_model
 
     PathMap.load(site.paths_file)
     Detector(opts.model or default_model())
@@ -213,3 +215,52 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
         return 0
     finally:
         group.stop_all()
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("up", help="start router, detectors, tracker, collision and logger")
+    d = UpOptions
+    add_site_argument(p)
+    p.add_argument(
+        "--sources",
+        nargs="+",
+        required=True,
+        help="one source per camera, or a folder of <camera>.mp4 files",
+    )
+    p.add_argument("--cameras", type=int, default=d.cameras, help="use the first N cameras")
+    p.add_argument("--listen", default=d.listen, help="router endpoint")
+    p.add_argument("--db", type=Path, default=d.db, help="SQLite file of the logger")
+    p.add_argument("--model", type=Path, default=d.model, help="ONNX detect model")
+    p.add_argument("--as-fast-as-possible", action="store_true", help="replay files unpaced")
+    p.add_argument(
+        "--replay-speed", type=float, default=d.replay_speed, help="files: multiple of real time"
+    )
+    p.add_argument("--exit-when-done", action="store_true", help="stop when every source ends")
+    p.add_argument("--log-dir", type=Path, default=d.log_dir, help="one log file per service")
+    p.add_argument("--quiet", action="store_true", help="no status lines")
+    p.add_argument(
+        "--start-delay",
+        type=float,
+        default=d.start_delay_s,
+        help="seconds from start to frame 0 of file sources (detectors load their model)",
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    opts = UpOptions(
+        site=args.site,
+        sources=tuple(args.sources),
+        cameras=args.cameras,
+        listen=args.listen,
+        db=args.db,
+        model=args.model,
+        realtime=not args.as_fast_as_possible,
+        replay_speed=args.replay_speed,
+        exit_when_done=args.exit_when_done,
+        log_dir=args.log_dir,
+        quiet=args.quiet,
+        start_delay_s=args.start_delay,
+    )
+    return run_up(opts, stop)

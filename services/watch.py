@@ -1,20 +1,37 @@
-"""``vtwin watch`` (a live table of collision messages), ``vtwin history`` (the logger's
-queryable) and the status board ``vtwin up`` prints."""
+"""``vtwin watch`` (a live table of collision messages) and the clients that keep what a
+site publishes: the status board ``vtwin up`` prints, and :class:`Recorder` (every tracks and
+collision message with its arrival time, for the demo and the tests)."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 import threading
 import time
-from typing import Any, TextIO
+from typing import TextIO
 
-import msgpack
 import zenoh
 
-from common.messages import MessageError, StatusMessage, decode_collision, decode_status
-from services.bus import BoundedQueue, StopFlag, ZenohOptions, open_session
+from vtwin.common.messages import (
+    CollisionMessage,
+    MessageError,
+    StatusMessage,
+    TracksMessage,
+    decode_collision,
+    decode_status,
+    decode_tracks,
+)
+from vtwin.services.bus import (
+    BoundedQueue,
+    Keys,
+    StopFlag,
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    wait_for_services,
+)
 
-__all__ = ["StatusBoard", "StatusStore", "query_history", "watch"]
+__all__ = ["Recorder", "StatusBoard", "StatusStore", "add_parser", "run", "watch"]
 
 
 class StatusStore:
@@ -139,23 +156,87 @@ def watch(
     return 0
 
 
-def query_history(
-    site: str, opts: ZenohOptions, params: dict[str, str], timeout: float = 10.0
-) -> list[dict[str, Any]]:
-    """Rows of the logger's history of ``site`` (raises RuntimeError if none answers)."""
-    selector = f"vtwin/{site}/log/collision"
-    if params:
-        selector += "?" + ";".join(f"{k}={v}" for k, v in params.items())
-    rows: list[dict[str, Any]] = []
-    with open_session(opts) as session:
-        got = False
-        for reply in session.get(selector, timeout=timeout):
-            if reply.ok is None:
-                err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
-                raise RuntimeError(f"history query refused: {err}")
-            got = True
-            doc = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-            rows.extend(doc.get("rows", []))
-        if not got:
-            raise RuntimeError(f"no logger answered {selector} within {timeout:.0f} s")
-    return rows
+class Recorder:
+    """A client that keeps every tracks and collision message of a site, with arrival times."""
+
+    def __init__(self, site: str, connect: str | ZenohOptions) -> None:
+        self.keys = Keys(site)
+        self.opts = (
+            connect if isinstance(connect, ZenohOptions) else ZenohOptions("client", (connect,))
+        )
+        self.tracks: list[tuple[float, TracksMessage]] = []
+        self.collisions: list[tuple[float, CollisionMessage]] = []
+        self.rejected = 0
+        self.status = StatusStore(site)
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+
+    def __enter__(self) -> Recorder:
+        self._session = open_session(self.opts)
+        self._session.declare_subscriber(self.keys.tracks, self._on_tracks)
+        self._session.declare_subscriber(self.keys.collision("*"), self._on_collision)
+        self._session.declare_subscriber(self.status.keyexpr, self.status.on_status)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        if self._session is not None:
+            self._session.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        assert self._session is not None
+        return self._session
+
+    def _on_tracks(self, sample: zenoh.Sample) -> None:
+        # Decoding is quick next to the 50 ms between ticks; a recording client may do it here.
+        try:
+            m = decode_tracks(sample.payload.to_bytes())
+        except MessageError:
+            self.rejected += 1
+            return
+        with self._lock:
+            self.tracks.append((time.time(), m))
+
+    def _on_collision(self, sample: zenoh.Sample) -> None:
+        try:
+            m = decode_collision(sample.payload.to_bytes())
+        except MessageError:
+            self.rejected += 1
+            return
+        with self._lock:
+            self.collisions.append((time.time(), m))
+
+    def counts(self) -> tuple[int, int]:
+        """How many tracks and collision messages are held now."""
+        with self._lock:
+            return len(self.tracks), len(self.collisions)
+
+    def collisions_since(self, n: int) -> list[tuple[float, CollisionMessage]]:
+        """The collision messages held after the first ``n``."""
+        with self._lock:
+            return self.collisions[n:]
+
+    def take(
+        self,
+    ) -> tuple[list[tuple[float, TracksMessage]], list[tuple[float, CollisionMessage]]]:
+        """Everything held, which is then forgotten."""
+        with self._lock:
+            out = (self.tracks, self.collisions)
+            self.tracks, self.collisions = [], []
+            return out
+
+    def wait_for_services(self, services: tuple[str, ...], timeout: float = 30.0) -> None:
+        wait_for_services(self.session, self.keys, services, timeout)
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("watch", help="print collision messages as they come")
+    p.add_argument("keyexpr", nargs="?", default="vtwin/**/collision")
+    p.add_argument("--limit", type=int, default=0, help="stop after N messages")
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    return watch(args.keyexpr, ZenohOptions.from_args(args), stop, limit=args.limit)

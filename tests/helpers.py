@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from common.geometry import resample_polyline
-from common.paths import RoutePath
-from common.prediction import Predictions
+from vtwin.common.geometry import resample_polyline
+from vtwin.common.paths import RoutePath
+from vtwin.common.prediction import Predictions
 
 
 def straight_path(
@@ -68,7 +68,7 @@ SMALL_SUITE = {
 
 def netgenerate(kind: str, out: Path) -> Path:
     """A SUMO network made by netgenerate ("grid" or "spider"), written to ``out``."""
-    from twin.network import generate_network
+    from vtwin.twin.network import generate_network
 
     return generate_network(kind, out)
 
@@ -79,7 +79,7 @@ REPO = Path(__file__).resolve().parents[1]
 def vtwin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     """Run ``vtwin ARGS`` as a user does (a real process), capturing its output."""
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
+        [sys.executable, "-m", "vtwin.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,

@@ -29,6 +29,10 @@ def test_mypy_is_clean() -> None:
     if shutil.which("mypy") is None:
         pytest.skip("mypy is not installed (it comes with the 'test' extra)")
     res = subprocess.run(
-        [sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True, check=False
+        [sys.executable, str(ROOT / "scripts" / "typecheck")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert res.returncode == 0, res.stdout + res.stderr

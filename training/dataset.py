@@ -26,10 +26,10 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from common.detection import letterbox
-from twin.render import LIGHTINGS, CameraRenderer, Lighting
-from twin.scenario import simulate_scenario
-from twin.suite import build_site, load_world
+from vtwin.common.detection import letterbox
+from vtwin.twin.render import LIGHTINGS, CameraRenderer, Lighting
+from vtwin.twin.scenario import simulate_scenario
+from vtwin.twin.suite import build_site, load_world
 
 __all__ = ["DatasetSpec", "DetectionSet", "HELD_OUT", "TRAINING", "build_dataset"]
 
@@ -151,7 +151,7 @@ def _scene(job: tuple[str, int, int, dict[str, Any]]) -> dict[str, Any]:
 
 
 def _site(kind: NetKind, net_seed: int, root: Path, spec: DatasetSpec) -> Path:
-    from twin.network import generate_network
+    from vtwin.twin.network import generate_network
 
     # The folder names everything the site depends on, so two specs never share one by chance.
     h, w = spec.source_hw

@@ -9,7 +9,7 @@ target is the IoU of the predicted box, so a score says how well the box fits.
 
 The export decodes in the graph and outputs ``[1, 4 + nc, N]`` (``cx, cy, w, h`` in input
 pixels, then sigmoid class scores) exactly as an Ultralytics YOLO11 detect export does, so
-:mod:`common.detection` decodes both the same way.
+:mod:`vtwin.common.detection` decodes both the same way.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from training.dataset import DetectionSet
+from vtwin.training.dataset import DetectionSet
 
 __all__ = ["TinyDetector", "TrainConfig", "assign_targets", "export_onnx", "train"]
 

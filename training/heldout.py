@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from common.detection import Detector, DetectorConfig
-from common.evaluation import DetectionScorer
-from training.dataset import DetectionSet
+from vtwin.common.detection import Detector, DetectorConfig
+from vtwin.common.evaluation import DetectionScorer
+from vtwin.training.dataset import DetectionSet
 
 __all__ = ["score_detector"]
 

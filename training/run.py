@@ -3,6 +3,7 @@ write the model card. Needs the ``train`` extra (torch CPU, onnx)."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import platform
 import time
@@ -10,17 +11,21 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from training.dataset import HELD_OUT, TRAINING, build_dataset
+from vtwin.training.dataset import HELD_OUT, TRAINING, build_dataset
 
-__all__ = ["train_detector"]
+__all__ = ["add_parser", "run", "train_detector"]
+
+
+STEPS = 3500  # of 16 images each
+WORKERS = 2  # render processes
 
 
 def train_detector(
     out: Path,
-    steps: int = 3500,
+    steps: int = STEPS,
     seed: int = 0,
     cache: Path | None = None,
-    workers: int = 2,
+    workers: int = WORKERS,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Reproduce the committed model at ``out`` (``.onnx``) with its card (``.md``, ``.json``)."""
@@ -30,8 +35,8 @@ def train_detector(
         raise RuntimeError(
             "training needs torch: pip install -e '.[train]' (the pinned CPU build)"
         ) from None
-    from training.detector import TrainConfig, count_parameters, export_onnx, train
-    from training.heldout import score_detector
+    from vtwin.training.detector import TrainConfig, count_parameters, export_onnx, train
+    from vtwin.training.heldout import score_detector
 
     cache = cache or Path.home() / ".cache" / "vtwin" / "detector"
     t0 = time.perf_counter()
@@ -131,3 +136,32 @@ Reproduce: `pip install -e '.[train,twin]' && vtwin train detector --out models/
 Limits: trained only on our renders (boxes-and-cabins vehicles, no pedestrians, no weather); on
 real footage use your own YOLO export with `--model`.
 """
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "detector",
+        help="render twin data, train the vehicle detector, export ONNX and its model card",
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="ONNX file to write (default: the committed one)"
+    )
+    p.add_argument("--steps", type=int, default=STEPS, help="training steps of 16 images")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--workers", type=int, default=WORKERS, help="render processes")
+    p.add_argument(
+        "--cache", type=Path, default=None, help="rendered data cache (~/.cache/vtwin/detector)"
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtwin.models import default_model
+
+    out = args.out or default_model()
+    card = train_detector(
+        out, steps=args.steps, seed=args.seed, cache=args.cache, workers=args.workers
+    )
+    print(f"wrote {out} and its model card {out.with_suffix('.md')}")
+    print(json.dumps(card["held_out"] | {"spec": None}))
+    return 0

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from common.geometry import PinholeCamera
-from common.site import CameraConfig, CameraPose, Intrinsics, SiteConfig, ZoneConfig
-from twin.network import Network
+from vtwin.common.geometry import PinholeCamera
+from vtwin.common.site import CameraConfig, CameraPose, Intrinsics, SiteConfig, ZoneConfig
+from vtwin.twin.network import Network
 
 __all__ = [
     "CameraSpec",
@@ -65,7 +65,7 @@ class CameraSpec:
 
 
 def default_zones(net: Network) -> list[Zone]:
-    """The four zones of our town (see :func:`twin.network.build_default_network`)."""
+    """The four zones of our town (see :func:`vtwin.twin.network.build_default_network`)."""
     spec = [
         ("A", (0.0, 0.0), 30.0),  # signalised crossroads
         ("B", (150.0, 0.0), 30.0),  # priority T-junction

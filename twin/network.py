@@ -7,6 +7,7 @@ internal lane. Coordinates are SUMO's network coordinates in metres, which are o
 
 from __future__ import annotations
 
+import argparse
 import math
 import subprocess
 import xml.etree.ElementTree as ET
@@ -18,6 +19,8 @@ from numpy.typing import NDArray
 
 __all__ = [
     "NETGENERATE_ARGS",
+    "add_parser",
+    "run",
     "generate_network",
     "Connection",
     "Edge",
@@ -400,3 +403,18 @@ def generate_network(kind: str, out: Path, seed: int = 0) -> Path:
         capture_output=True,
     )
     return out
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "net", help="a SUMO network from netgenerate (grid, spider or rand) for --net"
+    )
+    p.add_argument("--kind", choices=tuple(NETGENERATE_ARGS), default="rand")
+    p.add_argument("--seed", type=int, default=0, help="netgenerate's random seed")
+    p.add_argument("--out", type=Path, required=True, help=".net.xml file to write")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    print(f"wrote {generate_network(args.kind, args.out, args.seed)}")
+    return 0

@@ -6,7 +6,7 @@ sees the vehicle gives a box (``--from truth``: the ground-truth box plus pixel 
 video``: the detector, once it exists), projected to the ground with the camera's homography the
 same way the tracker projects detections; boxes of one frame from several cameras are averaged.
 The time-ordered ground points of each drive are one traversal for
-:func:`common.paths.build_path`.
+:func:`vtwin.common.paths.build_path`.
 
 ``--from video`` renders every camera's frames of each drive (a different lighting per
 traversal) and runs the detector on them; the fused ground points of each frame are matched to
@@ -16,6 +16,7 @@ would), so the positions are the detector's and only the route label comes from 
 
 from __future__ import annotations
 
+import argparse
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,13 +25,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common.geometry import PinholeCamera, box_ground_points, boxes_truncated
-from common.paths import PathMap, build_path
-from common.site import SiteConfig
-from twin.suite import load_world
-from twin.traffic import TYPE_BY_ID, VehicleSpec, run_sumo
+from vtwin.common.geometry import PinholeCamera, box_ground_points, boxes_truncated
+from vtwin.common.paths import PathMap, build_path
+from vtwin.common.site import SiteConfig
+from vtwin.twin.suite import load_world
+from vtwin.twin.traffic import TYPE_BY_ID, VehicleSpec, run_sumo
+from vtwin.twin.truth import BOX_NOISE_PX, MIN_VISIBLE, SOURCES
 
-__all__ = ["PathBuildOptions", "build_paths", "observe_boxes"]
+__all__ = ["PathBuildOptions", "add_parser", "build_paths", "observe_boxes", "run", "suite_paths"]
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,8 @@ class PathBuildOptions:
     out: Path
     source: str = "truth"
     traversals: int = 5
-    noise_px: float = 2.0
-    min_visible: float = 0.3
+    noise_px: float = BOX_NOISE_PX
+    min_visible: float = MIN_VISIBLE
     spacing: float = 0.25
     fps: float = 20.0
     seed: int = 0
@@ -51,7 +53,7 @@ class PathBuildOptions:
     every: int = 2  # --from video: detect every n-th frame (10 Hz at 20 fps)
 
     def __post_init__(self) -> None:
-        if self.source not in ("truth", "video"):
+        if self.source not in SOURCES:
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
         if self.traversals < 1:
             raise ValueError(f"traversals must be >= 1, got {self.traversals!r}")
@@ -104,9 +106,9 @@ class _VideoObserver:
     """--from video: renders each camera's frames, detects and fuses them, labels the points."""
 
     def __init__(self, site: SiteConfig, world: Any, scene: Any, opts: PathBuildOptions) -> None:
-        from common.detection import Detector, DetectorConfig
-        from common.pipeline import camera_views
-        from services.detector import default_model
+        from vtwin.common.detection import Detector, DetectorConfig
+        from vtwin.common.pipeline import camera_views
+        from vtwin.models import default_model
 
         # A missing or unusable model: DetectorError (a ValueError) naming the file.
         self.detector = Detector(opts.model or default_model(), DetectorConfig())
@@ -117,9 +119,9 @@ class _VideoObserver:
     def traversals(self, k: int, poses: np.ndarray) -> list[list[np.ndarray]]:
         """Per driven car ``j``: its detected ground points, one per frame it was matched, for
         traversal ``k`` with ``poses`` as :func:`_drives` gives them."""
-        from common.evaluation import assign_frame
-        from common.fusion import ground_observations
-        from twin.render import LIGHTINGS, CameraRenderer
+        from vtwin.common.evaluation import assign_frame
+        from vtwin.common.fusion import ground_observations
+        from vtwin.twin.render import LIGHTINGS, CameraRenderer
 
         lighting = sorted(LIGHTINGS)[k % len(LIGHTINGS)]
         cams = self.world.layout.cameras
@@ -251,3 +253,54 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
     pmap = PathMap(paths, spacing=opts.spacing)
     pmap.save(opts.out)
     return pmap
+
+
+def suite_paths(suite: Path, paths: Path | None = None, progress: bool = True) -> PathMap:
+    """A twin suite's path map (``paths``, default ``suite/paths.json``); built from truth and
+    saved there when missing."""
+    paths_file = paths or suite / "paths.json"
+    if not paths_file.exists():
+        build_paths(PathBuildOptions(site=suite / "site.yaml", out=paths_file, progress=progress))
+    return PathMap.load(paths_file)
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "build", help="drive every route alone, observe it through the cameras, fuse path maps"
+    )
+    d = PathBuildOptions
+    p.add_argument("--site", type=Path, required=True, help="DIR/site.yaml of a twin suite")
+    p.add_argument("--out", type=Path, required=True, help="paths file to write")
+    p.add_argument(
+        "--from",
+        dest="source",
+        choices=SOURCES,
+        default=d.source,
+        help="ground-truth boxes with noise, or the detector on rendered video",
+    )
+    p.add_argument("--traversals", type=int, default=d.traversals, help="drives per route")
+    p.add_argument(
+        "--model", type=Path, default=d.model, help="--from video: ONNX detector (default: ours)"
+    )
+    p.add_argument(
+        "--every", type=int, default=d.every, help="--from video: detect every n-th frame"
+    )
+    p.add_argument("--noise-px", type=float, default=d.noise_px, help="box noise (truth), pixels")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    opts = PathBuildOptions(
+        site=args.site,
+        out=args.out,
+        source=args.source,
+        traversals=args.traversals,
+        noise_px=args.noise_px,
+        seed=args.seed,
+        model=args.model,
+        every=args.every,
+    )
+    pmap = build_paths(opts)
+    print(f"wrote {len(pmap)} paths to {args.out}")
+    return 0

@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from common.geometry import PinholeCamera
-from twin.network import Network
+from vtwin.common.geometry import PinholeCamera
+from vtwin.twin.network import Network
 
 __all__ = ["LIGHTINGS", "CameraRenderer", "Lighting", "Occluder", "RenderedFrame", "StaticScene"]
 

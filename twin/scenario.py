@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.geometry import PinholeCamera
-from common.paths import RoutePath
-from twin.layout import Manoeuvre, TwinLayout, Zone
-from twin.network import Network
-from twin.traffic import (
+from vtwin.common.geometry import PinholeCamera
+from vtwin.common.paths import RoutePath
+from vtwin.twin.layout import Manoeuvre, TwinLayout, Zone
+from vtwin.twin.network import Network
+from vtwin.twin.traffic import (
     TYPE_BY_ID,
     VEHICLE_TYPES,
     SimResult,
@@ -27,7 +27,7 @@ from twin.traffic import (
     manoeuvre_path,
     run_sumo,
 )
-from twin.truth import (
+from vtwin.twin.truth import (
     CollisionEvent,
     ScenarioTruth,
     VehicleInfo,

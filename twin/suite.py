@@ -12,6 +12,7 @@ Layout of ``DIR``::
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import shutil
@@ -26,9 +27,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from common.geometry import apply_homography
-from common.site import SiteConfig
-from twin.layout import (
+from vtwin.common.geometry import apply_homography
+from vtwin.common.site import SiteConfig
+from vtwin.twin.layout import (
     CameraSpec,
     TwinLayout,
     Zone,
@@ -38,12 +39,14 @@ from twin.layout import (
     place_cameras,
     zone_at,
 )
-from twin.network import Network, build_default_network
-from twin.render import LIGHTINGS, CameraRenderer, StaticScene
-from twin.scenario import TwinWorld, simulate_scenario
-from twin.truth import ScenarioTruth
+from vtwin.twin.network import Network, build_default_network
+from vtwin.twin.render import LIGHTINGS, CameraRenderer, StaticScene
+from vtwin.twin.scenario import TwinWorld, simulate_scenario
+from vtwin.twin.truth import ScenarioTruth
 
 __all__ = [
+    "add_parser",
+    "run",
     "SuiteOptions",
     "build_site",
     "generate_suite",
@@ -314,3 +317,79 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
     return manifest
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """``--size WxH`` (e.g. ``1280x720``) as ``(width, height)``."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must look like 1280x720, got {text!r}") from None
+    return width, height
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "suite",
+        help="generate a site and K scenarios with videos and ground truth",
+        description="Write DIR/site.yaml, DIR/manifest.json and per scenario DIR/<id>/cam<k>.mp4 "
+        "and DIR/<id>/truth.msgpack. Same seed, same manifest and truth, byte for byte.",
+    )
+    d = SuiteOptions
+    p.add_argument("--out", type=Path, required=True, help="output folder DIR")
+    p.add_argument(
+        "--net", type=Path, default=d.net, help="any SUMO .net.xml (default: our four-zone town)"
+    )
+    p.add_argument("--cameras", type=int, default=d.cameras, help="number of cameras")
+    p.add_argument("--scenarios", type=int, default=d.scenarios, help="number of scenarios K")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
+    p.add_argument("--duration", type=float, default=d.duration, help="seconds per scenario")
+    p.add_argument("--fps", type=float, default=d.fps, help="frames per second")
+    p.add_argument(
+        "--collision-share",
+        type=float,
+        default=d.collision_share,
+        help="share of collision scenarios (the rest are near misses)",
+    )
+    p.add_argument("--no-video", action="store_true", help="ground truth only, no videos")
+    p.add_argument(
+        "--size",
+        type=image_size,
+        default=(d.width, d.height),
+        help=f"image size WxH (default {d.width}x{d.height}; e.g. 2048x2048)",
+    )
+    p.add_argument("--workers", type=int, default=d.workers, help="parallel processes")
+    p.add_argument(
+        "--cameras-file",
+        type=Path,
+        default=d.cameras_file,
+        help="a site YAML whose cameras (intrinsics + pose) to use instead of automatic placement",
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    width, height = args.size
+    opts = SuiteOptions(
+        out=args.out,
+        net=args.net,
+        cameras=args.cameras,
+        scenarios=args.scenarios,
+        seed=args.seed,
+        duration=args.duration,
+        fps=args.fps,
+        collision_share=args.collision_share,
+        video=not args.no_video,
+        width=width,
+        height=height,
+        workers=args.workers,
+        cameras_file=args.cameras_file,
+    )
+    manifest = generate_suite(opts)
+    n_col = sum(len(s["collisions"]) for s in manifest["scenarios"])
+    labels = [s["label"] for s in manifest["scenarios"]]
+    print(
+        f"wrote {args.out}/manifest.json: {labels.count('collision')} collision and "
+        f"{labels.count('safe')} safe scenarios, {n_col} collisions"
+    )
+    return 0

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from common.geometry import resample_polyline
-from common.paths import RoutePath
+from vtwin.common.geometry import resample_polyline
+from vtwin.common.paths import RoutePath
 
 __all__ = [
     "ARMS",

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common.paths import RoutePath
-from twin.layout import Manoeuvre
-from twin.network import Network
+from vtwin.common.paths import RoutePath
+from vtwin.twin.layout import Manoeuvre
+from vtwin.twin.network import Network
 
 __all__ = [
     "VEHICLE_TYPES",
@@ -113,7 +113,7 @@ def run_sumo(
     """
     import libsumo as traci  # extra 'twin'
 
-    from twin.network import sumo_binary
+    from vtwin.twin.network import sumo_binary
 
     # libsumo looks for its XML schemas under SUMO_HOME; the wheel knows where they are.
     os.environ.setdefault("SUMO_HOME", str(Path(sumo_binary("sumo")).parents[1]))
@@ -249,6 +249,6 @@ def conflict_points(
 
 def manoeuvre_path(net: Network, m: Manoeuvre) -> RoutePath:
     """The centre line of a manoeuvre as a path (true geometry, for scripting only)."""
-    from common.geometry import resample_polyline
+    from vtwin.common.geometry import resample_polyline
 
     return RoutePath(m.id, resample_polyline(net.route_shape(list(m.edges)), 0.5))

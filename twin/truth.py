@@ -16,6 +16,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "BOX_NOISE_PX",
+    "MIN_VISIBLE",
+    "SOURCES",
     "CollisionEvent",
     "ScenarioTruth",
     "VehicleInfo",
@@ -26,6 +29,14 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 TRUTH_VERSION = 1
+# Standard deviation of the Gaussian noise put on truth boxes where they stand in for a
+# detector's (path building and evaluation from truth), pixels per box edge.
+BOX_NOISE_PX = 2.0
+# A vehicle at least this visible (share of its box not hidden) in a camera counts as seen.
+MIN_VISIBLE = 0.3
+# What the twin's tools observe a scenario from: truth boxes with noise, or the detector on
+# the rendered video.
+SOURCES = ("truth", "video")
 
 
 @dataclass(frozen=True)
@@ -84,7 +95,7 @@ class ScenarioTruth:
     def render_rows(
         self, k: int
     ) -> list[tuple[int, str, tuple[int, int, int], float, float, float, float, float, float]]:
-        """Frame ``k`` as :meth:`twin.render.CameraRenderer.render` takes it: per vehicle
+        """Frame ``k`` as :meth:`vtwin.twin.render.CameraRenderer.render` takes it: per vehicle
         ``(index, type, colour, x, y, heading, length, width, height)``."""
         vidx, pose = self.frame(k)
         rows = []

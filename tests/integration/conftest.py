@@ -13,7 +13,7 @@ pytest.importorskip("libsumo", reason="the twin needs the 'twin' extra (eclipse-
 def small_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One collision and one safe scenario of our town, with small videos: built once."""
     from tests.helpers import SMALL_SUITE
-    from twin.suite import SuiteOptions, generate_suite
+    from vtwin.twin.suite import SuiteOptions, generate_suite
 
     out = tmp_path_factory.mktemp("suite")
     generate_suite(SuiteOptions(out=out, **SMALL_SUITE))
@@ -30,8 +30,8 @@ def free_endpoint() -> str:
 def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's suite (our town, seed 7: a collision and a near miss, 12 s, 20 fps, four
     1280x720 cameras) and its path maps: the pipeline's tests run the detector on its videos."""
-    from twin.pathbuild import PathBuildOptions, build_paths
-    from twin.suite import SuiteOptions, generate_suite
+    from vtwin.twin.pathbuild import PathBuildOptions, build_paths
+    from vtwin.twin.suite import SuiteOptions, generate_suite
 
     # VTWIN_TEST_BUS_SUITE: reuse a folder built by an earlier run (when iterating locally).
     cached = os.environ.get("VTWIN_TEST_BUS_SUITE")

@@ -43,7 +43,7 @@ def _env_vars_read_by_the_code() -> set[str]:
 
 
 def test_compose_is_consistent_with_the_code() -> None:
-    from services.cli import build_parser
+    from vtwin.cli import build_parser
 
     doc = _compose()
     services = doc["services"]
@@ -97,7 +97,7 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
 ) -> None:
     import json
 
-    from services.demo import Recorder
+    from vtwin.services.watch import Recorder
 
     manifest = json.loads((bus_suite / "manifest.json").read_text())
     sid = next(s["id"] for s in manifest["scenarios"] if s["label"] == "collision")
@@ -120,7 +120,7 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
         env.update({k: local(str(v)) for k, v in (svc.get("environment") or {}).items()})
         if "VTWIN_HEALTH_FILE" in env:
             env["VTWIN_HEALTH_FILE"] = str(tmp_path / f"{name}-{len(procs)}.alive")
-        argv = [sys.executable, "-m", "services.cli", *[local(c) for c in svc["command"][1:]]]
+        argv = [sys.executable, "-m", "vtwin.cli", *[local(c) for c in svc["command"][1:]]]
         for _ in range((svc.get("deploy") or {}).get("replicas", 1)):
             with open(tmp_path / f"{name}-{len(procs)}.log", "wb") as log:
                 procs.append(
@@ -128,7 +128,7 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
                 )
 
     try:
-        from services.router import wait_for_endpoint
+        from vtwin.services.router import wait_for_endpoint
 
         start("router")  # first: a client session waits until it reaches the router
         assert wait_for_endpoint(endpoint, 15)
@@ -136,7 +136,7 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
         with open(tmp_path / "watch.out", "wb") as out:
             procs.append(
                 subprocess.Popen(
-                    [sys.executable, "-m", "services.cli", "watch", "--connect", endpoint],
+                    [sys.executable, "-m", "vtwin.cli", "watch", "--connect", endpoint],
                     stdout=out, stderr=subprocess.STDOUT, cwd=REPO,
                 )
             )  # fmt: skip
@@ -189,7 +189,7 @@ def test_the_tls_override_is_consistent_with_the_code_and_the_configs() -> None:
     """deploy/compose.tls.yaml: known env vars, commands that parse, every config it names is
     in deploy/zenoh (copied to /etc/vtwin/zenoh by the Dockerfile), and every secret a config
     or env var reads is declared and mounted into that service."""
-    from services.cli import build_parser
+    from vtwin.cli import build_parser
 
     base = _compose()["services"]
     doc = yaml.safe_load((REPO / "deploy" / "compose.tls.yaml").read_text())

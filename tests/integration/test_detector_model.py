@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from common.detection import Detector
-from common.evaluation import box_iou
-from services.detector import default_model
 from tests.helpers import vtwin
+from vtwin.common.detection import Detector
+from vtwin.common.evaluation import box_iou
+from vtwin.services.detector import default_model
 
 pytestmark = pytest.mark.integration
 

@@ -30,8 +30,14 @@ def running_scenario(
     """All services of the demo's collision scenario as processes, a recording client, and the
     detectors started; yields once ``wait_for`` collision messages have arrived (``0``: once
     tracks flow). ``sources`` replaces some cameras' videos. Stops every process it started."""
-    from services.demo import Recorder
-    from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+    from vtwin.services.up import (
+        ProcessGroup,
+        UpOptions,
+        child_env,
+        start_detectors,
+        start_services,
+    )
+    from vtwin.services.watch import Recorder
 
     manifest = json.loads((bus_suite / "manifest.json").read_text())
     info = next(s for s in manifest["scenarios"] if s["label"] == "collision")
@@ -131,7 +137,7 @@ def test_router_killed_and_restarted_services_reconnect_and_nothing_is_lost(
     """kill -9 the router while collision messages flow and start a new one on the same
     endpoint: every service reconnects by itself, and every collision message the collision
     service published (its own count) ends up in the database once."""
-    from services.router import wait_for_endpoint
+    from vtwin.services.router import wait_for_endpoint
 
     db = tmp_path / "log.sqlite"
     with running_scenario(bus_suite, tmp_path, wait_for=3) as run:

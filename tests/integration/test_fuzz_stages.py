@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.messages import MessageError, decode_detections, decode_tracks, encode
+from vtwin.common.messages import MessageError, decode_detections, decode_tracks, encode
 
 pytestmark = pytest.mark.integration
 
@@ -45,9 +45,9 @@ def detections_payload(draw: Any) -> bytes:
 
 @pytest.fixture(scope="module")
 def fusion(bus_suite: Path) -> Any:
-    from common.paths import PathMap
-    from common.pipeline import FusionStage
-    from common.site import SiteConfig
+    from vtwin.common.paths import PathMap
+    from vtwin.common.pipeline import FusionStage
+    from vtwin.common.site import SiteConfig
 
     site = SiteConfig.load(bus_suite / "site.yaml")
     return lambda: FusionStage(site, PathMap.load(site.paths_file))
@@ -58,8 +58,8 @@ def fusion(bus_suite: Path) -> Any:
 )
 @given(st.lists(st.lists(detections_payload(), min_size=1, max_size=4), min_size=1, max_size=5))
 def test_the_fusion_stage_never_fails_on_decoded_detections(fusion: Any, ticks: Any) -> None:
-    from common.collision import CollisionConfig
-    from common.pipeline import CollisionStage
+    from vtwin.common.collision import CollisionConfig
+    from vtwin.common.pipeline import CollisionStage
 
     stage = fusion()
     collide = CollisionStage(CollisionConfig(), lambda xy: "z1")

@@ -60,10 +60,10 @@ def namespace() -> Iterator[tuple[str, str, str]]:
 def test_a_detector_in_another_network_namespace_survives_a_cut_link(
     bus_suite: Path, tmp_path: Path, namespace: tuple[str, str, str]
 ) -> None:
-    from services.demo import Recorder
-    from services.router import wait_for_endpoint
-    from services.up import ProcessGroup, UpOptions, child_env, start_detectors
     from tests.integration.test_faults import _cam_state, _until
+    from vtwin.services.router import wait_for_endpoint
+    from vtwin.services.up import ProcessGroup, UpOptions, child_env, start_detectors
+    from vtwin.services.watch import Recorder
 
     ns, host_if, host_ip = namespace
     endpoint = free_endpoint()
@@ -87,7 +87,7 @@ def test_a_detector_in_another_network_namespace_survives_a_cut_link(
             start_detectors(group, opts, pairs, start_at)
             with open(tmp_path / "logs" / "detector-cam4-netns.log", "wb") as log:
                 remote_det = subprocess.Popen(
-                    ["ip", "netns", "exec", ns, sys.executable, "-m", "services.cli", "detector",
+                    ["ip", "netns", "exec", ns, sys.executable, "-m", "vtwin.cli", "detector",
                      "--site", site, "--camera", "cam4", "--source",
                      str(bus_suite / sid / "cam4.mp4"), "--start-at", f"{start_at:.3f}",
                      "--replay-speed", "0.5", "--connect", remote],

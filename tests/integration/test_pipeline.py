@@ -59,8 +59,8 @@ def _collision_scenario(suite: Path) -> dict:
 def _truth_pair(suite: Path, info: dict, tracks: list, cols: list, start: float) -> dict:
     """Per collision message with p >= 0.5: the truth pair it names (or None), by matching
     tracks to true vehicles within 3 m at the same frame."""
-    from common.evaluation import assign_frame
-    from twin.truth import ScenarioTruth
+    from vtwin.common.evaluation import assign_frame
+    from vtwin.twin.truth import ScenarioTruth
 
     truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
     by_t = {round(m.t, 6): m for _, m in tracks}
@@ -92,17 +92,17 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
     """vtwin up on a twin collision scenario: a warning for the true pair on vtwin/**/collision
     before first contact, the same messages in the logger's database and history, and on
     SIGTERM every process it started is gone within a few seconds."""
-    from common.messages import decode_detections
-    from services.bus import ZenohOptions
-    from services.demo import Recorder
-    from services.watch import query_history
+    from vtwin.common.messages import decode_detections
+    from vtwin.services.bus import ZenohOptions
+    from vtwin.services.history import query_history
+    from vtwin.services.watch import Recorder
 
     info = _collision_scenario(bus_suite)
     contact = info["collisions"][0]["t"]
     endpoint = free_endpoint()
     db = tmp_path / "log.sqlite"
     cmd = [
-        sys.executable, "-m", "services.cli", "up", "--site", str(bus_suite / "site.yaml"),
+        sys.executable, "-m", "vtwin.cli", "up", "--site", str(bus_suite / "site.yaml"),
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint, "--db", str(db),
         "--log-dir", str(tmp_path / "logs"), "--quiet", "--start-delay", "5",
     ]  # fmt: skip
@@ -167,18 +167,18 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     """Same scenario, same model, same code: the services over Zenoh and services.replay in one
     process give the same collision messages when no frame was dropped or late. Replayed at
     half speed (capture times stay the video's) so a busy 2-core machine drops nothing."""
-    from common.detection import Detector
-    from common.messages import decode_detections
-    from common.paths import PathMap
-    from common.site import SiteConfig
-    from services.demo import Recorder
-    from services.detector import default_model
-    from services.replay import replay_videos
+    from vtwin.common.detection import Detector
+    from vtwin.common.messages import decode_detections
+    from vtwin.common.paths import PathMap
+    from vtwin.common.site import SiteConfig
+    from vtwin.harness.replay import replay_videos
+    from vtwin.services.detector import default_model
+    from vtwin.services.watch import Recorder
 
     info = _collision_scenario(bus_suite)
     endpoint = free_endpoint()
     cmd = [
-        sys.executable, "-m", "services.cli", "up", "--site", str(bus_suite / "site.yaml"),
+        sys.executable, "-m", "vtwin.cli", "up", "--site", str(bus_suite / "site.yaml"),
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
         "--exit-when-done", "--start-delay", "5", "--replay-speed", "0.5",
@@ -222,9 +222,9 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
     """An 8-camera site: eight detector processes, every camera reported up by the tracker,
     tracks published; half-speed replay so eight detectors fit on a 2-core machine."""
-    from services.demo import Recorder
-    from twin.pathbuild import PathBuildOptions, build_paths
-    from twin.suite import SuiteOptions, generate_suite
+    from vtwin.services.watch import Recorder
+    from vtwin.twin.pathbuild import PathBuildOptions, build_paths
+    from vtwin.twin.suite import SuiteOptions, generate_suite
 
     suite = tmp_path / "suite8"
     generate_suite(
@@ -236,7 +236,7 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
     )
     endpoint = free_endpoint()
     cmd = [
-        sys.executable, "-m", "services.cli", "up", "--site", str(suite / "site.yaml"),
+        sys.executable, "-m", "vtwin.cli", "up", "--site", str(suite / "site.yaml"),
         "--cameras", "8", "--sources", str(suite / "s000"), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
         "--exit-when-done", "--start-delay", "6", "--replay-speed", "0.5",

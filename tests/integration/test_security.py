@@ -57,10 +57,10 @@ def test_pipeline_runs_over_tls_with_authentication_and_wrong_credentials_are_re
 ) -> None:
     if shutil.which("openssl") is None:
         pytest.skip("the openssl command is needed to make the test's certificates")
-    from services.bus import ZenohOptions
-    from services.demo import Recorder
-    from services.router import wait_for_endpoint
-    from services.up import ProcessGroup
+    from vtwin.services.bus import ZenohOptions
+    from vtwin.services.router import wait_for_endpoint
+    from vtwin.services.up import ProcessGroup
+    from vtwin.services.watch import Recorder
 
     secrets = make_secrets(tmp_path / "secrets")
     endpoint = "tls/localhost:" + free_endpoint().rsplit(":", 1)[1]

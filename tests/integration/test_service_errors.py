@@ -82,7 +82,7 @@ def test_malformed_site_paths_or_model_name_the_file_and_key_and_start_nothing(
     the file and the key or problem, the exit status is 1 and no router ever listens."""
     import json
 
-    from services.router import wait_for_endpoint
+    from vtwin.services.router import wait_for_endpoint
 
     site = tmp_path / "site.yaml"
     text = SITE.read_text()
@@ -119,22 +119,22 @@ def test_malformed_site_paths_or_model_name_the_file_and_key_and_start_nothing(
 def test_malformed_messages_are_counted_and_the_tracker_keeps_serving(
     bus_suite: Path, tmp_path: Path
 ) -> None:
-    from common.messages import DetectionsMessage, decode_status, decode_tracks, encode
-    from services.bus import ZenohOptions, open_session
+    from vtwin.common.messages import DetectionsMessage, decode_status, decode_tracks, encode
+    from vtwin.services.bus import ZenohOptions, open_session
 
     endpoint = free_endpoint()
     env_args = ["--connect", endpoint]
     router = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "router", "--listen", endpoint], cwd=REPO
+        [sys.executable, "-m", "vtwin.cli", "router", "--listen", endpoint], cwd=REPO
     )
     tracker = None
     try:
-        from services.router import wait_for_endpoint
+        from vtwin.services.router import wait_for_endpoint
 
         assert wait_for_endpoint(endpoint, 15)
         with open(tmp_path / "tracker.log", "wb") as log_file:
             tracker = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", "tracker", "--site",
+                [sys.executable, "-m", "vtwin.cli", "tracker", "--site",
                  str(bus_suite / "site.yaml"), *env_args],
                 cwd=REPO, stderr=log_file,
             )  # fmt: skip

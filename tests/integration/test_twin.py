@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from common.geometry import apply_homography
-from common.paths import PathMap
-from common.site import SiteConfig
 from tests.helpers import SMALL_SUITE, netgenerate, vtwin
-from twin.network import Network
-from twin.render import CameraRenderer, Lighting
-from twin.suite import SuiteOptions, generate_suite, load_world
-from twin.truth import ScenarioTruth, footprint, footprints_overlap
+from vtwin.common.geometry import apply_homography
+from vtwin.common.paths import PathMap
+from vtwin.common.site import SiteConfig
+from vtwin.twin.network import Network
+from vtwin.twin.render import CameraRenderer, Lighting
+from vtwin.twin.suite import SuiteOptions, generate_suite, load_world
+from vtwin.twin.truth import ScenarioTruth, footprint, footprints_overlap
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -135,7 +135,7 @@ def test_truth_boxes_match_the_videos(small_suite: Path) -> None:
     ok, img = cap.read()
     cap.release()
     assert ok
-    from twin.render import LIGHTINGS
+    from vtwin.twin.render import LIGHTINGS
 
     empty = CameraRenderer(world.layout.cameras[2].model, scene, LIGHTINGS[info["lighting"]])
     diff = np.abs(img.astype(int) - empty.background.astype(int)).sum(axis=2)
@@ -162,7 +162,7 @@ def test_preview_and_paths_build_from_the_command_line(small_suite: Path) -> Non
         ],
     ):
         res = subprocess.run(
-            [sys.executable, "-m", "services.cli", *args],
+            [sys.executable, "-m", "vtwin.cli", *args],
             capture_output=True,
             text=True,
             timeout=300,
@@ -198,7 +198,7 @@ def test_any_netgenerate_network_gives_a_site_suite_and_path_map(kind: str, tmp_
     site = SiteConfig.load(out / "site.yaml")
     assert len(site.cameras) == 4
     Network.load(out / "net" / net.name)
-    from twin.pathbuild import PathBuildOptions, build_paths
+    from vtwin.twin.pathbuild import PathBuildOptions, build_paths
 
     pmap = build_paths(
         PathBuildOptions(
@@ -278,7 +278,7 @@ def test_eval_runs_the_papers_method_on_the_same_observations(small_suite: Path)
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "vtwin.cli",
             "eval",
             str(small_suite),
             "--method",
@@ -356,7 +356,7 @@ def test_eval_det_cache_gives_the_same_figures_without_the_detector(
     assert first.returncode == 0, first.stderr
     (entry,) = cache.glob("*.msgpack")
     model = tmp_path / "copy.onnx"
-    from services.detector import default_model
+    from vtwin.services.detector import default_model
 
     model.write_bytes(default_model().read_bytes())  # same bytes: same cache key
     second = vtwin(*args, "--det-cache", str(cache), "--model", str(model), timeout=600)
@@ -411,7 +411,7 @@ def test_twin_net_writes_a_netgenerate_network(tmp_path: Path) -> None:
     out = tmp_path / "rand13.net.xml"
     res = vtwin("twin", "net", "--kind", "rand", "--seed", "13", "--out", str(out))
     assert res.returncode == 0, res.stderr
-    from twin.network import Network
+    from vtwin.twin.network import Network
 
     net = Network.load(out)
     assert len(net.junctions) > 5 and len(net.edges) > 5

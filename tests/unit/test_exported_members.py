@@ -7,7 +7,7 @@ import importlib
 import pytest
 
 EXPECTED = {
-    "common": [
+    "vtwin.common": [
         "Association",
         "AssociationHistory",
         "CollisionConfig",
@@ -28,12 +28,12 @@ EXPECTED = {
         "assess_collisions",
         "build_path",
     ],
-    "common.alignment": [
+    "vtwin.common.alignment": [
         "AlignConfig",
         "FrameAligner",
         "Tick",
     ],
-    "common.collision": [
+    "vtwin.common.collision": [
         "CollisionConfig",
         "CollisionRisk",
         "assess_collisions",
@@ -41,7 +41,7 @@ EXPECTED = {
         "time_to_collision",
         "ttc_risks",
     ],
-    "common.detection": [
+    "vtwin.common.detection": [
         "COCO_VEHICLE_CLASSES",
         "Detections",
         "Detector",
@@ -52,7 +52,7 @@ EXPECTED = {
         "letterbox",
         "nms",
     ],
-    "common.evaluation": [
+    "vtwin.common.evaluation": [
         "CollisionOutcome",
         "DetectionScorer",
         "TrackingScorer",
@@ -62,12 +62,12 @@ EXPECTED = {
         "summarise_collisions",
         "sweep_thresholds",
     ],
-    "common.fusion": [
+    "vtwin.common.fusion": [
         "CameraView",
         "ground_observations",
         "merge_observations",
     ],
-    "common.geometry": [
+    "vtwin.common.geometry": [
         "PinholeCamera",
         "apply_homography",
         "as_points",
@@ -80,7 +80,7 @@ EXPECTED = {
         "resample_polyline",
         "tangent_at_arc",
     ],
-    "common.messages": [
+    "vtwin.common.messages": [
         "CollisionMessage",
         "DetectionsMessage",
         "HypothesisMessage",
@@ -99,7 +99,7 @@ EXPECTED = {
         "decode_tracks",
         "encode",
     ],
-    "common.paths": [
+    "vtwin.common.paths": [
         "PATHS_FORMAT",
         "PATHS_VERSION",
         "Association",
@@ -108,7 +108,7 @@ EXPECTED = {
         "RoutePath",
         "build_path",
     ],
-    "common.peers": [
+    "vtwin.common.peers": [
         "NorfairPeer",
         "PEERS",
         "PeerTracker",
@@ -116,7 +116,7 @@ EXPECTED = {
         "VelocityEstimate",
         "make_peer",
     ],
-    "common.pipeline": [
+    "vtwin.common.pipeline": [
         "CollisionStage",
         "FusionStage",
         "SitePipeline",
@@ -126,14 +126,14 @@ EXPECTED = {
         "tick_from_messages",
         "tracks_message",
     ],
-    "common.prediction": [
+    "vtwin.common.prediction": [
         "AssociationHistory",
         "PredictionConfig",
         "Predictions",
         "Predictor",
         "travel",
     ],
-    "common.reference": [
+    "vtwin.common.reference": [
         "ReferencePipeline",
         "ReferenceTracker",
         "associate_linear",
@@ -143,7 +143,7 @@ EXPECTED = {
         "downsample_reference",
         "predict_reference",
     ],
-    "common.site": [
+    "vtwin.common.site": [
         "CameraConfig",
         "CameraPose",
         "Intrinsics",
@@ -152,7 +152,7 @@ EXPECTED = {
         "Thresholds",
         "ZoneConfig",
     ],
-    "common.tracking": [
+    "vtwin.common.tracking": [
         "Track",
         "Tracker",
         "TrackerConfig",
@@ -184,7 +184,7 @@ ALLOWED_IN_COMMON = {
     "scipy",
     "msgpack",
     "yaml",
-    "common",
+    "vtwin.common",
 }
 
 
@@ -192,19 +192,23 @@ def test_common_imports_only_pure_libraries() -> None:
     """common/ stays pure: no Zenoh, OpenCV, onnxruntime, processes or sockets.
 
     Exceptions: common/detection.py holds the onnxruntime session and letterboxes with OpenCV
-    (as design.md and the detector issue place it; its decode and NMS are pure numpy); and
-    common/peers.py wraps the optional peer trackers (pure tracking code, no I/O)."""
+    (its decode and NMS are pure numpy); and common/peers.py wraps the optional peer trackers
+    (pure tracking code, no I/O). Of vtwin itself, only vtwin.common."""
     import ast
     from pathlib import Path
 
     for file in (Path(__file__).parents[2] / "common").glob("*.py"):
         for node in ast.walk(ast.parse(file.read_text())):
             if isinstance(node, ast.Import):
-                names = {a.name.split(".")[0] for a in node.names}
+                modules = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module:
-                names = {node.module.split(".")[0]}
+                modules = [node.module]
             else:
                 continue
+            names = {
+                "vtwin.common" if m.startswith("vtwin.common.") else m.split(".")[0]
+                for m in modules
+            }
             allowed = ALLOWED_IN_COMMON | {
                 "detection.py": {"cv2", "onnxruntime", "ast"},
                 "peers.py": {"norfair", "trackers", "supervision"},

@@ -5,7 +5,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.alignment import AlignConfig, FrameAligner
+from vtwin.common.alignment import AlignConfig, FrameAligner
 
 
 def _aligner(wait: float = 0.1) -> FrameAligner[str]:

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from common.collision import CollisionConfig, assess_collisions
-from common.reference import collision_reference
 from tests.helpers import line, predictions
+from vtwin.common.collision import CollisionConfig, assess_collisions
+from vtwin.common.reference import collision_reference
 
 T = 3.0
 TIMES = np.linspace(0.0, T, 31)  # the reference's t_k = (k - 1) / (M - 1) * T
@@ -222,7 +222,7 @@ def test_two_standing_vehicles_give_the_same_answer_in_either_order() -> None:
 
 
 def test_time_to_collision_of_hand_checked_cases() -> None:
-    from common.collision import time_to_collision
+    from vtwin.common.collision import time_to_collision
 
     # Head-on, 20 m apart, closing at 10 m/s, radius 2: contact when 2 m apart, after 1.8 s.
     # Already within the radius: 0. Parallel at 5 m: never. Moving apart: never.
@@ -236,7 +236,7 @@ def test_time_to_collision_of_hand_checked_cases() -> None:
 
 
 def test_ttc_baseline_warns_a_crossing_pair_and_not_a_far_one() -> None:
-    from common.collision import ttc_risks
+    from vtwin.common.collision import ttc_risks
 
     ids = np.array([4, 2, 9])
     xy = np.array([[-10.0, 0.0], [0.0, 10.0], [100.0, 100.0]])

@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.collision import CollisionConfig
-from common.messages import (
+from vtwin.common.collision import CollisionConfig
+from vtwin.common.messages import (
     CollisionMessage,
     DetectionsMessage,
     HypothesisMessage,
@@ -31,8 +31,8 @@ from common.messages import (
     decode_tracks,
     encode,
 )
-from common.pipeline import CollisionStage
-from services.logger import parse_history_parameters, selector_parameters
+from vtwin.common.pipeline import CollisionStage
+from vtwin.services.logger import parse_history_parameters, selector_parameters
 
 DET = DetectionsMessage("cam1", 3, 1.7e9, (1280, 720), np.array([[10, 20, 50, 60, 0.9, 2.0]]))
 HYP = HypothesisMessage("S_left", 120, np.array([[1.5, 0.0], [1.0, 2.0], [0.5, 4.0]]), 0.5)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.detection import Detector, DetectorError, decode, letterbox, nms
+from vtwin.common.detection import Detector, DetectorError, decode, letterbox, nms
 
 
 def _output(rows: list[tuple[float, float, float, float, list[float]]]) -> np.ndarray:

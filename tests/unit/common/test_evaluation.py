@@ -5,7 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from common.evaluation import CollisionOutcome, TrackingScorer, assign_frame, summarise_collisions
+from vtwin.common.evaluation import (
+    CollisionOutcome,
+    TrackingScorer,
+    assign_frame,
+    summarise_collisions,
+)
 
 
 def _run(
@@ -106,7 +111,7 @@ def test_absorbed_scenarios_keep_their_ids_apart() -> None:
 
 
 def test_average_precision_of_a_hand_checked_case() -> None:
-    from common.evaluation import average_precision
+    from vtwin.common.evaluation import average_precision
 
     # Sorted: right, wrong, right, right of 3 truths. Precision envelope is 1.0 up to recall 1/3
     # (34 of the 101 recall points 0.00..0.33) and 0.75 above (67 points).
@@ -116,7 +121,7 @@ def test_average_precision_of_a_hand_checked_case() -> None:
 
 
 def test_detection_scorer_matches_greedily_and_ignores_what_it_should() -> None:
-    from common.evaluation import DetectionScorer
+    from vtwin.common.evaluation import DetectionScorer
 
     sc = DetectionScorer(class_agnostic=True)
     truth = [[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10]]
@@ -136,7 +141,7 @@ def test_detection_scorer_matches_greedily_and_ignores_what_it_should() -> None:
 
 
 def test_the_threshold_sweep_hand_checked() -> None:
-    from common.evaluation import sweep_thresholds
+    from vtwin.common.evaluation import sweep_thresholds
 
     # Collision at t=5: p 0.3 at 2.0 s, 0.8 at 4.0 s (and 0.9 after contact, which is too late).
     col = CollisionOutcome("a", "collision", {(1, 2): 5.0})

@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.fusion import CameraView, ground_observations, merge_observations
-from common.geometry import PinholeCamera, apply_homography
+from vtwin.common.fusion import CameraView, ground_observations, merge_observations
+from vtwin.common.geometry import PinholeCamera, apply_homography
 
 
 def test_points_of_different_cameras_merge_and_of_one_camera_do_not() -> None:

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from common.geometry import (
+from vtwin.common.geometry import (
     PinholeCamera,
     apply_homography,
     box_ground_points,

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.messages import (
+from vtwin.common.messages import (
     MAX_BOXES,
     CollisionMessage,
     DetectionsMessage,

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from common.paths import PathMap, PathMapError, RoutePath, build_path
-from twin.synthetic import crossroads, traversals
+from vtwin.common.paths import PathMap, PathMapError, RoutePath, build_path
+from vtwin.twin.synthetic import crossroads, traversals
 
 ROUTES = {r.id: r for r in crossroads()}
 

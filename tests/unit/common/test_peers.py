@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.peers import PEERS, VelocityEstimate, make_peer
-from common.tracking import TrackerConfig
+from vtwin.common.peers import PEERS, VelocityEstimate, make_peer
+from vtwin.common.tracking import TrackerConfig
 
 
 def test_the_velocity_estimate_is_the_slope_over_the_window() -> None:

@@ -6,11 +6,16 @@ import dataclasses
 
 import numpy as np
 
-from common.collision import CollisionConfig, assess_collisions
-from common.messages import decode_tracks, encode
-from common.pipeline import CollisionStage, TickResult, predictions_from_tracks, tracks_message
-from common.tracking import TrackSnapshot
 from tests.helpers import line, predictions
+from vtwin.common.collision import CollisionConfig, assess_collisions
+from vtwin.common.messages import decode_tracks, encode
+from vtwin.common.pipeline import (
+    CollisionStage,
+    TickResult,
+    predictions_from_tracks,
+    tracks_message,
+)
+from vtwin.common.tracking import TrackSnapshot
 
 
 def _tick(pred) -> TickResult:  # type: ignore[no-untyped-def]

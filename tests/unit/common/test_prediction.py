@@ -5,11 +5,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.paths import PathMap, RoutePath
-from common.prediction import PredictionConfig, Predictor, travel
-from common.reference import associate_reference, build_reference_trees, predict_reference
 from tests.helpers import straight_path
-from twin.synthetic import crossroads
+from vtwin.common.paths import PathMap, RoutePath
+from vtwin.common.prediction import PredictionConfig, Predictor, travel
+from vtwin.common.reference import associate_reference, build_reference_trees, predict_reference
+from vtwin.twin.synthetic import crossroads
 
 FPS = 20.0
 CROSS = PathMap(crossroads())
@@ -149,8 +149,8 @@ def test_young_tracks_are_not_predicted_until_their_window_is_full() -> None:
 def test_a_coasting_track_is_not_predicted_by_the_pipeline() -> None:
     """Regression: a stale track coasting on a wrong, low velocity "collided" with the track
     that took over its detections."""
-    from common.pipeline import SitePipeline
-    from common.tracking import TrackerConfig
+    from vtwin.common.pipeline import SitePipeline
+    from vtwin.common.tracking import TrackerConfig
 
     route = straight_path("r", [0, 0], [200, 0])
     pipe = SitePipeline(

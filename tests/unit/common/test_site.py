@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import yaml
 
-from common.geometry import apply_homography
-from common.site import SiteConfig, SiteConfigError
+from vtwin.common.geometry import apply_homography
+from vtwin.common.site import SiteConfig, SiteConfigError
 
 EXAMPLE = Path(__file__).parents[3] / "deploy" / "example-site" / "site.yaml"
 

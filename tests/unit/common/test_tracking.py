@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.reference import ReferenceTracker
-from common.tracking import Tracker, TrackerConfig
+from vtwin.common.reference import ReferenceTracker
+from vtwin.common.tracking import Tracker, TrackerConfig
 
 FPS = 20.0
 

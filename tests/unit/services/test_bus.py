@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from services.bus import BoundedQueue, Keys, ZenohOptions, add_zenoh_arguments
+from vtwin.services.bus import BoundedQueue, Keys, ZenohOptions, add_zenoh_arguments
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -60,9 +60,9 @@ def test_the_queue_drops_the_oldest_and_counts() -> None:
 
 
 def test_sources_per_camera(tmp_path: Path) -> None:
-    from common.site import SiteConfig
-    from services.detector import camera_source
-    from services.up import resolve_sources
+    from vtwin.common.site import SiteConfig
+    from vtwin.services.detector import camera_source
+    from vtwin.services.up import resolve_sources
 
     site = SiteConfig.load(Path(__file__).parents[3] / "deploy" / "example-site" / "site.yaml")
     (tmp_path / "cam1.mp4").write_bytes(b"")
@@ -82,7 +82,7 @@ def test_sources_per_camera(tmp_path: Path) -> None:
 def test_the_heartbeat_touches_its_file_at_most_once_a_period(tmp_path: Path) -> None:
     import os
 
-    from services.bus import Heartbeat
+    from vtwin.services.bus import Heartbeat
 
     f = tmp_path / "alive"
     hb = Heartbeat(str(f), period_s=3600.0)

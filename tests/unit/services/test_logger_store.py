@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from common.messages import CollisionMessage
-from services.logger import CollisionLog, parse_history_parameters, selector_parameters
+from vtwin.common.messages import CollisionMessage
+from vtwin.services.logger import CollisionLog, parse_history_parameters, selector_parameters
 
 
 def _msg(t: float, ids: tuple[int, int] = (1, 2), p: float = 0.5) -> CollisionMessage:

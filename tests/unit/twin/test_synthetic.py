@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.synthetic import ScriptedVehicle, closest_approach, crossroads, simulate
+from vtwin.twin.synthetic import ScriptedVehicle, closest_approach, crossroads, simulate
 
 
 def test_crossroads_routes_start_and_end_on_their_arms() -> None:

@@ -12,17 +12,21 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from common.paths import PathMap
-from common.site import SiteConfig
-from services.annotate import mosaic, render_scenario
+from vtwin.common.paths import PathMap
+from vtwin.common.site import SiteConfig
+from vtwin.harness.annotate import mosaic, render_scenario
+from vtwin.harness.observations import ObservationSource, observations
+from vtwin.harness.scoring import ScenarioRun
+from vtwin.twin.truth import ScenarioTruth
 
-__all__ = ["TARGETS", "worst_cases", "write_report"]
+__all__ = ["TARGETS", "ReportInputs", "worst_cases", "write_report"]
 
 # The issue's floors for the 100-scenario video suite.
 TARGETS = {
@@ -39,6 +43,17 @@ LABELS = {
     "bytetrack": "ByteTrack + our prediction",
     "ocsort": "OC-SORT + our prediction",
 }
+
+
+@dataclass(frozen=True)
+class ReportInputs:
+    """What a report says of the run besides its figures: where it goes, the command that
+    reproduces it, the suite and where the observations came from."""
+
+    out: Path
+    command: str
+    suite: Path
+    observing: ObservationSource
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -69,7 +84,12 @@ def worst_cases(summary: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def _plots(out: Path, summaries: dict[str, dict[str, Any]], alarm: float) -> list[str]:
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise RuntimeError(
+            "the report's plots need matplotlib: pip install 'vtwin[report]' (or '.[report]')"
+        ) from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -141,7 +161,9 @@ def _plots(out: Path, summaries: dict[str, dict[str, Any]], alarm: float) -> lis
 
 
 def _render_case(
-    opts: Any,
+    inputs: ReportInputs,
+    method: str,
+    alarm_p: float,
     site: SiteConfig,
     path_map: PathMap,
     manifest: dict[str, Any],
@@ -151,16 +173,16 @@ def _render_case(
 ) -> tuple[str, str] | None:
     """Re-run one scenario with the headline method, keeping every tick; video and a still
     strip. None when the suite has no videos of it."""
-    from services.evaluate import ScenarioRun, observations
-    from twin.truth import ScenarioTruth
-
-    sdir = opts.suite / sid
+    sdir = inputs.suite / sid
     if not all((sdir / f"{c.id}.mp4").is_file() for c in site.cameras):
         return None
     info = next(s for s in manifest["scenarios"] if s["id"] == sid)
     truth = ScenarioTruth.load(sdir / "truth.msgpack")
-    run = ScenarioRun(site, path_map, info, truth, opts, opts.methods[0], keep_ticks=True)
-    for obs in observations(site, path_map, info, truth, opts):
+    src = inputs.observing
+    run = ScenarioRun(
+        site, path_map, info, truth, alarm_p, method, src.min_visible, keep_ticks=True
+    )
+    for obs in observations(site, path_map, info, truth, sdir, src):
         run.step(obs)
     n = len(truth.frame_times)
     if focus_t is None:  # the moment of the strongest false warning
@@ -172,67 +194,49 @@ def _render_case(
         )  # fmt: skip
         focus_t = float(best[0])
     idx = [int(np.clip(round((focus_t + d) * truth.fps), 0, n - 1)) for d in (-2, -1, -0.5, 0)]
-    video = opts.out / f"{name}.mp4"
+    video = inputs.out / f"{name}.mp4"
     stills = render_scenario(
-        video, site, path_map, sdir, run.ticks, n, truth.fps, run.alarm_p, f"{name} {sid}", idx
+        video, site, path_map, sdir, run.ticks, n, truth.fps, alarm_p, f"{name} {sid}", idx
     )
     small = [
         np.asarray(cv2.resize(f, (f.shape[1] // 2, f.shape[0] // 2)), dtype=np.uint8)
         for f in stills
     ]
-    picture = opts.out / f"{name}.png"
+    picture = inputs.out / f"{name}.png"
     cv2.imwrite(str(picture), mosaic(small, 2))
     return video.name, picture.name
 
 
-def _command(opts: Any) -> str:
-    parts = [
-        "vtwin eval",
-        str(opts.suite),
-        "--from",
-        opts.source,
-        "--method",
-        ",".join(opts.methods),
-    ]
-    if opts.scenarios:
-        parts += ["--scenarios", str(opts.scenarios)]
-    if opts.alarm_p is not None:
-        parts += ["--alarm-p", str(opts.alarm_p)]
-    if opts.source == "truth":
-        parts += ["--noise-px", str(opts.noise_px)]
-    if getattr(opts, "det_cache", None) is not None:
-        parts += ["--det-cache", str(opts.det_cache)]
-    return " ".join(parts + ["--out", str(opts.out)])
-
-
 def write_report(
-    opts: Any,
+    inputs: ReportInputs,
     site: SiteConfig,
     path_map: PathMap,
     manifest: dict[str, Any],
     summaries: dict[str, dict[str, Any]],
 ) -> Path:
-    """Write the report into ``opts.out``; returns the path of REPORT.md."""
-    out: Path = opts.out
+    """Write the report into ``inputs.out``; ``summaries``: per method, the headline first.
+    Returns the path of REPORT.md."""
+    out, src = inputs.out, inputs.observing
     out.mkdir(parents=True, exist_ok=True)
-    first = summaries[opts.methods[0]]
+    method = next(iter(summaries))
+    first = summaries[method]
     alarm = first["alarm_p"]
     plots = _plots(out, summaries, alarm)
     (out / "summary.json").write_text(json.dumps(summaries, indent=1))
     n_col = sum(1 for s in manifest["scenarios"][: first["scenarios"]] if s["label"] == "collision")
     lines = [
-        f"# vtwin evaluation: {opts.suite.name}",
+        f"# vtwin evaluation: {inputs.suite.name}",
         "",
-        f"Suite `{opts.suite}`: {first['scenarios']} scenarios ({n_col} scripted collisions, "
+        f"Suite `{inputs.suite}`: {first['scenarios']} scenarios ({n_col} scripted collisions, "
         f"{first['scenarios'] - n_col} safe with near misses), site `{site.site}`, "
-        f"{len(site.cameras)} cameras; observations from **{opts.source}**"
-        + (f" (truth boxes + {opts.noise_px:g} px noise)" if opts.source == "truth" else "")
+        f"{len(site.cameras)} cameras; observations from **{src.source}**"
+        + (f" (truth boxes + {src.noise_px:g} px noise)" if src.source == "truth" else "")
         + f"; alarm threshold p >= {alarm:g}. All methods ran on the same observations in the "
         "same run.",
         "",
         "Reproduce:",
         "",
-        f"    {_command(opts)}",
+        f"    {inputs.command}",
         "",
         "## Headline and targets",
         "",
@@ -285,18 +289,20 @@ def write_report(
     lines += ["|---|---|---|"]
     for k, v in first["stage_ms_p50"].items():
         lines.append(f"| {k} | {_fmt(v)} | {_fmt(first['stage_ms_p99'][k])} |")
-    if opts.det_cache is not None and opts.source == "video":
+    if src.det_cache is not None and src.source == "video":
         lines += [
             "",
             f"Detection times are those measured when the `--det-cache` entries "
-            f"(`{opts.det_cache}`) were made, not in this run.",
+            f"(`{src.det_cache}`) were made, not in this run.",
         ]
     lines += ["", "## Worst cases (headline method)", ""]
     cases = worst_cases(first)
     if "missed" in cases:
         c = cases["missed"]
         col = c["collision"]
-        got = _render_case(opts, site, path_map, manifest, c["scenario"], "worst_missed", col["t"])
+        got = _render_case(
+            inputs, method, alarm, site, path_map, manifest, c["scenario"], "worst_missed", col["t"]
+        )
         lines.append(
             f"- Worst {'missed collision' if c['why'] == 'missed' else 'collision (shortest lead)'}"
             f": scenario `{c['scenario']}`, vehicles {' and '.join(col['ids'])}, contact at "
@@ -309,7 +315,17 @@ def write_report(
         lines.append("- No collision in this suite.")
     if "false_alarm" in cases:
         c = cases["false_alarm"]
-        got = _render_case(opts, site, path_map, manifest, c["scenario"], "worst_false_alarm", None)
+        got = _render_case(
+            inputs,
+            method,
+            alarm,
+            site,
+            path_map,
+            manifest,
+            c["scenario"],
+            "worst_false_alarm",
+            None,
+        )
         lines.append(
             f"- Worst false alarm: safe scenario `{c['scenario']}`, a pair warned with p "
             f"{c['max_p']:.2f}."

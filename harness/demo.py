@@ -16,101 +16,35 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-import zenoh
 from tqdm import tqdm
 
-from common.messages import (
-    CollisionMessage,
-    MessageError,
-    TracksMessage,
-    decode_collision,
-    decode_tracks,
-)
-from common.pipeline import TickResult, tick_from_messages
-from common.site import SiteConfig
-from services.annotate import mosaic, render_scenario
-from services.bus import DEFAULT_ROUTER, Keys, ZenohOptions, open_session, wait_for_services
-from services.evaluate import EvalOptions, ScenarioRun, load_paths
-from services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
-from services.watch import StatusStore
-from twin.suite import SuiteOptions, generate_suite
-from twin.truth import ScenarioTruth
+from vtwin.common.messages import CollisionMessage
+from vtwin.common.pipeline import TickResult, tick_from_messages
+from vtwin.common.site import SiteConfig
+from vtwin.harness.annotate import mosaic, render_scenario
+from vtwin.harness.scoring import ScenarioRun
+from vtwin.services.bus import DEFAULT_ROUTER, ZenohOptions
+from vtwin.services.history import query_history
+from vtwin.services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+from vtwin.services.watch import Recorder
+from vtwin.twin.pathbuild import suite_paths
+from vtwin.twin.suite import SuiteOptions, generate_suite
+from vtwin.twin.truth import ScenarioTruth
 
-__all__ = ["Recorder", "run_demo"]
+__all__ = ["add_parser", "run", "run_demo"]
 
 FPS = 20.0
 DURATION_S = 12.0
-
-
-class Recorder:
-    """A client that keeps every tracks and collision message of a site, with arrival times."""
-
-    def __init__(self, site: str, connect: str | ZenohOptions) -> None:
-        self.keys = Keys(site)
-        self.opts = (
-            connect if isinstance(connect, ZenohOptions) else ZenohOptions("client", (connect,))
-        )
-        self.tracks: list[tuple[float, TracksMessage]] = []
-        self.collisions: list[tuple[float, CollisionMessage]] = []
-        self.rejected = 0
-        self.status = StatusStore(site)
-        self._lock = threading.Lock()
-        self._session: zenoh.Session | None = None
-
-    def __enter__(self) -> Recorder:
-        self._session = open_session(self.opts)
-        self._session.declare_subscriber(self.keys.tracks, self._on_tracks)
-        self._session.declare_subscriber(self.keys.collision("*"), self._on_collision)
-        self._session.declare_subscriber(self.status.keyexpr, self.status.on_status)
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        if self._session is not None:
-            self._session.close()
-
-    @property
-    def session(self) -> zenoh.Session:
-        assert self._session is not None
-        return self._session
-
-    def _on_tracks(self, sample: zenoh.Sample) -> None:
-        # Decoding is quick next to the 100 ms between ticks; a demo client may do it here.
-        try:
-            m = decode_tracks(sample.payload.to_bytes())
-        except MessageError:
-            self.rejected += 1
-            return
-        with self._lock:
-            self.tracks.append((time.time(), m))
-
-    def _on_collision(self, sample: zenoh.Sample) -> None:
-        try:
-            m = decode_collision(sample.payload.to_bytes())
-        except MessageError:
-            self.rejected += 1
-            return
-        with self._lock:
-            self.collisions.append((time.time(), m))
-
-    def take(
-        self,
-    ) -> tuple[list[tuple[float, TracksMessage]], list[tuple[float, CollisionMessage]]]:
-        with self._lock:
-            out = (self.tracks, self.collisions)
-            self.tracks, self.collisions = [], []
-            return out
-
-    def wait_for_services(self, services: tuple[str, ...], timeout: float = 30.0) -> None:
-        wait_for_services(self.session, self.keys, services, timeout)
+DEMO_SEED = 7
 
 
 def _suite(out: Path, seed: int, quiet: bool) -> Path:
@@ -146,8 +80,6 @@ def _bus_run(
     alarm_p: float,
 ) -> tuple[dict[str, tuple[float, list[Any], list[Any], int, int]], list[dict[str, Any]]]:
     """Run every scenario through the services; the messages each got, and the history."""
-    from services.watch import query_history
-
     site = SiteConfig.load(suite / "site.yaml")
     db = out / "collisions.sqlite"
     for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
@@ -173,10 +105,9 @@ def _bus_run(
                 seen = 0
                 while group.running("detector"):
                     time.sleep(0.1)
-                    with rec._lock:
-                        new_cols = rec.collisions[seen:]
-                        seen = len(rec.collisions)
-                        done = len(rec.tracks)
+                    new_cols = rec.collisions_since(seen)
+                    seen += len(new_cols)
+                    done, _ = rec.counts()
                     bar.update(max(0, min(n, done) - bar.n))
                     for _, m in new_cols:
                         if m.p >= alarm_p and m.ids not in warned:
@@ -212,7 +143,7 @@ def _bus_run(
 
 def run_demo(
     out: Path,
-    seed: int = 7,
+    seed: int = DEMO_SEED,
     quiet: bool = False,
     listen: str = DEFAULT_ROUTER,
     model: Path | None = None,
@@ -221,8 +152,7 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     suite = _suite(out, seed, quiet)
     site = SiteConfig.load(suite / "site.yaml")
-    opts = EvalOptions(suite=suite, progress=not quiet)
-    path_map = load_paths(opts)
+    path_map = suite_paths(suite, progress=not quiet)
     manifest = json.loads((suite / "manifest.json").read_text())
     alarm = site.thresholds.alarm_p
     recorded, history = _bus_run(out, suite, manifest, listen, model, quiet, alarm)
@@ -231,7 +161,7 @@ def run_demo(
     for info in manifest["scenarios"]:
         sid, label = info["id"], info["label"]
         truth = ScenarioTruth.load(suite / sid / "truth.msgpack")
-        run = ScenarioRun(site, path_map, info, truth, opts)
+        run = ScenarioRun(site, path_map, info, truth, alarm)
         start_at, tracks, cols, dropped, late = recorded[sid]
         by_t: dict[float, list[CollisionMessage]] = {}
         for _, m in cols:
@@ -311,3 +241,38 @@ def run_demo(
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the distributed pipeline on a collision and a safe scenario; videos and PNGs",
+        description="Build path maps, run a collision and a safe near-miss scenario through "
+        "tracking, prediction and collision assessment, and write annotated videos, PNGs and "
+        "summary.json.",
+    )
+    p.add_argument("--out", type=Path, default=Path("vtwin-demo"), help="output folder")
+    p.add_argument("--seed", type=int, default=DEMO_SEED, help="random seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or live warnings")
+    p.add_argument(
+        "--listen", default=DEFAULT_ROUTER, help="the router's endpoint (clients connect here)"
+    )
+    p.add_argument("--model", type=Path, default=None, help="ONNX detector (default: ours)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = run_demo(
+        args.out, seed=args.seed, quiet=args.quiet, listen=args.listen, model=args.model
+    )
+    print(f"wrote {args.out}/summary.json")
+    for sc in summary["scenarios"]:
+        warned = sum(c["warned_before"] for c in sc["collisions"])
+        leads = [f"{c['lead_s']:.2f}s" for c in sc["collisions"] if c["lead_s"]]
+        print(
+            f"  {sc['label']:>9}: {len(sc['collisions'])} true collision(s), "
+            f"{warned} warned before contact (lead {', '.join(leads) or '-'}), "
+            f"{sc['false_warning_pairs']} falsely warned pair(s), IDF1 {sc['idf1']:.2f}"
+        )
+        print(f"             video {sc['video']}  picture {sc['picture']}")
+    return 0

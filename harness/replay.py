@@ -1,12 +1,11 @@
 """The distributed pipeline's stages, run in one process over a scenario's videos.
 
-Frame ``k`` of every camera is detected with the same :class:`common.detection.Detector`,
+Frame ``k`` of every camera is detected with the same :class:`vtwin.common.detection.Detector`,
 stamped ``start + k / fps`` as the detector service stamps file replays, fused and tracked by
-:class:`common.pipeline.FusionStage` and assessed by :class:`common.pipeline.CollisionStage`
-after a msgpack round trip of the tracks message, exactly as the tracker and collision services
-do. With no frame dropped or late, the distributed run gives the same messages; ``vtwin eval
---from video`` and the equivalence test use this.
-"""
+:class:`vtwin.common.pipeline.FusionStage` and assessed by
+:class:`vtwin.common.pipeline.CollisionStage` after a msgpack round trip of the tracks message,
+exactly as the tracker and collision services do. With no frame dropped or late, the distributed
+run gives the same messages; ``vtwin eval --from video`` and the equivalence test use this."""
 
 from __future__ import annotations
 
@@ -18,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.collision import CollisionRisk
-from common.detection import Detector
-from common.messages import (
+from vtwin.common.collision import CollisionRisk
+from vtwin.common.detection import Detector
+from vtwin.common.messages import (
     CollisionMessage,
     DetectionsMessage,
     TracksMessage,
@@ -28,9 +27,9 @@ from common.messages import (
     decode_tracks,
     encode,
 )
-from common.paths import PathMap
-from common.pipeline import CollisionStage, FusionStage, TickResult
-from common.site import SiteConfig
+from vtwin.common.paths import PathMap
+from vtwin.common.pipeline import CollisionStage, FusionStage, TickResult
+from vtwin.common.site import SiteConfig
 
 __all__ = ["DetectedFrame", "ReplayFrame", "detect_videos", "replay_videos"]
 
@@ -108,7 +107,7 @@ def replay_videos(
 ) -> Iterator[ReplayFrame]:
     """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision."""
     fusion = FusionStage(site, path_map)
-    collision = CollisionStage(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+    collision = CollisionStage.for_site(site)
     for fr in detect_videos(site, scenario_dir, detector, fps, start):
         t1 = time.perf_counter()
         tracks, tick = fusion.step(fr.t, fr.detections)

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from common.paths import PathMap
-from twin.render import LIGHTINGS, CameraRenderer, Image
-from twin.suite import load_world, renderer_seed
-from twin.truth import ScenarioTruth
+from vtwin.common.paths import PathMap
+from vtwin.harness.annotate import mosaic
+from vtwin.twin.render import LIGHTINGS, CameraRenderer, Image
+from vtwin.twin.suite import load_world, renderer_seed
+from vtwin.twin.truth import ScenarioTruth
 
-__all__ = ["draw_polyline_3d", "preview"]
+__all__ = ["add_parser", "draw_polyline_3d", "preview", "run"]
 
 PATH_COLOURS = [(255, 180, 0), (0, 200, 255), (255, 0, 200), (0, 255, 120), (120, 120, 255)]
 
@@ -108,13 +110,20 @@ def preview(suite: Path, scenario: str | None, out: Path, frame: int | None = No
             cv2.LINE_AA,
         )
         tiles.append(img)
-    cols = 2 if len(tiles) > 1 else 1
-    h, w = tiles[0].shape[:2]
-    rows_n = -(-len(tiles) // cols)
-    mosaic = np.zeros((rows_n * h, cols * w, 3), dtype=np.uint8)
-    for k, t in enumerate(tiles):
-        rr, cc_ = divmod(k, cols)
-        mosaic[rr * h : (rr + 1) * h, cc_ * w : (cc_ + 1) * w] = t
     out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), mosaic)
+    cv2.imwrite(str(out), mosaic(tiles, cols=2 if len(tiles) > 1 else 1))
     return out
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("preview", help="a PNG mosaic of all cameras at one frame")
+    p.add_argument("dir", type=Path, help="suite folder")
+    p.add_argument("--scenario", default=None, help="scenario id (default: first collision)")
+    p.add_argument("--frame", type=int, default=None, help="frame index (default: contact)")
+    p.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    print(f"wrote {preview(args.dir, args.scenario, args.out, args.frame)}")
+    return 0

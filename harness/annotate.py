@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from common.collision import CollisionRisk
-from common.paths import PathMap
-from common.pipeline import TickResult
-from common.site import SiteConfig
+from vtwin.common.collision import CollisionRisk
+from vtwin.common.paths import PathMap
+from vtwin.common.pipeline import TickResult
+from vtwin.common.site import SiteConfig
 
 __all__ = ["CameraOverlay", "TopDownView", "mosaic", "render_scenario"]
 
@@ -201,8 +201,8 @@ def render_scenario(
     collision risks) and the map; returns the composed frames at the indices ``stills``."""
     from tqdm import tqdm
 
-    from common.prediction import Predictions
-    from common.tracking import TrackSnapshot
+    from vtwin.common.prediction import Predictions
+    from vtwin.common.tracking import TrackSnapshot
 
     overlays = [CameraOverlay(c.image_to_world(), *c.image_size) for c in site.cameras]
     view = TopDownView(path_map, px_per_m=2.0)

@@ -1,0 +1,205 @@
+"""Scoring a method on a scenario against its truth, and a method over a suite.
+
+A warning is a tick where a pair's ``p`` is at least the alarm threshold. Tracks are mapped to
+true vehicles frame by frame (Hungarian, within ``MATCH_M``), so a warning names a true pair. A
+true collision counts when its contact point is inside some camera's view; it is *detected*
+when its pair was warned before first contact; lead time is contact time minus first warning.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vtwin.common.detection import DetectorConfig
+from vtwin.common.evaluation import (
+    CollisionOutcome,
+    DetectionScorer,
+    TrackingScorer,
+    assign_frame,
+)
+from vtwin.common.geometry import apply_homography
+from vtwin.common.paths import PathMap
+from vtwin.common.pipeline import TickResult
+from vtwin.common.site import SiteConfig
+from vtwin.harness.methods import Method, make_method
+from vtwin.harness.observations import Observation
+from vtwin.twin.truth import MIN_VISIBLE, ScenarioTruth
+
+__all__ = ["BRIEF", "MATCH_M", "SWEEP", "MethodTotals", "ScenarioRun", "detection_summary"]
+
+MATCH_M = 3.0
+
+
+def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
+    for c in site.cameras:
+        h = np.linalg.inv(c.image_to_world())
+        uv = apply_homography(h, np.array([xy]))[0]
+        if 0 <= uv[0] < c.image_size[0] and 0 <= uv[1] < c.image_size[1]:
+            return True
+    return False
+
+
+@dataclass
+class ScenarioRun:
+    """One method on one scenario: steps it on each observation and scores it as it goes."""
+
+    site: SiteConfig
+    path_map: PathMap
+    info: dict[str, Any]
+    truth: ScenarioTruth
+    alarm_p: float
+    method: str = "ours"
+    min_visible: float = MIN_VISIBLE
+    keep_ticks: bool = False
+    scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
+    outcome: CollisionOutcome = field(init=False)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    ticks: dict[int, TickResult] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        vindex = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
+        contacts = {}
+        for c in self.info["collisions"]:
+            if _visible(self.site, (c["at"][0], c["at"][1])):
+                a, b = sorted(vindex[i] for i in c["ids"])
+                contacts[(a, b)] = float(c["t"])
+        self.outcome = CollisionOutcome(self.info["id"], self.info["label"], contacts)
+        self._method: Method | None = None
+
+    def method_pipeline(self) -> Method:
+        """The method's pipeline, made on first use (a worker process's results go back to
+        the driver without it: see :meth:`results_only`)."""
+        if self._method is None:
+            self._method = make_method(self.method, self.site, self.path_map, self.truth.fps)
+        return self._method
+
+    def results_only(self) -> ScenarioRun:
+        """This run without its pipeline (which stays in the worker process)."""
+        self._method = None
+        return self
+
+    def step(self, obs: Observation) -> TickResult:
+        """This method's tick on one observation, scored."""
+        t0 = time.perf_counter()
+        tick = self.method_pipeline().step(obs.t, obs.pts, obs.seen_by)
+        total = (time.perf_counter() - t0) * 1e3
+        self.score(obs.k, obs.t, tick)
+        for name, ms in tick.stage_ms.items():
+            self.stage_ms.setdefault(name, []).append(ms)
+        self.stage_ms.setdefault("method_total", []).append(total)
+        if self.keep_ticks:
+            self.ticks[obs.k] = tick
+        return tick
+
+    def observable(self, k: int) -> set[int]:
+        """Truth vehicles at least ``min_visible`` visible in some camera at frame ``k``."""
+        seen: set[int] = set()
+        for ci in range(len(self.site.cameras)):
+            vidx, cam_boxes = self.truth.boxes(k, ci)
+            seen |= {int(v) for v in vidx[cam_boxes[:, 4] >= self.min_visible]}
+        return seen
+
+    def score(self, k: int, t: float, tick: TickResult) -> dict[int, int]:
+        """Score one tick against frame ``k`` of the truth; returns track id -> truth index."""
+        truth, out, alarm = self.truth, self.outcome, self.alarm_p
+        observable = self.observable(k)
+        vi, pose = truth.frame(k)
+        obs = np.array([int(v) in observable for v in vi], dtype=bool)
+        g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
+        live = tick.tracks.confirmed
+        t_ids, t_xy = tick.tracks.ids[live], tick.tracks.xy[live]
+        self.scorer.update(g_ids, g_xy, t_ids, t_xy)
+        out.vehicle_minutes += len(g_ids) / truth.fps / 60.0
+        r, c = assign_frame(g_xy, t_xy, MATCH_M)
+        to_truth = {int(t_ids[cc]): int(g_ids[rr]) for rr, cc in zip(r, c, strict=True)}
+        for risk in tick.risks:
+            # An unmatched track stands for no true vehicle: name it by a negative id.
+            ta = to_truth.get(risk.ids[0], -risk.ids[0])
+            tb = to_truth.get(risk.ids[1], -risk.ids[1])
+            pair = (min(ta, tb), max(ta, tb))
+            out.first_any.setdefault(pair, float(t))
+            out.record(pair, float(t), float(risk.p))
+            if risk.p >= alarm:
+                out.first_warning.setdefault(pair, float(t))
+                out.warnings += 1
+                if pair not in out.contacts:
+                    out.false_warnings += 1
+                    out.false_pairs.add(pair)
+        return to_truth
+
+    def _vid(self, i: int) -> str:
+        """A truth index's vehicle id; a track matched to no vehicle (negative) as ``track:N``."""
+        return self.truth.vehicles[i].vid if i >= 0 else f"track:{-i}"
+
+    def report(self) -> dict[str, Any]:
+        s = self.scorer.summary()
+        out, truth = self.outcome, self.truth
+        false_p = [out.max_p[p] for p in out.false_pairs]
+        return {
+            "id": out.id,
+            "label": out.label,
+            "collisions": [
+                {
+                    "ids": [truth.vehicles[a].vid, truth.vehicles[b].vid],
+                    "t": t,
+                    "warned_before": out.warned_before((a, b)) is not None,
+                    "lead_s": out.warned_before((a, b)),
+                    "lead_any_p_s": out.warned_before((a, b), any_p=True),
+                    "max_p": out.max_p.get((a, b), 0.0),
+                }
+                for (a, b), t in sorted(out.contacts.items())
+            ],
+            "false_warning_pairs": len(out.false_pairs),
+            "false_pairs": [
+                {
+                    "ids": [self._vid(a), self._vid(b)],
+                    "t": out.first_warning[(a, b)],
+                    "max_p": out.max_p[(a, b)],
+                }
+                for a, b in sorted(out.false_pairs, key=lambda q: out.first_warning[q])
+            ],
+            "false_warnings": out.false_warnings,
+            "max_false_p": max(false_p, default=0.0),
+            "mota": s["mota"],
+            "idf1": s["idf1"],
+            "hota": s["hota"],
+        }
+
+
+SWEEP = tuple(round(x, 2) for x in np.arange(0.05, 1.0001, 0.05))
+BRIEF = (
+    "collision_recall",
+    "collision_recall_any_p",
+    "false_alarm_rate",
+    "false_warning_pairs_per_vehicle_minute",
+    "median_lead_s",
+    "p10_lead_s",
+    "mota",
+    "idf1",
+    "hota",
+    "ms_per_frame",
+)
+
+
+@dataclass
+class MethodTotals:
+    scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
+    outcomes: list[CollisionOutcome] = field(default_factory=list)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    per_scenario: list[dict[str, Any]] = field(default_factory=list)
+
+    def absorb(self, run: ScenarioRun) -> None:
+        self.scorer.absorb(run.scorer)
+        self.outcomes.append(run.outcome)
+        for k, v in run.stage_ms.items():
+            self.stage_ms.setdefault(k, []).extend(v)
+        self.per_scenario.append(run.report())
+
+
+def detection_summary(scorer: DetectionScorer) -> dict[str, float]:
+    s = scorer.summary(DetectorConfig().score_threshold)
+    return {"det_map50": s["map50"], "det_map50_95": s["map50_95"], "det_recall": s["recall"]}

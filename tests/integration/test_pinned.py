@@ -1,0 +1,29 @@
+"""Refactors keep behaviour: the demo's scenarios give the collision messages and evaluation
+figures pinned in ``tests/data/pinned-demo.json`` (see :mod:`tests.pinned`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.pinned import PINNED, pinned_behaviour
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def test_demo_collision_messages_and_figures_are_unchanged(bus_suite: Path) -> None:
+    """The in-process chain on the demo's two scenarios (truth boxes, seeded noise) publishes
+    the same collision messages, field for field, and ``vtwin eval`` gives the same figures for
+    ours, TTC and norfair, as when the file was written; a deliberate change of the method
+    rewrites the file (``python -m tests.pinned SUITE_DIR``) in its own commit."""
+    pytest.importorskip(
+        "norfair", reason="the peer trackers: pip install -r requirements-peers.txt"
+    )
+    pinned = json.loads(PINNED.read_text())
+    now = pinned_behaviour(bus_suite)
+    for sid, msgs in pinned["messages"].items():
+        assert now["messages"][sid] == msgs, f"{sid}: collision messages changed"
+    assert now["messages"].keys() == pinned["messages"].keys()
+    assert now["eval"] == pinned["eval"]
