@@ -29,7 +29,8 @@ def bench_suite(cache: Path) -> Path:
     if not (out / "manifest.json").is_file():
         generate_suite(
             SuiteOptions(out=out, scenarios=1, seed=7, duration=12.0, fps=20.0,
-                         collision_share=1.0, progress=False)
+                         collision_share=1.0, progress=False, mix=(("scripted", 1.0),),
+                         drivers="perfect")
         )  # fmt: skip
     suite_paths(out, progress=False)
     return out

@@ -45,6 +45,9 @@ __all__ = ["add_parser", "run", "run_demo"]
 FPS = 20.0
 DURATION_S = 12.0
 DEMO_SEED = 7
+# The demo's two scenarios are the original kind (a constant-speed pair timed to meet or
+# nearly) among SUMO's own drivers; `vtwin twin suite` makes the other kinds.
+DEMO_MIX = (("scripted", 1.0),)
 
 
 def _suite(out: Path, seed: int, quiet: bool) -> Path:
@@ -57,6 +60,8 @@ def _suite(out: Path, seed: int, quiet: bool) -> Path:
         fps=FPS,
         collision_share=0.5,
         progress=not quiet,
+        mix=DEMO_MIX,
+        drivers="perfect",
     )
     stamp = suite / "demo-options.json"
     wanted = {"seed": seed, "scenarios": 2, "duration": DURATION_S, "fps": FPS}

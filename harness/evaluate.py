@@ -28,6 +28,7 @@ from vtwin.harness.scoring import (
     SWEEP,
     MethodTotals,
     ScenarioRun,
+    by_kind,
     detection_summary,
 )
 from vtwin.twin.pathbuild import suite_paths
@@ -81,7 +82,9 @@ _Job = tuple[EvalOptions, SiteConfig, PathMap, dict[str, Any]]
 
 def _run_scenario(
     job: _Job,
-) -> tuple[list[ScenarioRun], DetectionScorer, dict[str, list[float]]]:
+) -> tuple[
+    list[ScenarioRun], tuple[DetectionScorer, dict[str, DetectionScorer]], dict[str, list[float]]
+]:
     """Every method on one scenario (a worker process's unit of work)."""
     opts, site, path_map, info = job
     sdir = opts.suite / info["id"]
@@ -89,13 +92,15 @@ def _run_scenario(
     alarm, min_visible = opts.alarm(site), opts.observing.min_visible
     runs = [ScenarioRun(site, path_map, info, truth, alarm, m, min_visible) for m in opts.methods]
     det_scorer = DetectionScorer(class_agnostic=True)
+    per_camera = {c.id: DetectionScorer(class_agnostic=True) for c in site.cameras}
     obs_ms: dict[str, list[float]] = {}
-    for obs in observations(site, path_map, info, truth, sdir, opts.observing, det_scorer):
+    src = opts.observing
+    for obs in observations(site, path_map, info, truth, sdir, src, det_scorer, per_camera):
         for name, ms in obs.stage_ms.items():
             obs_ms.setdefault(name, []).append(ms)
         for run in runs:
             run.step(obs)
-    return [run.results_only() for run in runs], det_scorer, obs_ms
+    return [run.results_only() for run in runs], (det_scorer, per_camera), obs_ms
 
 
 def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
@@ -107,6 +112,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     path_map = suite_paths(suite, opts.paths, opts.progress)
     manifest = json.loads((suite / "manifest.json").read_text())
     det_scorer = DetectionScorer(class_agnostic=True)
+    per_camera = {c.id: DetectionScorer(class_agnostic=True) for c in site.cameras}
     totals = {m: MethodTotals() for m in opts.methods}
     obs_ms: dict[str, list[float]] = {}
     alarm = opts.alarm(site)
@@ -120,15 +126,22 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             results = list(tqdm(done, total=len(jobs), desc="eval", disable=not opts.progress))
     else:
         results = [_run_scenario(j) for j in tqdm(jobs, desc="eval", disable=not opts.progress)]
-    for runs, sc_det, sc_obs in results:
+    for runs, (sc_det, sc_cams), sc_obs in results:
         det_scorer.absorb(sc_det)
+        for cam, scorer in sc_cams.items():
+            per_camera[cam].absorb(scorer)
         for name, v in sc_obs.items():
             obs_ms.setdefault(name, []).extend(v)
         for run in runs:
             totals[run.method].absorb(run)
     summaries = {}
     source = opts.observing.source
-    det = detection_summary(det_scorer) if source == "video" else {}  # the same for every method
+    det: dict[str, Any] = {}  # the same for every method
+    if source == "video":
+        det = {**detection_summary(det_scorer)}
+        det["det_recall_per_camera"] = {
+            cam: detection_summary(s)["det_recall"] for cam, s in per_camera.items()
+        }
     for m, tot in totals.items():
         stages = {**obs_ms, **{k: v for k, v in tot.stage_ms.items() if k != "method_total"}}
         summaries[m] = {
@@ -144,6 +157,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             "stage_ms_p50": {k: float(np.median(v)) for k, v in stages.items() if v},
             "stage_ms_p99": {k: float(np.percentile(v, 99)) for k, v in stages.items() if v},
             "sweep": sweep_thresholds(tot.outcomes, SWEEP),
+            "by_kind": by_kind(tot),
             "leads_s": sorted(
                 lead
                 for o in tot.outcomes

@@ -114,9 +114,11 @@ def observations(
     scenario_dir: Path,
     src: ObservationSource,
     det_scorer: DetectionScorer | None = None,
+    per_camera: dict[str, DetectionScorer] | None = None,
 ) -> Iterator[Observation]:
     """A scenario's frames from its source: noised truth boxes, or the detector on the videos
-    (scored against the truth boxes into ``det_scorer``)."""
+    (scored against the truth boxes into ``det_scorer``, and per camera into ``per_camera``
+    when given)."""
     thr = site.thresholds
     if src.source == "video":
         model = src.model or default_model()
@@ -134,13 +136,15 @@ def observations(
             t0 = time.perf_counter()
             pts, seen_by = observer.observe(fr.detections)
             fusion_ms = (time.perf_counter() - t0) * 1e3
-            if det_scorer is not None:
-                for ci, cam in enumerate(site.cameras):
-                    msg = fr.detections.get(cam.id)
-                    if msg is not None:
-                        _, tb = truth.boxes(fr.k, ci)
-                        b = msg.boxes
-                        det_scorer.add(
+            scorers = [s for s in (det_scorer,) if s is not None]
+            for ci, cam in enumerate(site.cameras):
+                msg = fr.detections.get(cam.id)
+                chosen = scorers + ([per_camera[cam.id]] if per_camera is not None else [])
+                if msg is not None and chosen:
+                    _, tb = truth.boxes(fr.k, ci)
+                    b = msg.boxes
+                    for scorer in chosen:
+                        scorer.add(
                             b[:, :4], b[:, 4], b[:, 5], tb[:, :4], np.zeros(len(tb)), tb[:, 4] < 0.5
                         )
             ms = {"detection": fr.detection_ms, "fusion": fusion_ms}

@@ -20,6 +20,7 @@ from vtwin.common.evaluation import (
     DetectionScorer,
     TrackingScorer,
     assign_frame,
+    summarise_collisions,
 )
 from vtwin.common.geometry import apply_homography
 from vtwin.common.paths import PathMap
@@ -29,7 +30,15 @@ from vtwin.harness.methods import Method, make_method
 from vtwin.harness.observations import Observation
 from vtwin.twin.truth import MIN_VISIBLE, ScenarioTruth
 
-__all__ = ["BRIEF", "MATCH_M", "SWEEP", "MethodTotals", "ScenarioRun", "detection_summary"]
+__all__ = [
+    "BRIEF",
+    "MATCH_M",
+    "SWEEP",
+    "MethodTotals",
+    "ScenarioRun",
+    "by_kind",
+    "detection_summary",
+]
 
 MATCH_M = 3.0
 
@@ -131,6 +140,11 @@ class ScenarioRun:
                     out.false_pairs.add(pair)
         return to_truth
 
+    @property
+    def kind(self) -> str:
+        """The scenario's conflict kind (suites made before the kinds: ``scripted``)."""
+        return str(self.info.get("conflict", {}).get("kind", "scripted"))
+
     def _vid(self, i: int) -> str:
         """A truth index's vehicle id; a track matched to no vehicle (negative) as ``track:N``."""
         return self.truth.vehicles[i].vid if i >= 0 else f"track:{-i}"
@@ -142,6 +156,7 @@ class ScenarioRun:
         return {
             "id": out.id,
             "label": out.label,
+            "kind": self.kind,
             "collisions": [
                 {
                     "ids": [truth.vehicles[a].vid, truth.vehicles[b].vid],
@@ -189,15 +204,26 @@ BRIEF = (
 class MethodTotals:
     scorer: TrackingScorer = field(default_factory=lambda: TrackingScorer(max_dist=MATCH_M))
     outcomes: list[CollisionOutcome] = field(default_factory=list)
+    kinds: list[str] = field(default_factory=list)  # per outcome
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     per_scenario: list[dict[str, Any]] = field(default_factory=list)
 
     def absorb(self, run: ScenarioRun) -> None:
         self.scorer.absorb(run.scorer)
         self.outcomes.append(run.outcome)
+        self.kinds.append(run.kind)
         for k, v in run.stage_ms.items():
             self.stage_ms.setdefault(k, []).extend(v)
         self.per_scenario.append(run.report())
+
+
+def by_kind(totals: MethodTotals) -> dict[str, dict[str, float]]:
+    """Detection rate, false alarms and lead per conflict kind of the suite's scenarios."""
+    out = {}
+    for kind in sorted(set(totals.kinds)):
+        chosen = [o for o, k in zip(totals.outcomes, totals.kinds, strict=True) if k == kind]
+        out[kind] = {"scenarios": float(len(chosen)), **summarise_collisions(chosen)}
+    return out
 
 
 def detection_summary(scorer: DetectionScorer) -> dict[str, float]:

@@ -56,6 +56,9 @@ def line(start: ArrayLike, velocity: ArrayLike, times: ArrayLike) -> np.ndarray:
 # The options of the session's small twin suite (tests/integration/conftest.py); a test that
 # regenerates it to compare bytes uses the same ones.
 SMALL_SUITE = {
+    # The original conflict kind and SUMO's own drivers: the harness tests were written on it.
+    "mix": (("scripted", 1.0),),
+    "drivers": "perfect",
     "scenarios": 2,
     "seed": 5,
     "duration": 8.0,

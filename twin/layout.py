@@ -92,7 +92,8 @@ def _zone(net: Network, zid: str, center: tuple[float, float], radius: float) ->
 
 
 def auto_zones(net: Network, n: int, radius: float = 30.0, min_gap: float = 60.0) -> list[Zone]:
-    """The ``n`` busiest junctions (most connections through them), at least ``min_gap`` apart.
+    """The ``n`` busiest junctions (most connections through them), at least ``min_gap`` apart
+    (fewer where the network has fewer such junctions).
 
     Junctions within ``radius`` of a chosen one join its zone (a roundabout becomes one zone).
     """
@@ -110,8 +111,9 @@ def auto_zones(net: Network, n: int, radius: float = 30.0, min_gap: float = 60.0
             break
         if all(math.dist(j.xy, z.center) >= min_gap for z in chosen):
             chosen.append(_zone(net, f"Z{len(chosen) + 1}", j.xy, radius))
-    if len(chosen) < n:
-        raise ValueError(f"{net.file}: only {len(chosen)} junctions qualify for {n} cameras")
+    if not chosen:
+        raise ValueError(f"{net.file}: no junction with traffic through it to watch")
+    # Fewer junctions than cameras: place_cameras puts the rest round the chosen ones.
     return chosen
 
 

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "NETGENERATE_ARGS",
+    "SignalProgram",
     "add_parser",
     "run",
     "generate_network",
@@ -101,7 +102,13 @@ class Junction:
 
 @dataclass(frozen=True)
 class Connection:
-    """Lane ``from_edge_fromLane`` leads to ``to_edge_toLane`` through internal lane ``via``."""
+    """Lane ``from_edge_fromLane`` leads to ``to_edge_toLane`` through internal lane ``via``.
+
+    ``state`` is SUMO's link state without signals: ``M`` major (has the right of way), ``m``
+    minor (yields), ``=`` all-way stop, ``s`` stop sign, ``w`` (right-before-left), ``Z``
+    zipper; at a signalised junction ``O``/``o`` (the same, when the signal is off), with
+    ``tl`` the traffic light and ``link_index`` its index in the signal's state string.
+    """
 
     from_edge: str
     to_edge: str
@@ -109,6 +116,33 @@ class Connection:
     to_lane: int
     via: str | None
     direction: str
+    state: str = "M"
+    tl: str | None = None
+    link_index: int | None = None
+
+
+@dataclass(frozen=True)
+class SignalProgram:
+    """A traffic light's fixed-time program: ``phases`` of ``(duration s, state)``, one state
+    letter per link index (SUMO's ``rugGyYuoO``: ``G`` protected green, ``g`` green that
+    yields, ``y`` yellow, ``r`` red), shifted by ``offset`` seconds."""
+
+    id: str
+    offset: float
+    phases: tuple[tuple[float, str], ...]
+
+    @property
+    def cycle_s(self) -> float:
+        return float(sum(d for d, _ in self.phases))
+
+    def state_at(self, t: float) -> str:
+        """The state string at simulation time ``t`` (seconds since the simulation began)."""
+        pos = (t - self.offset) % self.cycle_s
+        for duration, state in self.phases:
+            if pos < duration:
+                return state
+            pos -= duration
+        return self.phases[-1][1]
 
 
 @dataclass
@@ -122,6 +156,7 @@ class Network:
     internal_next: dict[str, str] = field(default_factory=dict)
     junctions: dict[str, Junction] = field(default_factory=dict)
     connections: list[Connection] = field(default_factory=list)
+    signals: dict[str, SignalProgram] = field(default_factory=dict)
 
     @classmethod
     def load(cls, file: str | Path) -> Network:
@@ -184,7 +219,19 @@ class Network:
                         to_lane=int(c.get("toLane", "0")),
                         via=c.get("via"),
                         direction=c.get("dir", "s"),
+                        state=c.get("state", "M"),
+                        tl=c.get("tl"),
+                        link_index=int(c.get("linkIndex", "-1")) if c.get("tl") else None,
                     )
+                )
+        for tl in root.iter("tlLogic"):
+            phases = tuple(
+                (float(ph.get("duration", "0")), ph.get("state", "")) for ph in tl.iter("phase")
+            )
+            if phases and sum(d for d, _ in phases) > 0:
+                tid = tl.get("id", "")
+                net.signals.setdefault(
+                    tid, SignalProgram(tid, float(tl.get("offset", "0")), phases)
                 )
         if not net.edges:
             raise NetworkError(f"{path}: network has no drivable edges")
@@ -355,6 +402,18 @@ def build_default_network(out_dir: Path) -> Path:
 
 # netgenerate arguments of the generated networks we test and train on ("rand" takes a seed).
 NETGENERATE_ARGS: dict[str, list[str]] = {
+    # One signalised crossroads with four 120 m arms: the cameras go round it.
+    "crossing": [
+        "--grid",
+        "--grid.number",
+        "1",
+        "--grid.attach-length",
+        "120",
+        "--default-junction-type",
+        "traffic_light",
+        "--tls.default-type",
+        "static",
+    ],
     "grid": ["--grid", "--grid.number", "3", "--grid.length", "120"],
     "spider": [
         "--spider",
@@ -380,7 +439,8 @@ NETGENERATE_ARGS: dict[str, list[str]] = {
 
 
 def generate_network(kind: str, out: Path, seed: int = 0) -> Path:
-    """A SUMO network made by netgenerate (``grid``, ``spider`` or ``rand``), written to ``out``."""
+    """A SUMO network made by netgenerate (``crossing``, ``grid``, ``spider`` or ``rand``),
+    written to ``out``."""
     if kind not in NETGENERATE_ARGS:
         raise ValueError(
             f"unknown network kind {kind!r}; expected one of {sorted(NETGENERATE_ARGS)}"
@@ -407,7 +467,9 @@ def generate_network(kind: str, out: Path, seed: int = 0) -> Path:
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
-        "net", help="a SUMO network from netgenerate (grid, spider or rand) for --net"
+        "net",
+        help="a SUMO network from netgenerate (one signalised crossing, grid, spider or rand) "
+        "for --net",
     )
     p.add_argument("--kind", choices=tuple(NETGENERATE_ARGS), default="rand")
     p.add_argument("--seed", type=int, default=0, help="netgenerate's random seed")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -41,14 +42,22 @@ from vtwin.twin.layout import (
 )
 from vtwin.twin.network import Network, build_default_network
 from vtwin.twin.render import LIGHTINGS, CameraRenderer, StaticScene
-from vtwin.twin.scenario import TwinWorld, simulate_scenario
+from vtwin.twin.scenario import (
+    DRIVERS,
+    KINDS,
+    TwinWorld,
+    describe_conflict,
+    simulate_scenario,
+)
 from vtwin.twin.truth import ScenarioTruth
 
 __all__ = [
     "add_parser",
     "run",
+    "DEFAULT_MIX",
     "SuiteOptions",
     "build_site",
+    "parse_mix",
     "generate_suite",
     "load_world",
     "render_scenario",
@@ -76,8 +85,21 @@ class SuiteOptions:
     workers: int = 1
     progress: bool = True
     cameras_file: Path | None = None
+    # Share of each conflict kind (scenario.KINDS); None: DEFAULT_MIX, over the kinds the
+    # network can stage.
+    mix: tuple[tuple[str, float], ...] | None = None
+    drivers: str = "varied"  # background drivers: "varied" (imperfect) or SUMO's "perfect"
 
     def __post_init__(self) -> None:
+        if self.drivers not in DRIVERS:
+            raise ValueError(f"drivers must be one of {', '.join(DRIVERS)}, got {self.drivers!r}")
+        for kind, share in self.mix or ():
+            if kind not in KINDS:
+                raise ValueError(f"mix: unknown kind {kind!r} (known: {', '.join(KINDS)})")
+            if not share >= 0:
+                raise ValueError(f"mix: share of {kind} must be >= 0, got {share!r}")
+        if self.mix is not None and not sum(s for _, s in self.mix) > 0:
+            raise ValueError("mix: the shares must not all be 0")
         if self.cameras < 1:
             raise ValueError(f"cameras must be >= 1, got {self.cameras!r}")
         if self.scenarios < 1:
@@ -151,6 +173,49 @@ def build_site(
     layout.save(out / "layout.json")
     layout.site_config(name="twin").save(out / "site.yaml")
     return layout
+
+
+# Rear-end crashes are the most common kind at junctions; then failures to yield.
+DEFAULT_MIX = (("rear-end", 0.3), ("red-light", 0.2), ("failure-to-yield", 0.3), ("merge", 0.2))
+
+
+def parse_mix(text: str) -> tuple[tuple[str, float], ...]:
+    """``--mix rear-end=0.3,merge=0.2,...`` as ``((kind, share), ...)``."""
+    out = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        kind, sep, value = part.partition("=")
+        try:
+            share = float(value) if sep else 1.0
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r}: a share must be a number") from None
+        out.append((kind.strip(), share))
+    if not out:
+        raise argparse.ArgumentTypeError("give kind=share pairs, e.g. rear-end=0.5,merge=0.5")
+    return tuple(out)
+
+
+def _kinds(n: int, mix: tuple[tuple[str, float], ...], available: tuple[str, ...]) -> list[str]:
+    """A kind per scenario, spread so that consecutive pairs of scenarios (one collision and
+    one near miss where the labels alternate) share a kind; shares as ``mix``, renormalised
+    over the ``available`` kinds."""
+    wanted = dict(mix)
+    missing = [k for k, s in wanted.items() if s > 0 and k not in available]
+    if missing and len(missing) == len([s for s in wanted.values() if s > 0]):
+        raise ValueError(
+            f"this network can stage none of {', '.join(missing)} (it can: {', '.join(available)})"
+        )
+    shares = {k: s for k, s in wanted.items() if k in available and s > 0}
+    total = sum(shares.values())
+    pairs = -(-n // 2)
+    credit = {k: 0.0 for k in shares}
+    seq = []
+    for _ in range(pairs):  # smooth weighted round robin
+        for k in credit:
+            credit[k] += shares[k] / total
+        best = max(credit, key=lambda k: credit[k])
+        credit[best] -= 1.0
+        seq.append(best)
+    return [seq[k // 2] for k in range(n)]
 
 
 def _labels(n: int, share: float) -> list[str]:
@@ -235,10 +300,12 @@ def _init_worker(out: str) -> None:
     _RENDERERS.clear()
 
 
-def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
-    sid, label, seed, duration, fps, video, out = job
+def _one(job: tuple[str, str, int, float, float, bool, str, str, str]) -> dict[str, Any]:
+    sid, label, seed, duration, fps, video, out, kind, drivers = job
     assert _WORLD is not None and _SCENE is not None
-    plan, truth = simulate_scenario(_WORLD, sid, label, seed, duration, fps)
+    plan, truth = simulate_scenario(
+        _WORLD, sid, label, seed, duration, fps, kind=kind, drivers=drivers
+    )
     lighting = sorted(LIGHTINGS)[seed % len(LIGHTINGS)]
     sdir = Path(out) / sid
     sdir.mkdir(parents=True, exist_ok=True)
@@ -251,11 +318,13 @@ def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
         "fps": fps,
         "seed": plan.seed,
         "lighting": lighting,
+        "draws": (plan.seed - seed) // 1000 + 1,
         "conflict": {
             "zone": plan.conflict.zone,
             "paths": [plan.conflict.a, plan.conflict.b],
             "vehicles": ["s0", "s1"],
             "planned_meeting_t": round(plan.meet_t, 3),
+            **describe_conflict(_WORLD, plan, truth),
         },
         "collisions": [
             {
@@ -263,6 +332,7 @@ def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
                 "ids": list(c.ids),
                 "at": [round(c.at[0], 3), round(c.at[1], 3)],
                 "reported_by_sumo": c.reported_by_sumo,
+                "kind": _collision_kind(plan, truth, c),
             }
             for c in truth.collisions
         ],
@@ -270,11 +340,29 @@ def _one(job: tuple[str, str, int, float, float, bool, str]) -> dict[str, Any]:
     }
 
 
+def _collision_kind(plan: Any, truth: ScenarioTruth, c: Any) -> str:
+    """The conflict pair's collision is the scenario's kind; another one is named by the
+    vehicles' headings at contact (SSAM's angles: under 30 degrees rear-end, over 85
+    crossing, between merge)."""
+    if set(c.ids) == {"s0", "s1"} and plan.kind != "scripted":
+        return str(plan.kind)
+    k = int(np.clip(np.searchsorted(truth.frame_times, c.t), 0, len(truth.frame_times) - 1))
+    vi, pose = truth.frame(k)
+    idx = {truth.vehicles[int(v)].vid: i for i, v in enumerate(vi)}
+    if not all(v in idx for v in c.ids):
+        return "unknown"
+    ha, hb = (pose[idx[v], 2] for v in c.ids)
+    angle = abs(math.degrees(math.atan2(math.sin(ha - hb), math.cos(ha - hb))))
+    return "rear-end" if angle < 30 else ("crossing" if angle > 85 else "merge")
+
+
 def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
     """Build the site and every scenario; returns the manifest (also written to disk)."""
     out = opts.out
     build_site(out, opts.net, opts.cameras, opts.width, opts.height, opts.cameras_file)
     labels = _labels(opts.scenarios, opts.collision_share)
+    world, _ = load_world(out)
+    kinds = _kinds(opts.scenarios, opts.mix or DEFAULT_MIX, world.kinds())
     jobs = [
         (
             f"s{k:03d}",
@@ -284,6 +372,8 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
             opts.fps,
             opts.video,
             str(out),
+            kinds[k],
+            opts.drivers,
         )
         for k in range(opts.scenarios)
     ]
@@ -313,6 +403,8 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
         "seed": opts.seed,
         "cameras": opts.cameras,
         "image_size": [opts.width, opts.height],
+        "drivers": opts.drivers,
+        "mix": {k: s for k, s in (opts.mix or DEFAULT_MIX)},
         "scenarios": results,
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
@@ -360,6 +452,21 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--workers", type=int, default=d.workers, help="parallel processes")
     p.add_argument(
+        "--mix",
+        type=parse_mix,
+        default=d.mix,
+        help="share of each conflict kind, e.g. rear-end=0.3,red-light=0.2,"
+        "failure-to-yield=0.3,merge=0.2 (the default; kinds the network cannot stage are "
+        "left out); scripted=1 is the original constant-speed pair",
+    )
+    p.add_argument(
+        "--drivers",
+        choices=DRIVERS,
+        default=d.drivers,
+        help="background drivers: varied (imperfection, reaction times, speed factors, some "
+        "impatient) or SUMO's perfect ones",
+    )
+    p.add_argument(
         "--cameras-file",
         type=Path,
         default=d.cameras_file,
@@ -384,12 +491,20 @@ def run(args: argparse.Namespace) -> int:
         height=height,
         workers=args.workers,
         cameras_file=args.cameras_file,
+        mix=args.mix,
+        drivers=args.drivers,
     )
     manifest = generate_suite(opts)
     n_col = sum(len(s["collisions"]) for s in manifest["scenarios"])
     labels = [s["label"] for s in manifest["scenarios"]]
+    kinds: dict[str, int] = {}
+    for sc in manifest["scenarios"]:
+        kinds[sc["conflict"]["kind"]] = kinds.get(sc["conflict"]["kind"], 0) + 1
+    redrawn = sum(1 for sc in manifest["scenarios"] if sc["draws"] > 1)
     print(
         f"wrote {args.out}/manifest.json: {labels.count('collision')} collision and "
-        f"{labels.count('safe')} safe scenarios, {n_col} collisions"
+        f"{labels.count('safe')} safe scenarios, {n_col} collisions; kinds "
+        + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items()))
+        + f"; {redrawn} redrawn"
     )
     return 0

@@ -1,10 +1,15 @@
 """Traffic in the twin: SUMO (through libsumo) moves every vehicle; we script who drives where.
 
-A scenario is background traffic of law-abiding drivers on random routes, plus one scripted
-conflict: two drivers on crossing or merging manoeuvres of one zone, timed to reach the conflict
-point together (a collision scenario) or a second or two apart (a near miss). Scripted drivers
-hold a constant speed with all of SUMO's safety checks off (speed mode 0) and ignore right of
-way, so the timing is exact; SUMO reports the collisions (``--collision.check-junctions``).
+A scenario is background traffic on random routes plus one conflict (see
+:mod:`vtwin.twin.scenario`). Background drivers obey the rules but need not be perfect: a
+:class:`DriverProfile` gives each its own imperfection (``sigma``), reaction time (``tau``,
+action step), speed factor and impatience. A conflict's drivers follow timed
+:class:`Phase` s: hold a speed (SUMO's safety checks still apply unless the phase's speed mode
+turns them off), brake to a stop, or drive as SUMO would; an offender's phase turns off just
+the check it fails (right of way, red light, the gap to its leader), so the other driver reacts
+as a real one. The legacy scripted pair (``VehicleSpec.speed``) holds a constant speed with
+every check off (speed mode 0). SUMO reports the collisions (``--collision.check-junctions``);
+the signal states of every traffic light are recorded per frame.
 """
 
 from __future__ import annotations
@@ -25,7 +30,16 @@ from vtwin.twin.layout import Manoeuvre
 from vtwin.twin.network import Network
 
 __all__ = [
+    "CAREFUL",
+    "IGNORE_FOES_INSIDE",
+    "MAX_ACCEL",
+    "MAX_DECEL",
+    "RED_LIGHT",
+    "RIGHT_OF_WAY",
+    "SAFE_SPEED",
     "VEHICLE_TYPES",
+    "DriverProfile",
+    "Phase",
     "SimResult",
     "VehicleSpec",
     "VehicleType",
@@ -56,6 +70,48 @@ VEHICLE_TYPES = (
 TYPE_BY_ID = {t.id: t for t in VEHICLE_TYPES}
 
 
+# SUMO speed-mode bits: what a driver regards (all five: 31, SUMO's default); the sixth,
+# when set, makes it disregard foes already inside the junction too.
+SAFE_SPEED, MAX_ACCEL, MAX_DECEL, RIGHT_OF_WAY, RED_LIGHT = 1, 2, 4, 8, 16
+IGNORE_FOES_INSIDE = 32
+CAREFUL = SAFE_SPEED | MAX_ACCEL | MAX_DECEL | RIGHT_OF_WAY | RED_LIGHT
+
+
+@dataclass(frozen=True)
+class DriverProfile:
+    """How an ordinary driver departs from SUMO's perfect one (Krauss model parameters).
+
+    Attributes:
+        sigma: driver imperfection in [0, 1] (random speed deviations).
+        tau: desired time headway, s.
+        action_step_s: how often the driver decides (a reaction delay), s.
+        speed_factor: multiple of the speed limit the driver wants.
+        impatience: in [0, 1]: how far the driver accepts smaller gaps after waiting.
+    """
+
+    sigma: float = 0.5
+    tau: float = 1.0
+    action_step_s: float = 0.0  # 0: every simulation step
+    speed_factor: float = 1.0
+    impatience: float = 0.0
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One stretch of a conflict driver's script, until scenario time ``until_s``.
+
+    ``speed``: hold this speed (m/s), changing to it at no more than ``decel`` m/s^2 where
+    that is given (0 brakes to a stop and stands); None hands the vehicle to SUMO.
+    ``speed_mode``: the SUMO checks the driver regards meanwhile (bits as :data:`CAREFUL`);
+    turning one off is how an offender offends.
+    """
+
+    until_s: float
+    speed: float | None = None
+    speed_mode: int = CAREFUL
+    decel: float = 0.0
+
+
 @dataclass(frozen=True)
 class VehicleSpec:
     """One vehicle to insert: route edges, departure time (s, after pre-roll) and how it drives."""
@@ -67,6 +123,8 @@ class VehicleSpec:
     speed: float | None = None  # constant speed with safety checks off; None drives normally
     route_id: str = ""
     color: tuple[int, int, int] = (200, 200, 200)
+    driver: DriverProfile | None = None  # None: SUMO's own driver for the type
+    phases: tuple[Phase, ...] = ()  # a conflict driver's script; after the last, SUMO drives
 
 
 @dataclass
@@ -81,6 +139,8 @@ class SimResult:
     vids: list[str]
     states: list[FloatArray]
     collisions: list[tuple[float, str, str]] = field(default_factory=list)
+    # Per traffic light, its state string (one letter per link) at every recorded step.
+    signals: dict[str, list[str]] = field(default_factory=dict)
 
 
 def _types_file(directory: Path) -> Path:
@@ -168,6 +228,9 @@ def _simulate(
     collisions: list[tuple[float, str, str]] = []
     n_steps = int(round((preroll + duration) / step))
     added_routes: set[tuple[str, ...]] = set()
+    scripts: dict[str, list[Any]] = {}  # vid -> [phases left, the phase applied]
+    lights = sorted(tc.trafficlight.getIDList())
+    signals: dict[str, list[str]] = {tls: [] for tls in lights}
     for k in range(n_steps + 1):
         t_rel = k * step - preroll
         while pending and pending[0].depart <= t_rel + 1e-9:
@@ -176,7 +239,9 @@ def _simulate(
             if s.edges not in added_routes:
                 tc.route.add(rid, list(s.edges))
                 added_routes.add(s.edges)
-            depart_speed = f"{s.speed:.3f}" if s.speed is not None else "max"
+            first = s.phases[0].speed if s.phases else None
+            held = s.speed if s.speed is not None else first
+            depart_speed = f"{held:.3f}" if held is not None else "max"
             tc.vehicle.add(
                 s.vid,
                 rid,
@@ -187,11 +252,17 @@ def _simulate(
                 departSpeed=depart_speed,
             )
             tc.vehicle.setColor(s.vid, (*s.color, 255))
+            if s.driver is not None:
+                _apply_driver(tc, s.vid, s.driver, step)
             if s.speed is not None:
                 tc.vehicle.setSpeedMode(s.vid, 0)
                 tc.vehicle.setLaneChangeMode(s.vid, 0)
                 tc.vehicle.setSpeed(s.vid, s.speed)
                 fixed[s.vid] = s.speed
+            if s.phases:
+                scripts[s.vid] = [list(s.phases), None]
+        for vid, script in list(scripts.items()):
+            _run_script(tc, vid, script, t_rel)
         tc.simulationStep()
         t_rel = (k + 1) * step - preroll
         for col in tc.simulation.getCollisions():
@@ -200,6 +271,10 @@ def _simulate(
                 if v in fixed:  # hand it back to SUMO, which stops it after the crash
                     tc.vehicle.setSpeed(v, -1)
                     del fixed[v]
+                if v in scripts:  # the script ends with the crash; SUMO stops the vehicle
+                    del scripts[v]
+                    tc.vehicle.setSpeedMode(v, CAREFUL)
+                    tc.vehicle.setSpeed(v, -1)
         if t_rel < -1e-9 or t_rel > duration - step / 2:
             continue  # frames at k / fps for 0 <= k < duration * fps
         rows = []
@@ -216,7 +291,41 @@ def _simulate(
             rows.append((index[vid], cx, cy, heading, tc.vehicle.getSpeed(vid)))
         times.append(t_rel)
         states.append(np.asarray(rows, dtype=np.float64).reshape(-1, 5))
-    return SimResult(np.asarray(times), vids, states, collisions)
+        for tls in lights:
+            signals[tls].append(tc.trafficlight.getRedYellowGreenState(tls))
+    return SimResult(np.asarray(times), vids, states, collisions, signals)
+
+
+def _apply_driver(tc: Any, vid: str, d: DriverProfile, step: float) -> None:
+    tc.vehicle.setImperfection(vid, d.sigma)
+    tc.vehicle.setTau(vid, d.tau)
+    if d.action_step_s > 0:
+        # A whole number of simulation steps, at least one.
+        tc.vehicle.setActionStepLength(vid, max(1, round(d.action_step_s / step)) * step)
+    tc.vehicle.setSpeedFactor(vid, d.speed_factor)
+    tc.vehicle.setImpatience(vid, d.impatience)
+
+
+def _run_script(tc: Any, vid: str, script: list[Any], t_rel: float) -> None:
+    """Apply the phase of ``script`` that holds at ``t_rel`` (each phase once, on entry)."""
+    phases: list[Phase] = script[0]
+    while phases and t_rel >= phases[0].until_s - 1e-9:
+        phases.pop(0)
+    current = phases[0] if phases else None
+    if current is script[1]:
+        return
+    script[1] = current
+    if current is None:  # the script is over: SUMO drives
+        tc.vehicle.setSpeedMode(vid, CAREFUL)
+        tc.vehicle.setSpeed(vid, -1)
+        return
+    tc.vehicle.setSpeedMode(vid, current.speed_mode)
+    if current.speed is None:
+        tc.vehicle.setSpeed(vid, -1)
+    else:
+        if current.decel > 0:
+            tc.vehicle.setDecel(vid, current.decel)
+        tc.vehicle.setSpeed(vid, current.speed)
 
 
 def conflict_points(

@@ -86,6 +86,8 @@ class ScenarioTruth:
     box_camera: NDArray[np.int32] = field(default_factory=lambda: np.zeros(0, np.int32))
     box: FloatArray = field(default_factory=lambda: np.zeros((0, 5)))
     collisions: list[CollisionEvent] = field(default_factory=list)
+    # Per traffic light, its state string (one letter per link index) at every frame.
+    signals: dict[str, list[str]] = field(default_factory=dict)
 
     def frame(self, k: int) -> tuple[NDArray[np.int32], FloatArray]:
         """Vehicle indices and pose rows at frame ``k``."""
@@ -154,6 +156,7 @@ class ScenarioTruth:
             "collisions": [
                 [c.t, list(c.ids), list(c.at), c.reported_by_sumo] for c in self.collisions
             ],
+            "signals": {k: list(v) for k, v in sorted(self.signals.items())},
         }
         return bytes(msgpack.packb(doc, use_bin_type=True))
 
@@ -199,6 +202,7 @@ class ScenarioTruth:
                 CollisionEvent(c[0], (c[1][0], c[1][1]), (c[2][0], c[2][1]), c[3])
                 for c in d["collisions"]
             ],
+            signals={k: list(v) for k, v in d.get("signals", {}).items()},
         )
 
 

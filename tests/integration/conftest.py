@@ -30,6 +30,7 @@ def free_endpoint() -> str:
 def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's suite (our town, seed 7: a collision and a near miss, 12 s, 20 fps, four
     1280x720 cameras) and its path maps: the pipeline's tests run the detector on its videos."""
+    from vtwin.harness.demo import DEMO_MIX
     from vtwin.twin.pathbuild import PathBuildOptions, build_paths
     from vtwin.twin.suite import SuiteOptions, generate_suite
 
@@ -47,6 +48,8 @@ def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
             fps=20.0,
             collision_share=0.5,
             progress=False,
+            mix=DEMO_MIX,
+            drivers="perfect",
         )
     )
     build_paths(PathBuildOptions(site=out / "site.yaml", out=out / "paths.json", progress=False))

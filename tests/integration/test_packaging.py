@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -17,11 +18,26 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 def test_wheel_installs_one_package_with_its_model(tmp_path: Path) -> None:
     """Regression: the model was found relative to the sources, which only an editable install
     has, and the wheel installed five generic top-level names (common, services, ...)."""
-    subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(ROOT)],
-        check=True,
-        capture_output=True,
-    )
+    try:
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "wheel",
+                "--no-deps",
+                "-q",
+                "-w",
+                str(tmp_path),
+                str(ROOT),
+            ],
+            check=True,
+            capture_output=True,
+        )
+    finally:  # setuptools builds in the source tree
+        shutil.rmtree(ROOT / "build" / "lib", ignore_errors=True)
+        for d in (ROOT / "build").glob("bdist.*"):
+            shutil.rmtree(d, ignore_errors=True)
     (wheel,) = tmp_path.glob("vtwin-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -26,4 +27,18 @@ def test_demo_collision_messages_and_figures_are_unchanged(bus_suite: Path) -> N
     for sid, msgs in pinned["messages"].items():
         assert now["messages"][sid] == msgs, f"{sid}: collision messages changed"
     assert now["messages"].keys() == pinned["messages"].keys()
-    assert now["eval"] == pinned["eval"]
+    assert not _changed(pinned["eval"], now["eval"])
+
+
+def _changed(pinned: Any, now: Any, where: str = "eval") -> list[str]:
+    """Where ``now`` differs from ``pinned``; fields added since are not differences."""
+    if isinstance(pinned, dict) and isinstance(now, dict):
+        return [
+            d
+            for k, v in pinned.items()
+            for d in (_changed(v, now[k], f"{where}.{k}") if k in now else [f"{where}.{k} gone"])
+        ]
+    if isinstance(pinned, list) and isinstance(now, list) and len(pinned) == len(now):
+        pairs = enumerate(zip(pinned, now, strict=True))
+        return [d for i, (a, b) in pairs for d in _changed(a, b, f"{where}[{i}]")]
+    return [] if pinned == now else [f"{where}: {pinned!r} -> {now!r}"]

@@ -319,6 +319,11 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
     for m, s in got["compare"].items():
         assert 0.0 <= s["idf1"] <= 1.0 and s["ms_per_frame"] > 0, m
     assert got["method"] == "ours" and 0.0 <= got["det_map50"] <= 1.0
+    per_cam = got["det_recall_per_camera"]
+    assert sorted(per_cam) == ["cam1", "cam2", "cam3", "cam4"]
+    assert all(0.0 <= r <= 1.0 for r in per_cam.values())
+    assert min(per_cam.values()) <= got["det_recall"] <= max(per_cam.values())
+    assert set(got["by_kind"]) == {"scripted"}
     report = (out / "REPORT.md").read_text()
     assert "| ByteTrack + our prediction |" in report and "| collision_recall | >= 0.95 |" in report
     for png in ("detection_vs_lead", "detection_vs_false_alarms", "latency_per_stage"):
