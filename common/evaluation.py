@@ -112,30 +112,42 @@ class TrackingScorer:
         gt = fp = fn = idsw = matches = 0
         dist_sum = 0.0
         for frames in blocks:
-            last: dict[int, int] = {}  # truth id -> track id of its last match
+            last: dict[int, int] = {}  # truth id -> track id of its last match (any frame)
+            prev_frame: dict[int, int] = {}  # truth id -> its match in the previous frame
             for gi, ti, d in frames:
                 gt += len(gi)
                 if not len(gi) or not len(ti):
                     fn += len(gi)
                     fp += len(ti)
+                    prev_frame = {}
                     continue
                 ok = d <= self.max_dist
-                cost = np.where(ok, d, 1e9)
-                # Keep last frame's pairs that are still within reach (CLEAR MOT).
-                for r, g in enumerate(gi):
-                    prev = last.get(int(g))
+                # CLEAR MOT: a match of the previous frame that is still within reach stands;
+                # only the rest are matched afresh (in one joint solve, a kept pair could be
+                # traded for one more match elsewhere, hiding that truth's switch). Switches
+                # count against a truth's last match in any frame (as TrackEval does).
+                kept_r, kept_c = [], []
+                for row, g in enumerate(gi):
+                    prev = prev_frame.get(int(g))
                     if prev is not None:
                         cols = np.flatnonzero(ti == prev)
-                        if len(cols) and ok[r, cols[0]]:
-                            cost[r, cols[0]] = -1.0
-                r, c = linear_sum_assignment(cost)
-                keep = ok[r, c]
-                r, c = r[keep], c[keep]
+                        if len(cols) and ok[row, cols[0]]:
+                            kept_r.append(row)
+                            kept_c.append(int(cols[0]))
+                free_r = np.setdiff1d(np.arange(len(gi)), kept_r)
+                free_c = np.setdiff1d(np.arange(len(ti)), kept_c)
+                sub = np.where(ok[np.ix_(free_r, free_c)], d[np.ix_(free_r, free_c)], 1e9)
+                fr, fc = linear_sum_assignment(sub)
+                fresh = ok[free_r[fr], free_c[fc]]
+                r = np.concatenate([np.asarray(kept_r, dtype=np.int64), free_r[fr][fresh]])
+                c = np.concatenate([np.asarray(kept_c, dtype=np.int64), free_c[fc][fresh]])
+                prev_frame = {}
                 for rr, cc in zip(r, c, strict=True):
                     g, t = int(gi[rr]), int(ti[cc])
                     if g in last and last[g] != t:
                         idsw += 1
                     last[g] = t
+                    prev_frame[g] = t
                     dist_sum += float(d[rr, cc])
                 matches += len(r)
                 fn += len(gi) - len(r)
