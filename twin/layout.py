@@ -28,6 +28,7 @@ __all__ = [
     "auto_zones",
     "default_zones",
     "manoeuvres",
+    "aim_for_resolution",
     "place_cameras",
     "zone_at",
 ]
@@ -151,6 +152,7 @@ def place_cameras(
     distance: float = 36.0,
     height_m: float = 32.0,
     hfov_deg: float = 90.0,
+    min_px_per_m: float | None = None,
 ) -> list[CameraSpec]:
     """Oblique cameras behind their zones, looking over them towards the town centre.
 
@@ -161,6 +163,11 @@ def place_cameras(
     roundabout's side arms were seen too late: 42% of its collisions warned on the twin).
     With more cameras than zones, camera ``k`` watches zone ``k % len(zones)`` from a
     direction turned further round for each extra camera.
+
+    ``min_px_per_m``: aim each camera steeply enough that the ground its top image row sees
+    has at least this resolution (pixels per metre across the view, ``fx / slant range``);
+    the far field beyond, where vehicles are too small to detect, is left out of the view.
+    None keeps the pitch that puts the zone centre in the image centre.
     """
     lo, hi = net.bounds()
     mid = (lo + hi) / 2
@@ -177,6 +184,8 @@ def place_cameras(
         back = np.array([math.cos(math.radians(yaw)), math.sin(math.radians(yaw))])
         pos = np.asarray(z.center) - distance * back
         pitch = math.degrees(math.atan2(height_m, distance))
+        if min_px_per_m is not None:
+            pitch = max(pitch, aim_for_resolution(min_px_per_m, fx, height / 2, height_m))
         model = PinholeCamera(
             fx=fx,
             fy=fx,
@@ -190,6 +199,19 @@ def place_cameras(
         )
         out.append(CameraSpec(f"cam{k + 1}", z.id, model))
     return out
+
+
+def aim_for_resolution(px_per_m: float, fx: float, cy: float, height_m: float) -> float:
+    """The pitch (degrees below the horizon) at which a camera ``height_m`` up, with focal
+    length ``fx`` and ``cy`` pixels above its principal point, sees the ground at its top row
+    with ``px_per_m`` pixels per metre; that row's depression is ``asin(px_per_m h / fx)``."""
+    if not 0 < px_per_m * height_m < fx:
+        limit = fx / height_m
+        raise ValueError(
+            f"min_px_per_m {px_per_m!r}: from {height_m} m up only below {limit:.1f} is reachable"
+        )
+    top = math.degrees(math.asin(px_per_m * height_m / fx))
+    return top + math.degrees(math.atan(cy / fx))
 
 
 def _camera_yaw(

@@ -89,6 +89,7 @@ class SuiteOptions:
     # network can stage.
     mix: tuple[tuple[str, float], ...] | None = None
     drivers: str = "varied"  # background drivers: "varied" (imperfect) or SUMO's "perfect"
+    min_px_per_m: float | None = None  # aim cameras so the top image row has this resolution
 
     def __post_init__(self) -> None:
         if self.drivers not in DRIVERS:
@@ -140,6 +141,7 @@ def build_site(
     width: int = 1280,
     height: int = 720,
     cameras_file: Path | None = None,
+    min_px_per_m: float | None = None,
 ) -> TwinLayout:
     """Network, zones, cameras and manoeuvres; writes ``site.yaml`` and ``layout.json``.
 
@@ -161,7 +163,7 @@ def build_site(
     if cameras_file is not None:
         zones, cams = cameras_from_file(cameras_file, net)
     else:
-        cams = place_cameras(zones, net, n_cameras, width, height)
+        cams = place_cameras(zones, net, n_cameras, width, height, min_px_per_m=min_px_per_m)
     layout = TwinLayout(
         net_file=str(net_path.relative_to(out)),
         zones=tuple(zones),
@@ -359,7 +361,15 @@ def _collision_kind(plan: Any, truth: ScenarioTruth, c: Any) -> str:
 def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
     """Build the site and every scenario; returns the manifest (also written to disk)."""
     out = opts.out
-    build_site(out, opts.net, opts.cameras, opts.width, opts.height, opts.cameras_file)
+    build_site(
+        out,
+        opts.net,
+        opts.cameras,
+        opts.width,
+        opts.height,
+        opts.cameras_file,
+        opts.min_px_per_m,
+    )
     labels = _labels(opts.scenarios, opts.collision_share)
     world, _ = load_world(out)
     kinds = _kinds(opts.scenarios, opts.mix or DEFAULT_MIX, world.kinds())
@@ -460,6 +470,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "left out); scripted=1 is the original constant-speed pair",
     )
     p.add_argument(
+        "--min-px-per-m",
+        type=float,
+        default=d.min_px_per_m,
+        help="aim the cameras steeply enough that the top image row sees the ground at this "
+        "many pixels per metre (the far field, where vehicles are too small to detect, is left "
+        "out); default: the zone centre in the image centre",
+    )
+    p.add_argument(
         "--drivers",
         choices=DRIVERS,
         default=d.drivers,
@@ -493,6 +511,7 @@ def run(args: argparse.Namespace) -> int:
         cameras_file=args.cameras_file,
         mix=args.mix,
         drivers=args.drivers,
+        min_px_per_m=args.min_px_per_m,
     )
     manifest = generate_suite(opts)
     n_col = sum(len(s["collisions"]) for s in manifest["scenarios"])

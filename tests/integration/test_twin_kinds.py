@@ -137,3 +137,33 @@ def test_overlapping_views_put_one_vehicle_in_one_place(crossing_suite: Path) ->
           f"for {one_point / several:.0%}")  # fmt: skip
     assert np.median(errors) < 1.5 and np.percentile(errors, 95) < 3.0
     assert one_point / several > 0.9
+
+
+def test_cameras_aimed_for_a_ground_resolution_see_no_ground_below_it(tmp_path: Path) -> None:
+    """``min_px_per_m``: the top image row of every camera sees the ground at least that
+    sharply (the far field, where vehicles are a few pixels long, is left out), and the zone
+    centre stays in view."""
+    import math
+
+    import numpy as np
+
+    from tests.helpers import netgenerate
+    from vtwin.common.geometry import apply_homography
+    from vtwin.twin.suite import build_site
+
+    net = netgenerate("spider", tmp_path / "spider.net.xml")
+    for target in (None, 6.0):
+        layout = build_site(tmp_path / f"site-{target}", net, 4, 1280, 720, min_px_per_m=target)
+        zones = {z.id: z for z in layout.zones}
+        for cam in layout.cameras:
+            model = cam.model
+            top = apply_homography(model.image_to_world(), [[model.cx, 0.0]])[0]
+            slant = math.dist((*top, 0.0), model.position)
+            centre = apply_homography(
+                np.linalg.inv(model.image_to_world()), [zones[cam.zone].center]
+            )[0]
+            assert 0 <= centre[1] < model.height, (cam.id, centre)
+            if target is not None:
+                assert model.fx / slant >= target - 1e-6, (cam.id, model.fx / slant)
+            else:
+                assert model.fx / slant < 6.0  # the default looks further than that
