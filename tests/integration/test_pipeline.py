@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -161,22 +162,16 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
     assert not left, f"processes left after SIGTERM: {left}"
 
 
-def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
-    bus_suite: Path, tmp_path: Path
-) -> None:
-    """Same scenario, same model, same code: the services over Zenoh and services.replay in one
-    process give the same collision messages when no frame was dropped or late. Replayed at
-    half speed (capture times stay the video's) so a busy 2-core machine drops nothing."""
-    from vtwin.common.detection import Detector
+def _distributed_run(
+    bus_suite: Path, info: dict[str, Any], tmp_path: Path
+) -> tuple[list[Any], float, int, dict[str, int]]:
+    """``vtwin up`` on the scenario at half speed, to the end: the collision messages a client
+    got, the capture time of frame 0, frames the detectors dropped, the tracker's counters."""
     from vtwin.common.messages import decode_detections
-    from vtwin.common.paths import PathMap
-    from vtwin.common.site import SiteConfig
-    from vtwin.harness.replay import replay_videos
-    from vtwin.services.detector import default_model
     from vtwin.services.watch import Recorder
 
-    info = _collision_scenario(bus_suite)
     endpoint = free_endpoint()
+    tmp_path.mkdir(parents=True, exist_ok=True)
     cmd = [
         sys.executable, "-m", "vtwin.cli", "up", "--site", str(bus_suite / "site.yaml"),
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
@@ -194,14 +189,40 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
             )
             assert up.wait(timeout=120) == 0
             time.sleep(0.5)
-            tracks, cols = rec.take()
+            _, cols = rec.take()
+            counts = rec.status.counts("tracker")
     finally:
         if up.poll() is None:
             up.send_signal(signal.SIGTERM)
             up.wait(timeout=20)
-    start = min(starts)
     logs = "\n".join(p.read_text() for p in (tmp_path / "logs").glob("detector-*.log"))
     dropped = sum(int(w.split()[0]) for w in logs.split("published, ")[1:])
+    return cols, min(starts), dropped, counts
+
+
+def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """Same scenario, same model, same code: the services over Zenoh and the in-process replay
+    give the same collision messages when no frame was dropped, late or waited out. Replayed
+    at half speed (capture times stay the video's) so a busy 2-core machine drops nothing; a
+    run where the tracker still had to close a slot without some camera's frame (its status
+    counts it) is not comparable and is run once more, and fails if that happens again."""
+    from vtwin.common.detection import Detector
+    from vtwin.common.paths import PathMap
+    from vtwin.common.site import SiteConfig
+    from vtwin.harness.replay import replay_videos
+    from vtwin.models import default_model
+
+    info = _collision_scenario(bus_suite)
+    for attempt in range(2):
+        cols, start, dropped, counts = _distributed_run(bus_suite, info, tmp_path / f"{attempt}")
+        missed = dropped + counts.get("late", 0) + counts.get("timed_out", 0)
+        if not missed:
+            break
+    else:
+        pytest.fail(f"frames dropped ({dropped}) or slots incomplete ({counts}) twice")
+    assert counts.get("ticks") == int(info["duration_s"] * info["fps"]), counts
     site = SiteConfig.load(bus_suite / "site.yaml")
     local = []
     for fr in replay_videos(
@@ -211,9 +232,7 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
         local.extend(fr.collisions)
     dist = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for _, m in cols)
     here = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for m in local)
-    if dropped:
-        pytest.fail(f"{dropped} frame(s) dropped by slow inference; runs not comparable:\n{logs}")
-    assert dist == here
+    assert dist == here, counts
     warned_dist = {m.ids for _, m in cols if m.p >= 0.5}
     warned_here = {m.ids for m in local if m.p >= 0.5}
     assert warned_dist == warned_here and warned_here
