@@ -284,18 +284,16 @@ def draw_driver(rng: np.random.Generator) -> DriverProfile:
 
 
 def _background(
-    world: TwinWorld,
-    rng: np.random.Generator,
-    duration: float,
+    d: _Draw,
     keep_clear: set[tuple[str, float]],
     tight_followers: bool,
-    drivers: np.random.Generator | None,
     approaches: set[tuple[str, float]] | None = None,
 ) -> list[VehicleSpec]:
     """Background traffic on random manoeuvres (60% continuing into the next), none entering
     where a conflict driver enters within 6 s of it, nor driving a conflict driver's
     ``approaches`` (edge, its departure) from 30 s before to 6 s after it (a queue there would
-    stop the offender before it offends); ``drivers`` draws each one's profile."""
+    stop the offender before it offends); each driver's profile from ``d.driver()``."""
+    world, rng, duration = d.world, d.rng, d.duration
     ms = world.layout.manoeuvres
     successors: dict[str, list[Manoeuvre]] = {}
     for m in ms:
@@ -326,7 +324,7 @@ def _background(
                     None,
                     m.id,
                     _colour(rng),
-                    driver=draw_driver(drivers) if drivers is not None else None,
+                    driver=d.driver(),
                 )
             )
     return specs
@@ -369,10 +367,18 @@ class _Draw:
     rng: np.random.Generator
     profiles: np.random.Generator | None  # None: SUMO's own drivers
 
+    @property
+    def drivers(self) -> str:
+        return "perfect" if self.profiles is None else "varied"
+
+    def driver(self) -> DriverProfile | None:
+        """The next ordinary driver's profile (None: SUMO's own)."""
+        return None if self.profiles is None else draw_driver(self.profiles)
+
 
 def _plan_scripted(d: _Draw) -> ScenarioPlan:
     world, sid, label, seed, duration = d.world, d.sid, d.label, d.seed, d.duration
-    rng, profiles = d.rng, d.profiles
+    rng = d.rng
     conflict = world.conflicts[int(rng.integers(len(world.conflicts)))]
     meet = float(rng.uniform(0.45, 0.75) * duration)
     va, vb = float(rng.uniform(7.0, 12.0)), float(rng.uniform(7.0, 12.0))
@@ -388,9 +394,8 @@ def _plan_scripted(d: _Draw) -> ScenarioPlan:
         VehicleSpec("s1", man[conflict.b].edges, dep_b, tb, vb, conflict.b, _colour(rng)),
     ]
     clear = {(man[conflict.a].edges[0], dep_a), (man[conflict.b].edges[0], dep_b)}
-    specs += _background(world, rng, duration, clear, label == "safe", profiles)
-    drivers = "perfect" if profiles is None else "varied"
-    return ScenarioPlan(sid, label, seed, tuple(specs), conflict, meet, drivers=drivers)
+    specs += _background(d, clear, label == "safe")
+    return ScenarioPlan(sid, label, seed, tuple(specs), conflict, meet, drivers=d.drivers)
 
 
 def _plan_rear_end(d: _Draw) -> ScenarioPlan:
@@ -398,7 +403,7 @@ def _plan_rear_end(d: _Draw) -> ScenarioPlan:
     keeps its speed, its gap keeping off, for a reaction time after the leader starts braking:
     1.2-2.5 s (a collision) or 0.3-1.0 s (late, hard braking: the near miss)."""
     world, sid, label, seed, duration = d.world, d.sid, d.label, d.seed, d.duration
-    rng, profiles = d.rng, d.profiles
+    rng = d.rng
     ms = world.layout.manoeuvres
     for _ in range(50):
         m = ms[int(rng.integers(len(ms)))]
@@ -439,15 +444,14 @@ def _plan_rear_end(d: _Draw) -> ScenarioPlan:
         tf,
         route_id=m.id,
         color=_colour(rng),
-        driver=draw_driver(profiles) if profiles is not None else None,
+        driver=d.driver(),
         phases=(Phase(t_brake + reaction, v, CAREFUL & ~SAFE_SPEED),),
     )
     clear = {(m.edges[0], dep_l), (m.edges[0], dep_f)}
-    specs = [follower, leader, *_background(world, rng, duration, clear, False, profiles)]
+    specs = [follower, leader, *_background(d, clear, False)]
     # The pair as a conflict of the route with itself, met where the leader stops.
     pair = ConflictPair(m.zone, m.id, m.id, s_stop, s_stop)
-    drivers = "perfect" if profiles is None else "varied"
-    return ScenarioPlan(sid, label, seed, tuple(specs), pair, t_brake, "rear-end", "s0", drivers)
+    return ScenarioPlan(sid, label, seed, tuple(specs), pair, t_brake, "rear-end", "s0", d.drivers)
 
 
 # What each kind's offender stops regarding (SUMO speed-mode bits off).
@@ -464,7 +468,7 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
     the meeting and then drives as SUMO's drivers do. A near miss: the offender is 1-2 s
     ahead of the other at the conflict point."""
     world, sid, label, seed, duration = d.world, d.sid, d.label, d.seed, d.duration
-    rng, profiles = d.rng, d.profiles
+    rng = d.rng
     cands = world.candidates(kind)
     if not cands:
         raise ValueError(f"{world.net.file}: no {kind} conflict in the camera zones")
@@ -502,7 +506,7 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
         t_v,
         route_id=m_v.id,
         color=_colour(rng),
-        driver=draw_driver(profiles) if profiles is not None else None,
+        driver=d.driver(),
         phases=(Phase(meet + gap - REACT_S, v_v),),
     )
     clear = {(m_o.edges[0], dep_o), (m_v.edges[0], dep_v)}
@@ -514,7 +518,7 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
     specs = [
         offender,
         other,
-        *_background(world, rng, duration, clear, False, profiles, approaches),
+        *_background(d, clear, False, approaches),
     ]
     # The conflict as offender (a) and the other (b).
     pair = ConflictPair(
@@ -528,8 +532,7 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
         c.link_a if side == "a" else c.link_b,
         c.link_b if side == "a" else c.link_a,
     )
-    drivers = "perfect" if profiles is None else "varied"
-    return ScenarioPlan(sid, label, seed, tuple(specs), pair, meet, kind, "s0", drivers)
+    return ScenarioPlan(sid, label, seed, tuple(specs), pair, meet, kind, "s0", d.drivers)
 
 
 def _collisions(sim: SimResult, infos: dict[str, VehicleInfo]) -> list[CollisionEvent]:
@@ -586,8 +589,7 @@ def _signal(truth: ScenarioTruth, link: Connection | None, t: float) -> str | No
     states = truth.signals.get(link.tl)
     if not states:
         return None
-    k = int(np.clip(np.searchsorted(truth.frame_times, t), 0, len(states) - 1))
-    return states[k][link.link_index]
+    return states[truth.frame_at(t)][link.link_index]
 
 
 def _right_of_way(pair: ConflictPair, sig_a: str | None, sig_b: str | None) -> str | None:

@@ -45,11 +45,12 @@ from vtwin.twin.render import LIGHTINGS, CameraRenderer, StaticScene
 from vtwin.twin.scenario import (
     DRIVERS,
     KINDS,
+    ScenarioPlan,
     TwinWorld,
     describe_conflict,
     simulate_scenario,
 )
-from vtwin.twin.truth import ScenarioTruth
+from vtwin.twin.truth import CollisionEvent, ScenarioTruth
 
 __all__ = [
     "add_parser",
@@ -342,14 +343,13 @@ def _one(job: tuple[str, str, int, float, float, bool, str, str, str]) -> dict[s
     }
 
 
-def _collision_kind(plan: Any, truth: ScenarioTruth, c: Any) -> str:
+def _collision_kind(plan: ScenarioPlan, truth: ScenarioTruth, c: CollisionEvent) -> str:
     """The conflict pair's collision is the scenario's kind; another one is named by the
     vehicles' headings at contact (SSAM's angles: under 30 degrees rear-end, over 85
     crossing, between merge)."""
     if set(c.ids) == {"s0", "s1"} and plan.kind != "scripted":
         return str(plan.kind)
-    k = int(np.clip(np.searchsorted(truth.frame_times, c.t), 0, len(truth.frame_times) - 1))
-    vi, pose = truth.frame(k)
+    vi, pose = truth.frame(truth.frame_at(c.t))
     idx = {truth.vehicles[int(v)].vid: i for i, v in enumerate(vi)}
     if not all(v in idx for v in c.ids):
         return "unknown"
@@ -361,7 +361,7 @@ def _collision_kind(plan: Any, truth: ScenarioTruth, c: Any) -> str:
 def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
     """Build the site and every scenario; returns the manifest (also written to disk)."""
     out = opts.out
-    build_site(
+    layout = build_site(
         out,
         opts.net,
         opts.cameras,
@@ -371,7 +371,8 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
         opts.min_px_per_m,
     )
     labels = _labels(opts.scenarios, opts.collision_share)
-    world, _ = load_world(out)
+    # Which kinds the network can stage needs its conflicts, not the rendered scene.
+    world = TwinWorld.build(Network.load(out / layout.net_file), layout)
     kinds = _kinds(opts.scenarios, opts.mix or DEFAULT_MIX, world.kinds())
     jobs = [
         (
@@ -414,7 +415,7 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
         "cameras": opts.cameras,
         "image_size": [opts.width, opts.height],
         "drivers": opts.drivers,
-        "mix": {k: s for k, s in (opts.mix or DEFAULT_MIX)},
+        "mix": dict(opts.mix or DEFAULT_MIX),
         "scenarios": results,
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))

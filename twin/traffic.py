@@ -228,7 +228,7 @@ def _simulate(
     collisions: list[tuple[float, str, str]] = []
     n_steps = int(round((preroll + duration) / step))
     added_routes: set[tuple[str, ...]] = set()
-    scripts: dict[str, list[Any]] = {}  # vid -> [phases left, the phase applied]
+    scripts: dict[str, _Script] = {}
     lights = sorted(tc.trafficlight.getIDList())
     signals: dict[str, list[str]] = {tls: [] for tls in lights}
     for k in range(n_steps + 1):
@@ -260,21 +260,21 @@ def _simulate(
                 tc.vehicle.setSpeed(s.vid, s.speed)
                 fixed[s.vid] = s.speed
             if s.phases:
-                scripts[s.vid] = [list(s.phases), None]
+                scripts[s.vid] = _Script(list(s.phases))
         for vid, script in list(scripts.items()):
             _run_script(tc, vid, script, t_rel)
         tc.simulationStep()
         t_rel = (k + 1) * step - preroll
+        for vid in tc.simulation.getArrivedIDList():
+            scripts.pop(vid, None)  # its route ended before its script did
         for col in tc.simulation.getCollisions():
             collisions.append((t_rel, col.collider, col.victim))
             for v in (col.collider, col.victim):
                 if v in fixed:  # hand it back to SUMO, which stops it after the crash
                     tc.vehicle.setSpeed(v, -1)
                     del fixed[v]
-                if v in scripts:  # the script ends with the crash; SUMO stops the vehicle
-                    del scripts[v]
-                    tc.vehicle.setSpeedMode(v, CAREFUL)
-                    tc.vehicle.setSpeed(v, -1)
+                if scripts.pop(v, None) is not None:  # the script ends with the crash
+                    _hand_to_sumo(tc, v)  # which stops the vehicle
         if t_rel < -1e-9 or t_rel > duration - step / 2:
             continue  # frames at k / fps for 0 <= k < duration * fps
         rows = []
@@ -306,18 +306,30 @@ def _apply_driver(tc: Any, vid: str, d: DriverProfile, step: float) -> None:
     tc.vehicle.setImpatience(vid, d.impatience)
 
 
-def _run_script(tc: Any, vid: str, script: list[Any], t_rel: float) -> None:
+@dataclass
+class _Script:
+    """A conflict driver's phases still to come, and the one applied last."""
+
+    phases: list[Phase]
+    applied: Phase | None = None
+
+
+def _hand_to_sumo(tc: Any, vid: str) -> None:
+    tc.vehicle.setSpeedMode(vid, CAREFUL)
+    tc.vehicle.setSpeed(vid, -1)
+
+
+def _run_script(tc: Any, vid: str, script: _Script, t_rel: float) -> None:
     """Apply the phase of ``script`` that holds at ``t_rel`` (each phase once, on entry)."""
-    phases: list[Phase] = script[0]
+    phases = script.phases
     while phases and t_rel >= phases[0].until_s - 1e-9:
         phases.pop(0)
     current = phases[0] if phases else None
-    if current is script[1]:
+    if current is script.applied:
         return
-    script[1] = current
+    script.applied = current
     if current is None:  # the script is over: SUMO drives
-        tc.vehicle.setSpeedMode(vid, CAREFUL)
-        tc.vehicle.setSpeed(vid, -1)
+        _hand_to_sumo(tc, vid)
         return
     tc.vehicle.setSpeedMode(vid, current.speed_mode)
     if current.speed is None:

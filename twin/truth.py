@@ -89,6 +89,12 @@ class ScenarioTruth:
     # Per traffic light, its state string (one letter per link index) at every frame.
     signals: dict[str, list[str]] = field(default_factory=dict)
 
+    def frame_at(self, t: float) -> int:
+        """The index of the first frame at or after scenario time ``t`` (clipped to the
+        scenario)."""
+        k = int(np.searchsorted(self.frame_times, t))
+        return min(max(k, 0), len(self.frame_times) - 1)
+
     def frame(self, k: int) -> tuple[NDArray[np.int32], FloatArray]:
         """Vehicle indices and pose rows at frame ``k``."""
         sel = self.pose_frame == k
