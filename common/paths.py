@@ -25,6 +25,7 @@ from vtwin.common.geometry import (
     resample_polyline,
     tangent_at_arc,
 )
+from vtwin.common.rules import SiteRules
 
 __all__ = [
     "PATHS_FORMAT",
@@ -110,13 +111,17 @@ class Association:
 class PathMap:
     """All paths of a site, with one cached K-D tree per path (built once, reused every tick)."""
 
-    def __init__(self, paths: Sequence[RoutePath], spacing: float = 0.25) -> None:
+    def __init__(
+        self, paths: Sequence[RoutePath], spacing: float = 0.25, rules: SiteRules | None = None
+    ) -> None:
+        """``rules``: the site's rules of the road along these paths (optional)."""
         ids = [p.id for p in paths]
         if len(set(ids)) != len(ids):
             dup = sorted({i for i in ids if ids.count(i) > 1})
             raise ValueError(f"duplicate path ids: {dup}")
         self.paths: tuple[RoutePath, ...] = tuple(paths)
         self.spacing = float(spacing)
+        self.rules = rules if rules is not None else SiteRules()
         self.index_of: dict[str, int] = {p.id: k for k, p in enumerate(self.paths)}
         self._trees: list[cKDTree] = [cKDTree(p.points) for p in self.paths]
         pts = [p.points for p in self.paths]
@@ -188,13 +193,20 @@ class PathMap:
     # ---- persistence -------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        """The versioned JSON document for this map."""
-        return {
+        """The versioned JSON document for this map (``rules`` only where the map has some)."""
+        doc: dict[str, Any] = {
             "format": PATHS_FORMAT,
             "version": PATHS_VERSION,
             "spacing": self.spacing,
             "paths": [{"id": p.id, "points": np.round(p.points, 4).tolist()} for p in self.paths],
         }
+        if self.rules or self.rules.turn_counts:
+            doc["rules"] = self.rules.to_dict()
+        return doc
+
+    def with_rules(self, rules: SiteRules) -> PathMap:
+        """The same paths with other rules."""
+        return PathMap(self.paths, self.spacing, rules)
 
     def save(self, file: str | FilePath) -> None:
         """Write all paths to one JSON file."""
@@ -205,7 +217,7 @@ class PathMap:
         """Parse a document made by :meth:`to_dict`; errors name ``where`` and the problem."""
         if not isinstance(doc, Mapping):
             raise PathMapError(f"{where}: top level must be an object, got {type(doc).__name__}")
-        unknown = set(doc) - {"format", "version", "spacing", "paths"}
+        unknown = set(doc) - {"format", "version", "spacing", "paths", "rules"}
         if unknown:
             raise PathMapError(f"{where}: unknown keys {sorted(unknown)}")
         if doc.get("format") != PATHS_FORMAT:
@@ -235,7 +247,8 @@ class PathMap:
             except (ValueError, TypeError) as exc:
                 raise PathMapError(f"{where}: paths[{k}] ({pid!r}): {exc}") from None
         try:
-            return cls(paths, spacing=float(spacing))
+            rules = SiteRules.from_dict(doc.get("rules", {}), {p.id for p in paths})
+            return cls(paths, spacing=float(spacing), rules=rules)
         except ValueError as exc:
             raise PathMapError(f"{where}: {exc}") from None
 

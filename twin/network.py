@@ -11,7 +11,7 @@ import argparse
 import math
 import subprocess
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +98,24 @@ class Junction:
     xy: tuple[float, float]
     shape: FloatArray
     inc_lanes: tuple[str, ...] = ()
+    # Per link index of the junction: SUMO's <request> ``(response, foes)`` bit strings, the
+    # character at ``len - 1 - j`` standing for link j.
+    requests: tuple[tuple[str, str], ...] = ()
+
+    def must_yield(self, i: int, j: int) -> bool:
+        """Whether link ``i`` of this junction yields to link ``j`` (its response bit)."""
+        return _bit(self.requests, i, j, 0)
+
+    def are_foes(self, i: int, j: int) -> bool:
+        """Whether links ``i`` and ``j`` of this junction conflict (the foes bit)."""
+        return _bit(self.requests, i, j, 1)
+
+
+def _bit(requests: tuple[tuple[str, str], ...], i: int, j: int, which: int) -> bool:
+    if not (0 <= i < len(requests)):
+        return False
+    bits = requests[i][which]
+    return 0 <= j < len(bits) and bits[len(bits) - 1 - j] == "1"
 
 
 @dataclass(frozen=True)
@@ -119,6 +137,7 @@ class Connection:
     state: str = "M"
     tl: str | None = None
     link_index: int | None = None
+    junction_index: int | None = None
 
 
 @dataclass(frozen=True)
@@ -198,12 +217,17 @@ class Network:
         for j in root.iter("junction"):
             if j.get("type") == "internal":
                 continue
+            reqs = sorted(
+                (int(r.get("index", "0")), r.get("response", ""), r.get("foes", ""))
+                for r in j.iter("request")
+            )
             net.junctions[j.get("id", "")] = Junction(
                 id=j.get("id", ""),
                 type=j.get("type", ""),
                 xy=(float(j.get("x", "0")), float(j.get("y", "0"))),
                 shape=_shape(j.get("shape")),
                 inc_lanes=tuple((j.get("incLanes") or "").split()),
+                requests=tuple((resp, foes) for _, resp, foes in reqs),
             )
         for c in root.iter("connection"):
             fe, te = c.get("from", ""), c.get("to", "")
@@ -224,6 +248,7 @@ class Network:
                         link_index=int(c.get("linkIndex", "-1")) if c.get("tl") else None,
                     )
                 )
+        net.connections = _with_junction_indices(net)
         for tl in root.iter("tlLogic"):
             phases = tuple(
                 (float(ph.get("duration", "0")), ph.get("state", "")) for ph in tl.iter("phase")
@@ -236,6 +261,10 @@ class Network:
         if not net.edges:
             raise NetworkError(f"{path}: network has no drivable edges")
         return net
+
+    def node_of(self, c: Connection) -> Junction:
+        """The junction a connection passes through."""
+        return self.junctions[self.edges[c.from_edge].to_node]
 
     def successors(self, edge: str) -> list[str]:
         """Edges reachable from ``edge`` through one junction, in file order, unique."""
@@ -290,6 +319,24 @@ class Network:
 
 LANE_WIDTH = 3.2
 SPEED = 13.89  # 50 km/h
+
+
+def _with_junction_indices(net: Network) -> list[Connection]:
+    """Connections with their index in their junction's ``<request>`` list: SUMO numbers a
+    junction's links by incoming lane (``incLanes`` order), then in file order of each lane's
+    connections (as sumolib's ``Node.getLinkIndex``)."""
+    by_lane: dict[str, list[int]] = {}
+    for k, c in enumerate(net.connections):
+        by_lane.setdefault(f"{c.from_edge}_{c.from_lane}", []).append(k)
+    index: dict[int, int] = {}
+    for jn in net.junctions.values():
+        n = 0
+        for lane in jn.inc_lanes:
+            for k in by_lane.get(lane, []):
+                if net.edges[net.connections[k].from_edge].to_node == jn.id:
+                    index[k] = n
+                    n += 1
+    return [replace(c, junction_index=index.get(k)) for k, c in enumerate(net.connections)]
 
 
 def _arc(c: tuple[float, float], r: float, a0: float, a1: float, n: int = 8) -> str:

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from vtwin.common.geometry import PinholeCamera, box_ground_points, boxes_truncated
 from vtwin.common.paths import PathMap, build_path
 from vtwin.common.site import SiteConfig
+from vtwin.twin.rules import derive_rules
 from vtwin.twin.suite import load_world
 from vtwin.twin.traffic import TYPE_BY_ID, VehicleSpec, run_sumo
 from vtwin.twin.truth import BOX_NOISE_PX, MIN_VISIBLE, SOURCES
@@ -251,17 +252,22 @@ def build_paths(opts: PathBuildOptions) -> PathMap:
     if not paths:
         raise RuntimeError(f"{opts.site}: no manoeuvre was seen by any camera")
     pmap = PathMap(paths, spacing=opts.spacing)
+    pmap = pmap.with_rules(derive_rules(world, pmap, opts.traversals))
     pmap.save(opts.out)
     return pmap
 
 
 def suite_paths(suite: Path, paths: Path | None = None, progress: bool = True) -> PathMap:
     """A twin suite's path map (``paths``, default ``suite/paths.json``); built from truth and
-    saved there when missing."""
+    saved there when missing. A map saved before paths carried rules gets the network's."""
     paths_file = paths or suite / "paths.json"
     if not paths_file.exists():
         build_paths(PathBuildOptions(site=suite / "site.yaml", out=paths_file, progress=progress))
-    return PathMap.load(paths_file)
+    pmap = PathMap.load(paths_file)
+    if not pmap.rules and (suite / "layout.json").exists():
+        world, _ = load_world(suite)
+        pmap = pmap.with_rules(derive_rules(world, pmap))
+    return pmap
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
