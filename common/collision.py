@@ -36,7 +36,10 @@ from vtwin.common.prediction import Predictions
 __all__ = [
     "CollisionConfig",
     "CollisionRisk",
+    "Combinations",
     "assess_collisions",
+    "colliding_combinations",
+    "risks_of",
     "time_band",
     "time_to_collision",
     "ttc_risks",
@@ -100,6 +103,10 @@ class CollisionRisk:
         paths: path id of each vehicle in the earliest colliding combination.
         at: predicted meeting point, metres.
         in_s: seconds from now until that meeting.
+        kind: ``crossing``, ``merging`` or ``rear-end`` where the site's rules say (else "").
+        yields: the id of the vehicle that must yield or stop, or -1.
+        level: the risk the alarm rule compares with its threshold (``p`` held over the
+            rule's ticks, :class:`vtwin.common.risk.AlarmRule`); None: ``p`` itself.
     """
 
     ids: tuple[int, int]
@@ -109,6 +116,14 @@ class CollisionRisk:
     paths: tuple[str, str]
     at: tuple[float, float]
     in_s: float
+    kind: str = ""
+    yields: int = -1
+    level: float | None = None
+
+    @property
+    def alarm_level(self) -> float:
+        """What the alarm threshold is compared with."""
+        return self.p if self.level is None else self.level
 
 
 def time_band(times: FloatArray, dt: float) -> tuple[IntArray, IntArray]:
@@ -214,29 +229,47 @@ def _box_gap(lo_a: FloatArray, hi_a: FloatArray, lo_b: FloatArray, hi_b: FloatAr
     return np.asarray(np.hypot(gap[..., 0], gap[..., 1]), dtype=np.float64)
 
 
-def assess_collisions(
+@dataclass(frozen=True)
+class Combinations:
+    """The colliding hypothesis combinations of one tick, struct of arrays.
+
+    ``veh_a``/``veh_b`` ``(P,)``: the first hypothesis row of each vehicle pair that was
+    tested, ``n_comb`` ``(P,)`` its combinations; per colliding combination ``(C,)``: its
+    vehicle pair (index into those), hypothesis rows ``h1``/``h2``, and the earliest meeting
+    (time ``t``, point indices ``k``/``l``)."""
+
+    veh_a: IntArray
+    veh_b: IntArray
+    n_comb: IntArray
+    pair: IntArray
+    h1: IntArray
+    h2: IntArray
+    t: FloatArray
+    k: IntArray
+    l: IntArray  # noqa: E741 (the paper's index names)
+
+    @classmethod
+    def none(cls) -> Combinations:
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, z, z, z, z, z, np.zeros(0), z, z)
+
+
+def colliding_combinations(
     pred: Predictions, config: CollisionConfig | None = None
-) -> list[CollisionRisk]:
-    """Alg. 5 over every vehicle pair with at least one colliding hypothesis combination.
-
-    Args:
-        pred: hypotheses of all vehicles at one tick.
-        config: thresholds.
-
-    Returns:
-        One :class:`CollisionRisk` per vehicle pair with ``p > 0``, sorted by ids.
-    """
+) -> Combinations:
+    """Every hypothesis combination of every vehicle pair whose trajectories meet (Alg. 5's
+    spatiotemporal test), same-way ones removed as ``config.same_way`` says."""
     cfg = config or CollisionConfig()
     h = len(pred)
     if h < 2:
-        return []
+        return Combinations.none()
     owner = pred.owner
     change = np.flatnonzero(np.diff(owner) != 0) + 1
     start = np.concatenate([[0], change]).astype(np.int64)
     count = np.diff(np.concatenate([start, [h]])).astype(np.int64)
     n_veh = len(start)
     if n_veh < 2:
-        return []
+        return Combinations.none()
 
     lo_h = pred.future.min(axis=1)
     hi_h = pred.future.max(axis=1)
@@ -247,7 +280,7 @@ def assess_collisions(
     near = _box_gap(lo_v[a], hi_v[a], lo_v[b], hi_v[b]) <= cfg.d
     a, b = a[near], b[near]
     if not len(a):
-        return []
+        return Combinations.none()
 
     # Every hypothesis combination of every surviving vehicle pair.
     n_comb = count[a] * count[b]
@@ -287,24 +320,47 @@ def assess_collisions(
     if cfg.comfortable_decel is not None and cfg.same_way != "count" and col.any():
         decel = cfg.comfortable_decel if cfg.same_way == "brake" else None
         col[col] = ~_avoidable_by_braking(pred, h1[col], h2[col], meet_k[col], meet_l[col], decel)
-    n_col = np.bincount(pair[col], minlength=len(a))
+    return Combinations(
+        start[a],
+        start[b],
+        n_comb,
+        pair[col],
+        h1[col],
+        h2[col],
+        meet_t[col],
+        meet_k[col],
+        meet_l[col],
+    )
+
+
+def risks_of(
+    pred: Predictions, comb: Combinations, factor: FloatArray | None = None
+) -> list[CollisionRisk]:
+    """One :class:`CollisionRisk` per vehicle pair with a colliding combination of nonzero
+    weight: ``p`` is the sum over its colliding combinations of the two hypotheses' weights
+    times ``factor`` (per combination, default 1), the meeting point that of the earliest one
+    that counts. Sorted by ids."""
     assert pred.weight is not None
+    f = np.ones(len(comb.pair)) if factor is None else np.asarray(factor, dtype=np.float64)
+    counts = f > 0
+    pair, h1, h2 = comb.pair[counts], comb.h1[counts], comb.h2[counts]
+    meet_t, meet_k, meet_l = comb.t[counts], comb.k[counts], comb.l[counts]
+    n_pairs = len(comb.veh_a)
+    n_col = np.bincount(pair, minlength=n_pairs)
     # p: the weighted share of colliding combinations (weights sum to 1 per vehicle, so the
     # combinations of a pair sum to 1); with uniform weights exactly N_col / N_comb.
     p_col = np.bincount(
-        pair[col], weights=pred.weight[h1[col]] * pred.weight[h2[col]], minlength=len(a)
+        pair, weights=pred.weight[h1] * pred.weight[h2] * f[counts], minlength=n_pairs
     )
-
     # The earliest colliding combination of each vehicle pair reports the meeting point.
-    hits = np.flatnonzero(col)
-    hits = hits[np.lexsort((meet_t[hits], pair[hits]))]
+    hits = np.lexsort((meet_t, pair))
     firsts = hits[np.concatenate([[True], np.diff(pair[hits]) != 0])] if len(hits) else hits
     risks = []
     for best in firsts:
         q = pair[best]
         kk, ll = meet_k[best], meet_l[best]
         at = 0.5 * (pred.future[h1[best], kk] + pred.future[h2[best], ll])
-        ida, idb = int(owner[h1[best]]), int(owner[h2[best]])
+        ida, idb = int(pred.owner[h1[best]]), int(pred.owner[h2[best]])
         pa, pb = pred.path_ids[pred.path[h1[best]]], pred.path_ids[pred.path[h2[best]]]
         if ida > idb:
             ida, idb, pa, pb = idb, ida, pb, pa
@@ -312,7 +368,7 @@ def assess_collisions(
             CollisionRisk(
                 ids=(ida, idb),
                 p=float(min(1.0, p_col[q])),
-                n_comb=int(n_comb[q]),
+                n_comb=int(comb.n_comb[q]),
                 n_col=int(n_col[q]),
                 paths=(pa, pb),
                 at=(float(at[0]), float(at[1])),
@@ -321,6 +377,21 @@ def assess_collisions(
         )
     risks.sort(key=lambda r: r.ids)
     return risks
+
+
+def assess_collisions(
+    pred: Predictions, config: CollisionConfig | None = None
+) -> list[CollisionRisk]:
+    """Alg. 5 over every vehicle pair with at least one colliding hypothesis combination.
+
+    Args:
+        pred: hypotheses of all vehicles at one tick.
+        config: thresholds.
+
+    Returns:
+        One :class:`CollisionRisk` per vehicle pair with ``p > 0``, sorted by ids.
+    """
+    return risks_of(pred, colliding_combinations(pred, config))
 
 
 # ---- the constant-velocity time-to-collision baseline -------------------------------------------

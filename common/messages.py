@@ -27,11 +27,13 @@ __all__ = [
     "DetectionsMessage",
     "HypothesisMessage",
     "MessageError",
+    "SignalMessage",
     "StatusMessage",
     "TrackMessage",
     "TracksMessage",
     "decode_collision",
     "decode_detections",
+    "decode_signal",
     "decode_status",
     "decode_tracks",
     "encode",
@@ -100,12 +102,19 @@ class DetectionsMessage:
 @dataclass(frozen=True)
 class HypothesisMessage:
     """One path hypothesis of a track: the path, the index on it now, future points ``(N, 2)``
-    and its weight ``w`` (share of its vehicle; the hypotheses of a track sum to 1)."""
+    and its weight ``w`` (share of its vehicle; the hypotheses of a track sum to 1).
+
+    Optional within v1 (old senders leave them out, old decoders ignore them): ``s`` arc length
+    along the path now (m), ``v`` speed along it (m/s), ``a`` the acceleration the forecast
+    follows (m/s^2); the rules of the road need them (:mod:`vtwin.common.risk`)."""
 
     path: str
     index: int
     future: FloatArray
     w: float = 1.0
+    s: float | None = None
+    v: float | None = None
+    a: float | None = None
 
     def __post_init__(self) -> None:
         f = np.asarray(self.future, dtype=np.float64)
@@ -116,7 +125,17 @@ class HypothesisMessage:
         object.__setattr__(self, "future", f)
 
     def to_wire(self) -> dict[str, Any]:
-        return {"path": self.path, "index": self.index, "w": self.w, "future": self.future.tolist()}
+        out: dict[str, Any] = {
+            "path": self.path,
+            "index": self.index,
+            "w": self.w,
+            "future": self.future.tolist(),
+        }
+        for key in ("s", "v", "a"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value
+        return out
 
 
 @dataclass(frozen=True)
@@ -173,6 +192,11 @@ class CollisionMessage:
         at: predicted meeting point, metres.
         in_s: seconds until the meeting.
         zone: zone id the meeting point lies in.
+
+    Optional within v1 (old decoders ignore them; None when the sender does not know):
+        kind: ``crossing``, ``merging`` or ``rear-end``.
+        yields: the track id that must yield or stop.
+        alarm: the collision service's alarm rule says this pair is an alarm now.
     """
 
     t: float
@@ -184,6 +208,9 @@ class CollisionMessage:
     at: tuple[float, float]
     in_s: float
     zone: str
+    kind: str | None = None
+    yields: int | None = None
+    alarm: bool | None = None
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -197,6 +224,11 @@ class CollisionMessage:
             "at": list(self.at),
             "in_s": self.in_s,
             "zone": self.zone,
+            **{
+                k: getattr(self, k)
+                for k in ("kind", "yields", "alarm")
+                if getattr(self, k) is not None
+            },
         }
 
 
@@ -234,7 +266,31 @@ class StatusMessage:
         }
 
 
-Message = DetectionsMessage | TracksMessage | CollisionMessage | StatusMessage
+@dataclass(frozen=True)
+class SignalMessage:
+    """``vtwin/<site>/signal/<tls>``: a traffic light's state, as its controller reports it.
+
+    Attributes:
+        t: capture time of the state (seconds, Unix epoch, the detectors' clock).
+        tls: the traffic light's id (as the site's rules name it).
+        state: one letter per link index, SUMO's letters (``G`` protected green, ``g`` green
+            that yields, ``y`` yellow, ``r`` red, ``o``/``O`` off).
+        next_change_s: seconds until the state changes, when the controller knows.
+    """
+
+    t: float
+    tls: str
+    state: str
+    next_change_s: float | None = None
+
+    def to_wire(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"v": WIRE_VERSION, "t": self.t, "tls": self.tls, "state": self.state}
+        if self.next_change_s is not None:
+            out["next_change_s"] = self.next_change_s
+        return out
+
+
+Message = DetectionsMessage | TracksMessage | CollisionMessage | StatusMessage | SignalMessage
 
 
 def encode(msg: Message) -> bytes:
@@ -275,6 +331,12 @@ def _int(v: Any, name: str, lo: int = 0, hi: int = 2**63 - 1) -> int:
 def _str(v: Any, name: str) -> str:
     if not isinstance(v, str) or not v or len(v) > MAX_STR:
         raise MessageError(name, f"must be a non-empty string of at most {MAX_STR} characters")
+    return v
+
+
+def _bool(v: Any, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise MessageError(name, f"must be true or false, got {type(v).__name__}")
     return v
 
 
@@ -359,6 +421,9 @@ def _build_hyp(h: Any, where: str) -> HypothesisMessage:
         future=_matrix(_get(h, "future", f"{where}."), f"{where}.future", 2, MAX_FUTURE),
         # Optional (added within v1): a hypothesis without a weight has weight 1, shared out.
         w=_num(h.get("w", 1.0), f"{where}.w", 0.0, 1.0),
+        s=None if h.get("s") is None else _num(h["s"], f"{where}.s"),
+        v=None if h.get("v") is None else _num(h["v"], f"{where}.v", 0.0),
+        a=None if h.get("a") is None else _num(h["a"], f"{where}.a"),
     )
 
 
@@ -418,6 +483,9 @@ def _build_collision(d: Mapping[str, Any]) -> CollisionMessage:
         at=(_num(at[0], "at[0]"), _num(at[1], "at[1]")),
         in_s=_num(_get(d, "in_s", ""), "in_s", 0.0),
         zone=_str(_get(d, "zone", ""), "zone"),
+        kind=None if d.get("kind") is None else _str(d["kind"], "kind"),
+        yields=None if d.get("yields") is None else _int(d["yields"], "yields"),
+        alarm=None if d.get("alarm") is None else _bool(d["alarm"], "alarm"),
     )
 
 
@@ -444,5 +512,25 @@ def _build_status(d: Mapping[str, Any]) -> StatusMessage:
     )
 
 
+SIGNAL_LETTERS = frozenset("rRyYgGuoOs")
+
+
+def _build_signal(d: Mapping[str, Any]) -> SignalMessage:
+    state = _str(_get(d, "state", ""), "state")
+    if not state or len(state) > 1024:
+        raise MessageError("state", f"must have 1 to 1024 letters, got {len(state)}")
+    bad = sorted(set(state) - SIGNAL_LETTERS)
+    if bad:
+        raise MessageError("state", f"unknown signal letters {bad} (known: rygGuoOs and RY)")
+    nxt = d.get("next_change_s")
+    return SignalMessage(
+        t=_num(_get(d, "t", ""), "t", 0.0),
+        tls=_str(_get(d, "tls", ""), "tls"),
+        state=state,
+        next_change_s=None if nxt is None else _num(nxt, "next_change_s", 0.0),
+    )
+
+
 decode_collision = _decoder("collision", _build_collision)
+decode_signal = _decoder("signal", _build_signal)
 decode_status = _decoder("status", _build_status)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -25,6 +25,8 @@ from vtwin.common.messages import (
 from vtwin.common.paths import PathMap
 from vtwin.common.peers import PeerTracker
 from vtwin.common.prediction import PredictionConfig, Predictions, Predictor
+from vtwin.common.risk import AlarmRule, RiskModel
+from vtwin.common.rules import SiteRules
 from vtwin.common.site import SiteConfig
 from vtwin.common.tracking import Tracker, TrackerConfig, TrackSnapshot
 
@@ -106,6 +108,7 @@ def tracks_message(
     """The tracks message of one tick: confirmed tracks, their cameras and hypotheses."""
     snap, pred = tick.tracks, tick.predictions
     weight = pred.weight if pred.weight is not None else np.ones(len(pred))
+    accel = pred.accel if pred.accel is not None else np.full(len(pred), np.nan)
     hyps: dict[int, list[HypothesisMessage]] = {}
     for h in range(len(pred)):
         hyps.setdefault(int(pred.owner[h]), []).append(
@@ -114,6 +117,9 @@ def tracks_message(
                 index=int(pred.index[h]),
                 future=pred.future[h],
                 w=float(weight[h]),
+                s=float(pred.s[h]),
+                v=float(pred.speed[h]),
+                a=float(accel[h]) if np.isfinite(accel[h]) else None,
             )
         )
     tracks = []
@@ -159,22 +165,26 @@ def predictions_from_tracks(msg: TracksMessage) -> Predictions:
         sums[sel] = w[sel].sum()
     w = np.where(sums > 0, w / np.where(sums > 0, sums, 1.0), 0.0)
     future = np.stack([h.future for _, h in rows]).astype(np.float64)
-    # Speed now, as the braking test needs it: the first step of the forecast.
+    # Speed now, as the braking test needs it: the sender's, else the first step of the forecast.
     if n >= 2:
         step = np.hypot(*(future[:, 1] - future[:, 0]).T)
         speed = step / (times[1] - times[0])
     else:
         speed = np.zeros(len(rows))
+    speed = np.array(
+        [h.v if h.v is not None else sp for (_, h), sp in zip(rows, speed, strict=True)]
+    )
     return Predictions(
         owner=owner,
         path=np.array([index_of[h.path] for _, h in rows], dtype=np.int64),
         index=np.array([h.index for _, h in rows], dtype=np.int64),
-        s=np.zeros(len(rows)),
+        s=np.array([np.nan if h.s is None else h.s for _, h in rows], dtype=np.float64),
         speed=speed,
         future=future,
         times=times,
         path_ids=path_ids,
         weight=w,
+        accel=np.array([np.nan if h.a is None else h.a for _, h in rows], dtype=np.float64),
     )
 
 
@@ -182,14 +192,23 @@ class FusionStage:
     """The tracker service's work per tick: detections of all cameras -> tracks message."""
 
     def __init__(
-        self, site: SiteConfig, path_map: PathMap, peer: PeerTracker | None = None
+        self,
+        site: SiteConfig,
+        path_map: PathMap,
+        peer: PeerTracker | None = None,
+        previous: bool = False,
     ) -> None:
+        """``previous``: the route weights of the previous release (no speed-profile cue, no
+        weight floor), for ``vtwin eval --method kinematic``."""
         thr = site.thresholds
         self.site = site
         self.views = camera_views(site)
         self._index = {v.id: k for k, v in enumerate(self.views)}
+        prediction = thr.prediction()
+        if previous:
+            prediction = replace(prediction, turn_lateral=None, weight_floor=0.0)
         self.pipeline = SitePipeline(
-            path_map, thr.tracker(), thr.prediction(), thr.collision(), peer=peer
+            path_map, thr.tracker(), prediction, thr.collision(), peer=peer
         )
         self.seq = 0
 
@@ -231,21 +250,74 @@ class FusionStage:
 class CollisionStage:
     """The collision service's work per tracks message: risks -> collision messages.
 
-    A pair is published every tick while ``p > 0`` and once with ``p = 0`` when its risk clears.
+    With a :class:`vtwin.common.risk.RiskModel` (``model``) the risks follow the site's rules
+    and signals, with the rear-end rule and the alarm rule; without one, the kinematic test
+    alone (the previous method). A pair is published every tick while ``p > 0`` and once with
+    ``p = 0`` when its risk clears.
     """
 
-    def __init__(self, config: CollisionConfig, zone_of: Callable[[tuple[float, float]], str]):
+    def __init__(
+        self,
+        config: CollisionConfig,
+        zone_of: Callable[[tuple[float, float]], str],
+        model: RiskModel | None = None,
+        alarm_p: float = 0.5,
+    ):
         self.config = config
         self.zone_of = zone_of
+        self.model = model
+        self.alarm_p = alarm_p
         self._active: dict[tuple[int, int], CollisionMessage] = {}
+        # Per traffic light, states not yet applied, by capture time.
+        self._signals: dict[str, list[tuple[float, str]]] = {}
+        self._applied: dict[str, float] = {}  # capture time of the state in force
 
     @classmethod
-    def for_site(cls, site: SiteConfig) -> CollisionStage:
-        """The stage as the collision service runs it on ``site``: its thresholds and zones."""
-        return cls(site.thresholds.collision(), lambda xy: site.zone_of([xy]))
+    def for_site(
+        cls, site: SiteConfig, rules: SiteRules | None = None, kinematic: bool = False
+    ) -> CollisionStage:
+        """The stage as the collision service runs it on ``site``: its thresholds and zones,
+        ``rules`` (usually its path map's), or the kinematic test alone."""
+        thr = site.thresholds
+        model = None
+        if not kinematic:
+            model = RiskModel(
+                thr.collision(), rules, thr.risk(), AlarmRule(thr.alarm_p, thr.alarm_hold)
+            )
+        return cls(thr.collision(), lambda xy: site.zone_of([xy]), model, thr.alarm_p)
+
+    def set_signal(self, tls: str, state: str, t: float | None = None) -> None:
+        """A signal state from the feed (ignored by the kinematic test). With its capture
+        time ``t`` it applies from the first tick at or after ``t`` (a feed that runs ahead of
+        the cameras changes nothing early); without, at once."""
+        if self.model is None:
+            return
+        if t is None:
+            self.model.set_signal(tls, state)
+            return
+        pending = self._signals.setdefault(tls, [])
+        if t <= self._applied.get(tls, -np.inf) or (t, state) in pending:
+            return  # a feed that repeats itself (for late joiners) changes nothing
+        pending.append((t, state))
+        pending.sort(key=lambda x: x[0])
+        del pending[:-64]  # a feed far ahead of the tracks: keep the latest states only
+
+    def _apply_signals(self, t: float) -> None:
+        assert self.model is not None
+        for tls, pending in self._signals.items():
+            due = [(when, st) for when, st in pending if when <= t + 1e-6]
+            if due:
+                self._applied[tls], state = due[-1]
+                self.model.set_signal(tls, state)
+                pending[:] = [(w, st) for w, st in pending if w > t + 1e-6]
 
     def step(self, msg: TracksMessage) -> tuple[list[CollisionMessage], list[CollisionRisk]]:
-        risks = assess_collisions(predictions_from_tracks(msg), self.config)
+        pred = predictions_from_tracks(msg)
+        if self.model is not None:
+            self._apply_signals(msg.t)
+            risks = self.model.assess(pred)
+        else:
+            risks = assess_collisions(pred, self.config)
         out: list[CollisionMessage] = []
         now: dict[tuple[int, int], CollisionMessage] = {}
         for r in risks:
@@ -260,6 +332,9 @@ class CollisionStage:
                 at=at,
                 in_s=max(0.0, float(r.in_s)),
                 zone=self.zone_of(at),
+                kind=r.kind or None,
+                yields=r.yields if r.yields >= 0 else None,
+                alarm=r.alarm_level >= self.alarm_p if self.model is not None else None,
             )
             now[r.ids] = m
             out.append(m)
@@ -276,6 +351,9 @@ class CollisionStage:
                         at=last.at,
                         in_s=0.0,
                         zone=last.zone,
+                        kind=last.kind,
+                        yields=last.yields,
+                        alarm=False if last.alarm is not None else None,
                     )
                 )
         self._active = now
@@ -304,7 +382,17 @@ def tick_from_messages(
         last_hit=np.full(n, when),
     )
     risks = [
-        CollisionRisk(m.ids, m.p, m.n_comb, m.n_col, m.paths, m.at, m.in_s)
+        CollisionRisk(
+            m.ids,
+            m.p,
+            m.n_comb,
+            m.n_col,
+            m.paths,
+            m.at,
+            m.in_s,
+            m.kind or "",
+            -1 if m.yields is None else m.yields,
+        )
         for m in collisions
         if m.p > 0
     ]

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import gaussian_filter1d
 
 from vtwin.common.paths import Association, PathMap
 
@@ -35,6 +36,8 @@ __all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor",
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+CURVE_SMOOTH_M = 4.0  # heading smoothing for curve speeds, metres of arc
+CURVE_EDGE_M = 8.0  # path ends where curve speeds are not trusted, metres
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,16 @@ class PredictionConfig:
             to (measured: docs/design.md, "Prediction").
         max_decel, max_accel: the fitted acceleration is clipped to ``[-max_decel, max_accel]``
             m/s^2; speeding up lasts at most ``horizon_s / 2``.
+        turn_lateral: lateral acceleration (m/s^2) a driver takes a path's curves at: each
+            point's curve speed is ``sqrt(turn_lateral / curvature)``. None turns the
+            speed-profile cue off.
+        turn_slack, turn_sigma: the speed-profile cue of the route posterior. A hypothesis
+            whose curves ahead (within the horizon) the vehicle could only take by braking
+            harder than it does by more than ``turn_slack`` m/s^2 is unlikely: its weight is
+            multiplied by ``exp(-(excess / turn_sigma)^2 / 2)``, floored at ``weight_floor``
+            (a car at 16 m/s ten metres before a junction is not turning left).
+        weight_floor: no hypothesis weighs less than this share of its best one before
+            normalising (a rare manoeuvre keeps some weight).
     """
 
     d_path: float = 2.5
@@ -82,6 +95,10 @@ class PredictionConfig:
     accel_ticks: int = 20
     max_decel: float = 8.0
     max_accel: float = 2.0
+    turn_lateral: float | None = 4.5
+    turn_slack: float = 3.0
+    turn_sigma: float = 1.0
+    weight_floor: float = 0.05
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -133,6 +150,8 @@ class Predictions:
         path_ids: names of the paths.
         weight: ``(H,) float64`` each hypothesis's share of its vehicle, summing to 1 per
             vehicle (uniform when not given).
+        accel: ``(H,) float64`` m/s^2 along the path the forecast follows; NaN where the
+            history is too short to tell (the forecast then keeps the speed).
     """
 
     owner: IntArray
@@ -144,9 +163,14 @@ class Predictions:
     times: FloatArray
     path_ids: tuple[str, ...]
     weight: FloatArray | None = None
+    accel: FloatArray | None = None
 
     def __post_init__(self) -> None:
         h, n = len(self.owner), len(self.times)
+        if self.accel is None:
+            object.__setattr__(self, "accel", np.full(h, np.nan))
+        elif np.shape(self.accel) != (h,):
+            raise ValueError(f"Predictions.accel has shape {np.shape(self.accel)}, expected {(h,)}")
         for name, shape in (
             ("path", (h,)),
             ("index", (h,)),
@@ -273,11 +297,13 @@ class Predictor:
             len(path_map), max(self.config.span, self.config.accel_ticks)
         )
         self._times = self.config.future_times()
+        self._vcurve: dict[int, FloatArray] = {}
 
     def _acceleration(self, t: float, rows: IntArray, paths: IntArray) -> FloatArray:
         """Least-squares acceleration (m/s^2) of arc length over the last ``accel_ticks`` ticks,
-        per hypothesis, clipped; 0 where it is within twice its standard error of 0, or where
-        fewer than half the ticks, or under 0.3 s, were associated with that path."""
+        per hypothesis, clipped; 0 where it is within twice its standard error of 0; NaN
+        (unknown) where fewer than half the ticks, or under 0.3 s, were associated with that
+        path."""
         cfg, hist = self.config, self.history
         n = min(cfg.accel_ticks, hist.ticks, hist.capacity)
         slots = (hist.head - np.arange(n)) % hist.capacity
@@ -300,7 +326,7 @@ class Predictor:
                 m[:, i, j] = (cols[i] * cols[j]).sum(axis=1)
         rhs = np.stack([(c * y).sum(axis=1) for c in cols], axis=1)
         ok = (cnt >= max(3, n // 2)) & (-span >= 0.3)
-        accel = np.zeros(len(rows))
+        accel = np.full(len(rows), np.nan)
         sel = np.flatnonzero(ok)
         sel = sel[np.abs(np.linalg.det(m[sel])) > 1e-12]
         if len(sel):
@@ -313,7 +339,47 @@ class Predictor:
             # Only an acceleration the samples show (beyond twice its standard error) bends
             # the forecast: position noise would otherwise curve every steady vehicle's path.
             accel[sel] = np.where(np.abs(a) > 2.0 * sigma_a, a, 0.0)
-        return np.clip(accel, -cfg.max_decel, cfg.max_accel)
+        return np.asarray(np.clip(accel, -cfg.max_decel, cfg.max_accel))  # NaN stays NaN
+
+    def _curve_speeds(self, p: int) -> FloatArray:
+        """Curve speed (m/s) of path ``p`` every metre of arc length (cached)."""
+        cached = self._vcurve.get(p)
+        if cached is not None:
+            return cached
+        path = self.path_map.paths[p]
+        s1 = np.arange(0.0, path.length + 1.0, 1.0)
+        tan = path.tangent(s1)
+        theta = np.unwrap(np.arctan2(tan[:, 1], tan[:, 0]))
+        # Heading smoothed over a few metres: a built path's noise is not a curve.
+        theta = gaussian_filter1d(theta, CURVE_SMOOTH_M, mode="nearest")
+        kappa = np.abs(np.gradient(theta, s1)) if len(s1) > 1 else np.zeros(len(s1))
+        lat = self.config.turn_lateral or 1.0
+        v = np.sqrt(lat / np.maximum(kappa, 1e-4))
+        # A path's first and last metres curl where few traversals were seen: no curve there.
+        edge = (s1 < CURVE_EDGE_M) | (s1 > path.length - CURVE_EDGE_M)
+        v[edge] = np.inf
+        self._vcurve[p] = v
+        return v
+
+    def _curve_excess(
+        self, paths: IntArray, s_now: FloatArray, speed: FloatArray, accel: FloatArray
+    ) -> FloatArray:
+        """Per hypothesis, how much harder than it does (beyond ``turn_slack``) the vehicle
+        would have to brake to take its path's curves ahead within the horizon, m/s^2."""
+        cfg = self.config
+        out = np.zeros(len(paths))
+        ahead = np.arange(1.0, 1.0 + max(float(speed.max(initial=0.0)) * cfg.horizon_s, 10.0))
+        shown = np.maximum(-accel, 0.0)
+        for p in np.unique(paths):
+            sel = np.flatnonzero(paths == p)
+            vc = self._curve_speeds(int(p))
+            j = np.clip(np.floor(s_now[sel])[:, None] + ahead[None, :], 0, len(vc) - 1)
+            dist = np.maximum(j - s_now[sel][:, None], 1.0)
+            v = speed[sel][:, None]
+            within = dist <= np.maximum(v * cfg.horizon_s, 10.0)
+            need = np.where(within, (v**2 - vc[j.astype(np.int64)] ** 2) / (2.0 * dist), 0.0)
+            out[sel] = np.maximum(need.max(axis=1) - shown[sel] - cfg.turn_slack, 0.0)
+        return out
 
     def predict(
         self, t: float, track_ids: ArrayLike, xy: ArrayLike, velocity: ArrayLike | None = None
@@ -381,11 +447,13 @@ class Predictor:
         ok = speed >= -cfg.reverse_tol
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
+        accel = np.full(len(rows), np.nan)
         if cfg.accel_ticks and len(rows):
             accel = self._acceleration(t, rows, paths)
+            fitted = np.nan_to_num(accel)  # unknown: forecast at constant speed
             # The linear slope is the speed at the window's mean time; move it to now.
-            speed = np.maximum(speed - accel * tm[rows, paths], 0.0)
-            s_fut = s_now[:, None] + travel(speed, accel, self._times, cfg.horizon_s / 2)
+            speed = np.maximum(speed - fitted * tm[rows, paths], 0.0)
+            s_fut = s_now[:, None] + travel(speed, fitted, self._times, cfg.horizon_s / 2)
         else:
             s_fut = s_now[:, None] + speed[:, None] * self._times[None, :]
 
@@ -395,6 +463,13 @@ class Predictor:
             msd = np.nanmean(d_ret**2, axis=1)
             weight = np.exp(-np.nan_to_num(msd, nan=cfg.d_path**2) / (2 * cfg.weight_sigma**2))
             weight = np.maximum(weight, 1e-12)
+        if cfg.turn_lateral is not None and len(rows):
+            excess = self._curve_excess(paths, s_now, speed, np.nan_to_num(accel))
+            weight = np.maximum(weight * np.exp(-0.5 * (excess / cfg.turn_sigma) ** 2), 1e-12)
+        if len(rows):
+            best = np.zeros(len(ids))
+            np.maximum.at(best, rows, weight)
+            weight = np.maximum(weight, cfg.weight_floor * best[rows])
         total = np.bincount(rows, weights=weight, minlength=len(ids))
         weight = weight / total[rows]
 
@@ -413,4 +488,5 @@ class Predictor:
             times=self._times,
             path_ids=tuple(self.path_map.ids),
             weight=weight,
+            accel=accel,
         )

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from vtwin.common.collision import CollisionConfig
 from vtwin.common.geometry import PinholeCamera
 from vtwin.common.prediction import PredictionConfig
+from vtwin.common.risk import RiskConfig
 from vtwin.common.tracking import TrackerConfig
 
 __all__ = [
@@ -73,6 +74,7 @@ class Thresholds:
     history_l: int = _f(PredictionConfig.history_l, "retained history samples [L]", 1, 100)
     history_k: int = _f(PredictionConfig.history_k, "ticks between retained samples [K]", 1, 100)
     alarm_p: float = _f(0.5, "probability at which a risk is an alarm", 0, 1)
+    alarm_hold: int = _f(1, "ticks a pair's p must stay >= alarm_p to be an alarm", 1, 1000)
     max_missed_s: float = _f(
         TrackerConfig.max_missed_s, "how long a track coasts without detections, s", 0, 10
     )
@@ -102,6 +104,10 @@ class Thresholds:
             n_future=self.n_future,
             accel_ticks=self.accel_ticks,
         )
+
+    def risk(self) -> RiskConfig:
+        """Settings for :class:`vtwin.common.risk.RiskModel` (the expectation model)."""
+        return RiskConfig()
 
     def collision(self) -> CollisionConfig:
         """Settings for :func:`vtwin.common.collision.assess_collisions`."""

@@ -30,6 +30,7 @@ from vtwin.harness.scoring import (
     ScenarioRun,
     by_kind,
     detection_summary,
+    false_alarm_causes,
 )
 from vtwin.twin.pathbuild import suite_paths
 from vtwin.twin.truth import SOURCES, ScenarioTruth
@@ -158,6 +159,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             "stage_ms_p99": {k: float(np.percentile(v, 99)) for k, v in stages.items() if v},
             "sweep": sweep_thresholds(tot.outcomes, SWEEP),
             "by_kind": by_kind(tot),
+            "false_alarm_causes": false_alarm_causes(tot.per_scenario),
             "leads_s": sorted(
                 lead
                 for o in tot.outcomes
@@ -223,7 +225,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--method",
         default=",".join(d.methods),
-        help="comma-separated methods, run on the same observations: ours, paper (Alg. 2-5 as "
+        help="comma-separated methods, run on the same observations: ours (with the rules of "
+        "the road), kinematic (the previous release's collision test), paper (Alg. 2-5 as "
         "written), ttc (constant-velocity TTC < 3 s on our tracks), norfair, bytetrack, ocsort "
         "(those trackers feeding our prediction and collision stages), or 'all'; the first is "
         "the headline, the rest go to 'compare'",

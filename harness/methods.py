@@ -1,7 +1,9 @@
 """The methods ``vtwin eval`` compares, each behind the same ``step(t, points, seen_by)``:
 
 * ``ours``: the tracker and collision services' stages (:class:`WireChain`: tracks through
-  msgpack, as on the bus);
+  msgpack, as on the bus), with the site's rules of the road and its signal states
+  (:mod:`vtwin.common.risk`);
+* ``kinematic``: the same stages with the previous collision test, the forecast alone;
 * ``paper``: the paper's Algorithms 2-5 as written (:mod:`vtwin.common.reference`);
 * ``ttc``: a constant-velocity time-to-collision baseline on our tracks;
 * ``norfair``, ``bytetrack``, ``ocsort``: those trackers in our tracker's place, then our
@@ -11,7 +13,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Protocol
 
@@ -29,14 +31,20 @@ from vtwin.common.tracking import TrackSnapshot
 
 __all__ = ["METHODS", "Method", "PaperPipeline", "TtcPipeline", "WireChain", "make_method"]
 
-METHODS = ("ours", "paper", "ttc", *PEERS)
+METHODS = ("ours", "kinematic", "paper", "ttc", *PEERS)
 
 
 class Method(Protocol):
     """One method's tick: fused ground points ``(N, 2)`` metres at time ``t`` (and the
     cameras that saw each) to tracks, predictions and risks."""
 
-    def step(self, t: float, pts: np.ndarray, seen_by: Sequence[tuple[str, ...]]) -> TickResult: ...
+    def step(
+        self,
+        t: float,
+        pts: np.ndarray,
+        seen_by: Sequence[tuple[str, ...]],
+        signals: Mapping[str, str] | None = None,
+    ) -> TickResult: ...
 
 
 class TtcPipeline:
@@ -49,7 +57,11 @@ class TtcPipeline:
         self.thr = thr
 
     def step(
-        self, t: float, centroids: np.ndarray, seen_by: Sequence[tuple[str, ...]] = ()
+        self,
+        t: float,
+        centroids: np.ndarray,
+        seen_by: Sequence[tuple[str, ...]] = (),
+        signals: Mapping[str, str] | None = None,
     ) -> TickResult:
         tick = self.pipe.step(t, centroids, collisions=False)
         t0 = time.perf_counter()
@@ -83,7 +95,11 @@ class PaperPipeline:
         self._path_ids = path_map.ids
 
     def step(
-        self, t: float, centroids: np.ndarray, seen_by: Sequence[tuple[str, ...]] = ()
+        self,
+        t: float,
+        centroids: np.ndarray,
+        seen_by: Sequence[tuple[str, ...]] = (),
+        signals: Mapping[str, str] | None = None,
     ) -> TickResult:
         t0 = time.perf_counter()
         active, risks = self.ref.step(centroids)
@@ -115,11 +131,25 @@ class WireChain:
     (:class:`vtwin.common.pipeline.FusionStage`), the tracks message through msgpack, and the
     collision test on what was received (:class:`vtwin.common.pipeline.CollisionStage`)."""
 
-    def __init__(self, site: SiteConfig, path_map: PathMap, peer: PeerTracker | None = None):
-        self.fusion = FusionStage(site, path_map, peer)
-        self.collision = CollisionStage.for_site(site)
+    def __init__(
+        self,
+        site: SiteConfig,
+        path_map: PathMap,
+        peer: PeerTracker | None = None,
+        kinematic: bool = False,
+    ):
+        self.fusion = FusionStage(site, path_map, peer, previous=kinematic)
+        self.collision = CollisionStage.for_site(site, path_map.rules, kinematic=kinematic)
 
-    def step(self, t: float, pts: np.ndarray, seen_by: Sequence[tuple[str, ...]]) -> TickResult:
+    def step(
+        self,
+        t: float,
+        pts: np.ndarray,
+        seen_by: Sequence[tuple[str, ...]],
+        signals: Mapping[str, str] | None = None,
+    ) -> TickResult:
+        for tls, state in (signals or {}).items():
+            self.collision.set_signal(tls, state)
         tracks, tick = self.fusion.step_points(t, pts, seen_by)
         t0 = time.perf_counter()
         _, risks = self.collision.step(decode_tracks(encode(tracks)))
@@ -138,4 +168,6 @@ def make_method(name: str, site: SiteConfig, path_map: PathMap, fps: float) -> M
         return WireChain(site, path_map, make_peer(name, fps, thr.tracker()))
     if name == "ours":
         return WireChain(site, path_map)
+    if name == "kinematic":
+        return WireChain(site, path_map, kinematic=True)
     raise ValueError(f"method {name!r}: choose from {', '.join(METHODS)}")

@@ -30,6 +30,7 @@ from vtwin.common.messages import (
 from vtwin.common.paths import PathMap
 from vtwin.common.pipeline import CollisionStage, FusionStage, TickResult
 from vtwin.common.site import SiteConfig
+from vtwin.twin.truth import ScenarioTruth
 
 __all__ = ["DetectedFrame", "ReplayFrame", "detect_videos", "replay_videos"]
 
@@ -105,9 +106,15 @@ def replay_videos(
     fps: float,
     start: float = 0.0,
 ) -> Iterator[ReplayFrame]:
-    """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision."""
+    """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision,
+    with the path map's rules and, where the scenario has them, its signal states stamped as
+    ``vtwin signals`` stamps them (the collision service gets the same)."""
     fusion = FusionStage(site, path_map)
-    collision = CollisionStage.for_site(site)
+    collision = CollisionStage.for_site(site, path_map.rules)
+    truth = scenario_dir / "truth.msgpack"
+    if truth.is_file():
+        for t, tls, state, _ in ScenarioTruth.load(truth).signal_changes():
+            collision.set_signal(tls, state, start + t)
     for fr in detect_videos(site, scenario_dir, detector, fps, start):
         t1 = time.perf_counter()
         tracks, tick = fusion.step(fr.t, fr.detections)

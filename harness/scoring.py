@@ -37,6 +37,7 @@ __all__ = [
     "MethodTotals",
     "ScenarioRun",
     "by_kind",
+    "false_alarm_causes",
     "detection_summary",
 ]
 
@@ -68,6 +69,8 @@ class ScenarioRun:
     outcome: CollisionOutcome = field(init=False)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     ticks: dict[int, TickResult] = field(default_factory=dict)
+    # The conflict kind the method gave each pair when first warned.
+    warn_kind: dict[tuple[int, int], str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         vindex = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
@@ -94,7 +97,7 @@ class ScenarioRun:
     def step(self, obs: Observation) -> TickResult:
         """This method's tick on one observation, scored."""
         t0 = time.perf_counter()
-        tick = self.method_pipeline().step(obs.t, obs.pts, obs.seen_by)
+        tick = self.method_pipeline().step(obs.t, obs.pts, obs.seen_by, self.signals(obs.k))
         total = (time.perf_counter() - t0) * 1e3
         self.score(obs.k, obs.t, tick)
         for name, ms in tick.stage_ms.items():
@@ -103,6 +106,10 @@ class ScenarioRun:
         if self.keep_ticks:
             self.ticks[obs.k] = tick
         return tick
+
+    def signals(self, k: int) -> dict[str, str]:
+        """Signal states at frame ``k``, as a controller feed would give them."""
+        return {tls: states[k] for tls, states in self.truth.signals.items() if k < len(states)}
 
     def observable(self, k: int) -> set[int]:
         """Truth vehicles at least ``min_visible`` visible in some camera at frame ``k``."""
@@ -131,9 +138,11 @@ class ScenarioRun:
             tb = to_truth.get(risk.ids[1], -risk.ids[1])
             pair = (min(ta, tb), max(ta, tb))
             out.first_any.setdefault(pair, float(t))
-            out.record(pair, float(t), float(risk.p))
-            if risk.p >= alarm:
+            level = risk.alarm_level
+            out.record(pair, float(t), float(level))
+            if level >= alarm:
                 out.first_warning.setdefault(pair, float(t))
+                self.warn_kind.setdefault(pair, risk.kind)
                 out.warnings += 1
                 if pair not in out.contacts:
                     out.false_warnings += 1
@@ -148,6 +157,22 @@ class ScenarioRun:
     def _vid(self, i: int) -> str:
         """A truth index's vehicle id; a track matched to no vehicle (negative) as ``track:N``."""
         return self.truth.vehicles[i].vid if i >= 0 else f"track:{-i}"
+
+    def false_cause(self, pair: tuple[int, int]) -> str:
+        """Why a falsely warned pair was warned: ``spurious`` (a track of no true vehicle),
+        ``near-collision`` (the scenario's own near miss with a true PET under 1 s),
+        ``near-miss`` (the scenario's own near miss), ``following`` (warned as rear-end),
+        ``background`` (two ordinary drivers, who resolved it themselves)."""
+        a, b = pair
+        if a < 0 or b < 0:
+            return "spurious"
+        conflict = self.info.get("conflict", {})
+        if {self._vid(a), self._vid(b)} == set(conflict.get("vehicles", [])):
+            pet = conflict.get("pet_s")
+            return "near-collision" if pet is not None and pet < 1.0 else "near-miss"
+        if self.warn_kind.get(pair) == "rear-end":
+            return "following"
+        return "background"
 
     def report(self) -> dict[str, Any]:
         s = self.scorer.summary()
@@ -174,6 +199,8 @@ class ScenarioRun:
                     "ids": [self._vid(a), self._vid(b)],
                     "t": out.first_warning[(a, b)],
                     "max_p": out.max_p[(a, b)],
+                    "kind": self.warn_kind.get((a, b), ""),
+                    "cause": self.false_cause((a, b)),
                 }
                 for a, b in sorted(out.false_pairs, key=lambda q: out.first_warning[q])
             ],
@@ -223,6 +250,29 @@ def by_kind(totals: MethodTotals) -> dict[str, dict[str, float]]:
     for kind in sorted(set(totals.kinds)):
         chosen = [o for o, k in zip(totals.outcomes, totals.kinds, strict=True) if k == kind]
         out[kind] = {"scenarios": float(len(chosen)), **summarise_collisions(chosen)}
+    return out
+
+
+FALSE_CAUSES = ("background", "following", "near-miss", "near-collision", "spurious")
+
+
+def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
+    """Share of safe scenarios with a false warning of each cause (a scenario can count under
+    several), and the false-alarm rate without near collisions (true PET under 1 s: a warning
+    there is defensible; the targets count them all)."""
+    safe = [s for s in per_scenario if s["label"] == "safe"]
+    n = max(len(safe), 1)
+    out = {
+        f"false_alarm_{c.replace('-', '_')}": sum(
+            1 for s in safe if any(f.get("cause") == c for f in s["false_pairs"])
+        )
+        / n
+        for c in FALSE_CAUSES
+    }
+    out["false_alarm_rate_without_near_collisions"] = (
+        sum(1 for s in safe if any(f.get("cause") != "near-collision" for f in s["false_pairs"]))
+        / n
+    )
     return out
 
 

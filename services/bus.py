@@ -240,6 +240,9 @@ class Keys:
     def collision(self, zone: str = "*") -> str:
         return f"vtwin/{self.site}/zone/{zone}/collision"
 
+    def signal(self, tls: str = "*") -> str:
+        return f"vtwin/{self.site}/signal/{tls}"
+
     @property
     def status(self) -> str:
         return f"vtwin/{self.site}/status"

@@ -23,8 +23,17 @@ import numpy as np
 import zenoh
 import zenoh.ext as zext
 
-from vtwin.common.messages import MessageError, StatusMessage, TracksMessage, decode_tracks, encode
+from vtwin.common.messages import (
+    MessageError,
+    StatusMessage,
+    TracksMessage,
+    decode_signal,
+    decode_tracks,
+    encode,
+)
+from vtwin.common.paths import PathMap, PathMapError
 from vtwin.common.pipeline import CollisionStage
+from vtwin.common.rules import SiteRules
 from vtwin.common.site import SiteConfig
 from vtwin.services.bus import (
     BoundedQueue,
@@ -51,6 +60,19 @@ class CollisionOptions:
     zenoh: ZenohOptions
     queue: int = 64
     status_period_s: float = 1.0
+    paths: Path | None = None  # the path map whose rules of the road apply (default: the site's)
+
+
+def load_rules(site: SiteConfig, paths: Path | None = None) -> SiteRules:
+    """The rules of the road in the site's path map (``paths`` or the site's ``paths_file``);
+    none when there is no path map (every conflict is then judged by the forecast alone)."""
+    pfile = paths or site.paths_file
+    if not Path(pfile).exists():
+        if paths is not None:
+            raise PathMapError(f"{paths}: paths file not found")
+        log.info("no path map at %s: no rules of the road, the forecast alone", pfile)
+        return SiteRules()
+    return PathMap.load(pfile).rules
 
 
 def collision_publisher(session: zenoh.Session, key: str) -> Any:
@@ -70,7 +92,8 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
     site = SiteConfig.load(opts.site)
     keys = Keys(site.site)
-    stage = CollisionStage.for_site(site)
+    rules = load_rules(site, opts.paths)
+    stage = CollisionStage.for_site(site, rules)
     inbox: BoundedQueue[bytes] = BoundedQueue(opts.queue)
     rejected: Counter[str] = Counter()
     latency: deque[float] = deque(maxlen=1000)
@@ -82,6 +105,11 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
 
     def on_tracks(sample: zenoh.Sample) -> None:
         inbox.put(sample.payload.to_bytes())
+
+    signals_in: BoundedQueue[bytes] = BoundedQueue(256)
+
+    def on_signal(sample: zenoh.Sample) -> None:
+        signals_in.put(sample.payload.to_bytes())
 
     def on_tracker_alive(sample: zenoh.Sample) -> None:
         inst = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -95,6 +123,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
         pubs: dict[str, Any] = {}
         status_pub = session.declare_publisher(keys.status_of("collision", instance))
         sub = session.declare_subscriber(keys.tracks, on_tracks)
+        signal_sub = session.declare_subscriber(keys.signal(), on_signal)
         alive_sub = session.liveliness().declare_subscriber(
             keys.alive("tracker", "**"), on_tracker_alive, history=True
         )
@@ -103,6 +132,14 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
         heartbeat = Heartbeat()
         while not stop.is_set():
             heartbeat.beat()
+            while (raw := signals_in.get(timeout=0.0)) is not None:
+                try:
+                    sig = decode_signal(raw)
+                except MessageError as e:
+                    rejected["signal"] += 1
+                    log.warning("rejected a signal message: %s", e)
+                    continue
+                stage.set_signal(sig.tls, sig.state, sig.t)
             payload = inbox.get(timeout=0.1)
             if payload is not None:
                 try:
@@ -162,6 +199,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     )
                 )
         sub.undeclare()
+        signal_sub.undeclare()
         alive_sub.undeclare()
         for p in pubs.values():
             p.undeclare()
@@ -172,10 +210,14 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("collision", help="collision probabilities from tracks")
     add_site_argument(p)
+    p.add_argument(
+        "--paths", type=Path, default=None, help="path map with the rules (default: the site's)"
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
-    return run_collision(CollisionOptions(site=args.site, zenoh=ZenohOptions.from_args(args)), stop)
+    opts = CollisionOptions(site=args.site, zenoh=ZenohOptions.from_args(args), paths=args.paths)
+    return run_collision(opts, stop)

@@ -70,6 +70,13 @@ CREATE TABLE IF NOT EXISTS collision (
 );
 CREATE INDEX IF NOT EXISTS collision_time ON collision (site, t);
 """
+# Columns added since the first schema (optional message fields); a file made before gets
+# them on open, NULL in its old rows.
+ADDED_COLUMNS = (("kind", "TEXT"), ("yields", "INTEGER"), ("alarm", "INTEGER"))
+COLUMNS = (
+    "site, zone, t, a, b, p, n_comb, n_col, path_a, path_b, x, y, in_s, received, "
+    "kind, yields, alarm"
+)
 HISTORY_LIMIT = 100_000
 
 
@@ -97,6 +104,10 @@ class CollisionLog:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(SCHEMA)
+        have = {r[1] for r in self.db.execute("PRAGMA table_info(collision)")}
+        for name, kind in ADDED_COLUMNS:
+            if name not in have:
+                self.db.execute(f"ALTER TABLE collision ADD COLUMN {name} {kind}")
         self.db.commit()
         self._lock = threading.Lock()
 
@@ -105,7 +116,7 @@ class CollisionLog:
         with self._lock:
             before = self.db.total_changes
             self.db.executemany(
-                "INSERT OR IGNORE INTO collision VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                f"INSERT OR IGNORE INTO collision ({COLUMNS}) VALUES ({','.join('?' * 17)})",
                 [
                     (
                         site,
@@ -122,6 +133,9 @@ class CollisionLog:
                         m.at[1],
                         m.in_s,
                         received,
+                        m.kind,
+                        m.yields,
+                        None if m.alarm is None else int(m.alarm),
                     )
                     for site, m, received in rows
                 ],
@@ -138,7 +152,7 @@ class CollisionLog:
         limit: int = HISTORY_LIMIT,
     ) -> tuple[list[dict[str, Any]], bool]:
         """Rows of ``site`` in time order (as collision message maps), and whether truncated."""
-        sql = "SELECT * FROM collision WHERE site = ?"
+        sql = f"SELECT {COLUMNS} FROM collision WHERE site = ?"
         args: list[Any] = [site]
         if since is not None:
             sql += " AND t >= ?"
@@ -166,6 +180,11 @@ class CollisionLog:
                 "paths": [r[8], r[9]],
                 "at": [r[10], r[11]],
                 "in_s": r[12],
+                **{
+                    k: (bool(v) if k == "alarm" else v)
+                    for k, v in zip(("kind", "yields", "alarm"), r[14:17], strict=True)
+                    if v is not None
+                },
             }
             for r in rows[:limit]
         ]

@@ -20,9 +20,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vtwin.common.messages import encode
 from vtwin.common.site import SiteConfig
-from vtwin.services.bus import DEFAULT_ROUTER, StopFlag, add_site_argument
+from vtwin.services.bus import DEFAULT_ROUTER, Keys, StopFlag, add_site_argument
 from vtwin.services.logger import DEFAULT_DB
+from vtwin.services.signals import timeline
 
 __all__ = ["ProcessGroup", "UpOptions", "add_parser", "resolve_sources", "run", "run_up"]
 
@@ -89,7 +91,13 @@ class ProcessGroup:
                 c.proc.wait()
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        for roles in (("detector",), ("tracker",), ("collision",), ("logger",), ("router",)):
+        for roles in (
+            ("detector",),
+            ("tracker",),
+            ("collision",),
+            ("logger",),
+            ("router",),
+        ):
             self.stop(roles, grace_s)
         self.stop(None, grace_s)
 
@@ -174,6 +182,14 @@ def start_detectors(
         group.start(f"detector-{cam}", args, role="detector")
 
 
+def signal_truth(sources: Sequence[str]) -> Path | None:
+    """A twin scenario folder's truth file, when its signals should be replayed beside the
+    videos (one folder source holding ``truth.msgpack``)."""
+    if len(sources) == 1 and (Path(sources[0]) / "truth.msgpack").is_file():
+        return Path(sources[0]) / "truth.msgpack"
+    return None
+
+
 def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     from vtwin.services.watch import StatusBoard
 
@@ -192,14 +208,25 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     group = ProcessGroup(child_env(opts.listen), opts.log_dir)
     try:
         start_services(group, opts)
-        start_detectors(group, opts, pairs, time.time() + opts.start_delay_s)
+        start_at = time.time() + opts.start_delay_s
+        truth = signal_truth(opts.sources)
+        # The scenario's signal feed, stamped like its frames (sent again every 2 s for a
+        # collision service that restarts); from this process: no interpreter more to start
+        # while the detectors load.
+        feed = timeline(truth, start_at) if truth is not None and not opts.loop else []
+        keys = Keys(site.site)
+        start_detectors(group, opts, pairs, start_at)
         print(
             f"vtwin up: site {site.site}, {len(pairs)} camera(s), router {opts.listen}, "
             f"database {opts.db}; Ctrl-C stops",
             flush=True,
         )
         with StatusBoard(site.site, opts.listen) as board:
-            while not stop.wait(2.0):
+            while True:
+                for m in feed:
+                    board.put(keys.signal(m.tls), encode(m))
+                if stop.wait(2.0):
+                    break
                 if not opts.quiet:
                     print(board.line(), flush=True)
                 dead = [

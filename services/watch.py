@@ -89,6 +89,11 @@ class StatusBoard(StatusStore):
         if self._session is not None:
             self._session.close()
 
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish on this session (``vtwin up`` replays a scenario's signal feed with it)."""
+        if self._session is not None:
+            self._session.put(key, payload)
+
     def line(self) -> str:
         parts = []
         for st in self.statuses():

@@ -95,6 +95,17 @@ class ScenarioTruth:
         k = int(np.searchsorted(self.frame_times, t))
         return min(max(k, 0), len(self.frame_times) - 1)
 
+    def signal_changes(self) -> list[tuple[float, str, str, float | None]]:
+        """``(seconds from frame 0, traffic light, state, seconds to its next change or None)``
+        at frame 0 and at every frame where a light's state changes, in time order."""
+        rows: list[tuple[float, str, str, float | None]] = []
+        for tls, states in sorted(self.signals.items()):
+            keep = [k for k in range(len(states)) if k == 0 or states[k] != states[k - 1]]
+            for i, k in enumerate(keep):
+                nxt = (keep[i + 1] - k) / self.fps if i + 1 < len(keep) else None
+                rows.append((k / self.fps, tls, states[k], nxt))
+        return sorted(rows, key=lambda r: (r[0], r[1]))
+
     def frame(self, k: int) -> tuple[NDArray[np.int32], FloatArray]:
         """Vehicle indices and pose rows at frame ``k``."""
         sel = self.pose_frame == k

@@ -301,7 +301,7 @@ def test_eval_runs_the_papers_method_on_the_same_observations(small_suite: Path)
 def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_report(
     small_suite: Path, tmp_path: Path
 ) -> None:
-    """--method all --from video --out: one detector pass, six methods on its output, a report
+    """--method all --from video --out: one detector pass, seven methods on its output, a report
     with the tables, three plots and the worst cases as video; worker processes give the
     figures one process gives."""
     pytest.importorskip(
@@ -315,7 +315,8 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
     res = vtwin(*args, "--out", str(out), "--workers", "2", timeout=900)
     assert res.returncode == 0, res.stderr
     got = json.loads(res.stdout)
-    assert list(got["compare"]) == ["ours", "paper", "ttc", "norfair", "bytetrack", "ocsort"]
+    methods = ["ours", "kinematic", "paper", "ttc", "norfair", "bytetrack", "ocsort"]
+    assert list(got["compare"]) == methods
     for m, s in got["compare"].items():
         assert 0.0 <= s["idf1"] <= 1.0 and s["ms_per_frame"] > 0, m
     assert got["method"] == "ours" and 0.0 <= got["det_map50"] <= 1.0

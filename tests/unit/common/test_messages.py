@@ -189,3 +189,33 @@ def test_collision_with_fields_replaced_by_garbage(changes: dict) -> None:
     except MessageError:
         return
     assert 0.0 <= msg.p <= 1.0 and 0 <= msg.n_col <= msg.n_comb
+
+
+def test_signal_message_round_trips_and_bad_states_are_named() -> None:
+    from vtwin.common.messages import SignalMessage, decode_signal
+
+    m = SignalMessage(t=12.5, tls="A", state="GGgrrrGGg", next_change_s=3.0)
+    assert decode_signal(encode(m)) == m
+    bare = SignalMessage(t=1.0, tls="A", state="r")
+    assert decode_signal(encode(bare)).next_change_s is None
+    import msgpack
+
+    bad = msgpack.packb({"v": 1, "t": 1.0, "tls": "A", "state": "GXr"})
+    with pytest.raises(MessageError, match="unknown signal letters"):
+        decode_signal(bad)
+    empty = msgpack.packb({"v": 1, "t": 1.0, "tls": "A", "state": ""})
+    with pytest.raises(MessageError, match="state"):
+        decode_signal(empty)
+
+
+def test_collision_message_optional_fields_round_trip_and_old_ones_decode() -> None:
+    from vtwin.common.messages import CollisionMessage, decode_collision
+
+    m = CollisionMessage(
+        1.0, (1, 2), 0.7, 4, 2, ("a", "b"), (0.0, 1.0), 1.5, "Z", "rear-end", 1, True
+    )
+    assert decode_collision(encode(m)) == m
+    old = CollisionMessage(1.0, (1, 2), 0.7, 4, 2, ("a", "b"), (0.0, 1.0), 1.5, "Z")
+    wire = old.to_wire()
+    assert "kind" not in wire and "alarm" not in wire
+    assert decode_collision(encode(old)) == old

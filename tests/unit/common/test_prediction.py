@@ -228,3 +228,24 @@ def test_travel_never_goes_back_and_stops_or_cruises(v: float, a: float, accel_s
 def test_accel_ticks_shorter_than_the_window_is_refused(ticks: int) -> None:
     with pytest.raises(ValueError, match="accel_ticks"):
         PredictionConfig(accel_ticks=ticks)
+
+
+def test_a_fast_car_close_to_a_turn_is_not_weighted_as_turning() -> None:
+    """The speed-profile cue: at 14 m/s on the shared approach, 12 m before the junction and
+    not braking, the car cannot take the right turn (curve speed about 6 m/s at 4.5 m/s^2
+    lateral): that hypothesis loses most of its weight; at 5 m/s every route stays
+    plausible."""
+    routes = {r.id: r for r in CROSS.paths}
+    cfg = PredictionConfig(d_path=1.0)
+    w = {}
+    for speed in (14.0, 5.0):
+        pred = Predictor(CROSS, cfg)
+        start = 38.0 - speed * 39 / FPS  # every run ends 12 m before the junction (s = 50)
+        p, _ = _run(pred, routes["S_straight"], speed, 40, s0=start)
+        w[speed] = {CROSS.ids[i]: float(x) for i, x in zip(p.path, p.weight, strict=True)}
+    assert w[14.0]["S_right"] < 0.25 * w[14.0]["S_straight"]
+    assert w[5.0]["S_right"] == pytest.approx(w[5.0]["S_straight"], rel=0.2)
+    # Without the cue (the previous release), all three alike.
+    pred = Predictor(CROSS, PredictionConfig(d_path=1.0, turn_lateral=None, weight_floor=0.0))
+    p, _ = _run(pred, routes["S_straight"], 14.0, 40, s0=38.0 - 14.0 * 39 / FPS)
+    assert np.ptp(p.weight) < 0.05

@@ -46,3 +46,23 @@ def test_history_parameters_are_checked() -> None:
         parse_history_parameters({"pair": "1"})
     with pytest.raises(ValueError, match="unknown parameter"):
         parse_history_parameters({"sinse": "1"})
+
+
+def test_kind_yields_and_alarm_are_stored_and_an_old_file_gets_the_columns(tmp_path: Path) -> None:
+    import sqlite3
+
+    from vtwin.services.logger import SCHEMA
+
+    old = sqlite3.connect(str(tmp_path / "old.sqlite"))
+    old.executescript(SCHEMA)  # the first schema: no kind, yields, alarm
+    old.execute("INSERT INTO collision VALUES ('s','Z1',1.0,1,2,0.5,4,2,'a','b',1.0,2.0,1.5,0.0)")
+    old.commit()
+    old.close()
+    log = CollisionLog(tmp_path / "old.sqlite")
+    m = CollisionMessage(
+        2.0, (1, 2), 0.9, 4, 2, ("a", "b"), (1.0, 2.0), 1.5, "Z1", "rear-end", 1, True
+    )
+    assert log.insert([("s", m, 0.0)]) == 1
+    rows, _ = log.history("s")
+    assert "kind" not in rows[0]  # the old row: nothing invented
+    assert (rows[1]["kind"], rows[1]["yields"], rows[1]["alarm"]) == ("rear-end", 1, True)

@@ -1,0 +1,431 @@
+"""Collision risk that knows the rules of the road: expectation against intention.
+
+The forecast (:mod:`vtwin.common.prediction`) says where each vehicle goes if it keeps doing
+what it does (its *intention*, one trajectory per path hypothesis). The site's rules
+(:mod:`vtwin.common.rules`) and the signal states say what it is *expected* to do: a vehicle
+that must stop (red, yellow) or yield (a permissive green against a protected one, a minor
+link) is expected to brake to its stop line, or before the conflict point when it is past the
+line, and wait. After Lefevre, Laugier and Ibanez-Guzman (IEEE IV 2012), the risk of a
+conflict is the chance that such a vehicle will *not* comply, times the chance the two meet if
+it goes on:
+
+* each colliding combination of path hypotheses (Alg. 5's spatiotemporal test) counts with its
+  two hypotheses' weights times ``P(goes)`` of the vehicle that must yield there (1 where
+  neither must, or where the site has no rules: the previous method);
+* ``P(goes)`` (:func:`p_goes`) is small (``floor``) while the vehicle can still stop at a
+  comfortable rate or is already braking hard enough, and grows to 1 as the deceleration it
+  would need exceeds what it shows by more than ``comply_decel`` up to ``hard_decel``; once past
+  its stopping point it has gone.
+
+Same-way conflicts (following) are not judged by the forecast but by the rear-end rule
+(:func:`rear_end_risks`): a follower closing on a leader that is stopped or braking, when the
+follower could no longer stop behind the leader's stopping point without braking harder than it
+does by ``comply_decel`` .. ``hard_decel`` (DRAC against what the follower shows).
+
+The alarm decision (:class:`AlarmRule`) is one explicit rule: a pair's ``p`` held at or above
+the threshold for ``hold`` consecutive ticks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vtwin.common.collision import (
+    FOLLOW_LENGTH_M,
+    CollisionConfig,
+    CollisionRisk,
+    Combinations,
+    colliding_combinations,
+    risks_of,
+)
+from vtwin.common.prediction import Predictions
+from vtwin.common.rules import SiteRules
+
+__all__ = ["AlarmRule", "RiskConfig", "RiskModel", "p_goes", "rear_end_risks"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+MIN_GAP_M = 0.5  # bumper to bumper, below which a same-path pair is not a follower and leader
+
+
+@dataclass(frozen=True)
+class RiskConfig:
+    """Expectation settings (m/s^2, m, s).
+
+    Attributes:
+        floor: ``P(goes)`` of a vehicle that shows every sign of complying (a driver may still
+            fail: never 0).
+        comply_decel: deceleration a complying driver may still need beyond what it shows.
+        hard_decel: missing deceleration at which the vehicle is taken to go on (P = 1).
+        clear_m: a vehicle past its stop line is expected to wait this far (centre) before
+            the conflict point.
+        rear_gap_s: the rear-end rule looks at leaders at most this many seconds ahead of the
+            follower at its speed.
+        rear_comply, rear_hard: the rear-end rule's ramp, deceleration the follower needs
+            beyond what it shows (a follower may brake later and harder than a driver who
+            must yield: closing on a queue is ordinary driving).
+        braking: a leader decelerating at least this much counts as braking.
+        stopped_v: speed under which a vehicle counts as standing, m/s.
+        unknown_decel: the deceleration a vehicle whose track is too young to show one is
+            taken to have (it may be braking already: no evidence is not evidence of going
+            on; measured on the tuning suite, fresh tracks were a large share of the false
+            alarms without it).
+        ppet_s: where one of two vehicles must yield at a conflict of the rules, their
+            combination also counts when each one's arrival at the conflict point (at its
+            current speed and acceleration) is within ``ppet_horizon_s`` and the two arrivals
+            are at most ``ppet_s`` apart (a predicted post-encroachment time, as Traffic
+            Intelligence's pPET), even where the two forecasts do not meet within ``d`` and
+            ``dt``: a driver who must stop and will not is a danger before the forecasts
+            agree to the tenth of a second. None: the forecasts alone.
+        unruled: factor for a combination of two paths that both have rules but do not
+            conflict by them (their forecasts met all the same: paths of two zones that
+            overlap on the road between them, an opposite lane, a forecast extrapolated past
+            a path's end); 1 counts it as the forecast says. Paths without rules always
+            count as the forecast says.
+    """
+
+    floor: float = 0.02
+    comply_decel: float = 2.0
+    hard_decel: float = 5.0
+    clear_m: float = 4.0
+    rear_gap_s: float = 4.0
+    rear_comply: float = 4.5
+    rear_hard: float = 8.0
+    braking: float = 1.5
+    stopped_v: float = 0.5
+    unknown_decel: float = 3.0
+    ppet_s: float | None = 0.5
+    ppet_horizon_s: float = 4.0
+    unruled: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.floor <= 1:
+            raise ValueError(f"floor must be in (0, 1], got {self.floor!r}")
+        if not 0 <= self.comply_decel < self.hard_decel:
+            raise ValueError(
+                f"need 0 <= comply_decel < hard_decel, got {self.comply_decel!r}, "
+                f"{self.hard_decel!r}"
+            )
+        if not 0 <= self.rear_comply < self.rear_hard:
+            raise ValueError(
+                f"need 0 <= rear_comply < rear_hard, got {self.rear_comply!r}, {self.rear_hard!r}"
+            )
+        if not 0 <= self.unruled <= 1:
+            raise ValueError(f"unruled must be in [0, 1], got {self.unruled!r}")
+
+
+def p_goes(
+    s: FloatArray, v: FloatArray, a: FloatArray, stop_s: FloatArray, cfg: RiskConfig
+) -> FloatArray:
+    """Chance that vehicles at arc lengths ``s`` with speed ``v`` and acceleration ``a`` along
+    their paths do not stop at ``stop_s`` (all ``(H,)``): ``floor`` while the deceleration they
+    would need, less the deceleration they show, is at most ``comply_decel``; rising linearly
+    to 1 at ``hard_decel``; 1 once past ``stop_s`` and moving; ``floor`` while standing. An
+    unknown ``a`` (NaN) counts as braking at ``unknown_decel``."""
+    s, v, a, stop_s = (np.asarray(x, dtype=np.float64) for x in (s, v, a, stop_s))
+    d = stop_s - s
+    need = v**2 / (2.0 * np.maximum(d, 0.25))
+    shown = np.where(np.isnan(a), cfg.unknown_decel, np.maximum(-np.nan_to_num(a), 0.0))
+    missing = need - shown
+    ramp = np.clip((missing - cfg.comply_decel) / (cfg.hard_decel - cfg.comply_decel), 0, 1)
+    g = cfg.floor + (1.0 - cfg.floor) * ramp
+    g = np.where(d <= 0, 1.0, g)
+    return np.asarray(np.where(v < cfg.stopped_v, cfg.floor, g), dtype=np.float64)
+
+
+def _stop_target(
+    rules: SiteRules, path: str, node: str, s: float, s_conflict: float, clear: float
+) -> float:
+    """Where a vehicle on ``path`` at ``s`` is expected to stop for a conflict at
+    ``s_conflict``: its stop line while before it, else short of the conflict point."""
+    ln = rules.link(path, node)
+    wait = s_conflict - clear
+    if ln is not None and s < ln.stop_s and ln.stop_s <= wait + clear:
+        return ln.stop_s
+    return wait
+
+
+def _arrival(dist: FloatArray, v: FloatArray, a: FloatArray) -> FloatArray:
+    """Seconds to cover ``dist`` metres from speed ``v`` at constant acceleration ``a``
+    (unknown: 0); 0 for a vehicle on the point now (within 2 m past it), inf for one further
+    past it or that stops short of it."""
+    a = np.nan_to_num(a)
+    dist = np.asarray(dist, dtype=np.float64)
+    out = np.full(len(dist), np.inf)
+    on = (dist <= 0) & (dist > -2.0)
+    out[on] = 0.0
+    ahead = dist > 0
+    vv = np.maximum(v, 0.0)
+    disc = vv**2 + 2.0 * a * dist
+    moving = ahead & (disc >= 0)
+    flat = moving & (np.abs(a) < 1e-6)
+    out[flat & (vv > 0.1)] = dist[flat & (vv > 0.1)] / vv[flat & (vv > 0.1)]
+    curved = moving & ~flat
+    t = (-vv[curved] + np.sqrt(disc[curved])) / a[curved]
+    out[curved] = np.where(t >= 0, t, np.inf)
+    return out
+
+
+def _union(
+    pred: Predictions, comb: Combinations, h1: IntArray, h2: IntArray, t: FloatArray
+) -> Combinations:
+    """``comb`` with the combinations ``h1``/``h2`` (meeting at ``t`` s) added, vehicle pairs
+    renumbered."""
+    owner = pred.owner
+    change = np.flatnonzero(np.diff(owner) != 0) + 1
+    start = np.concatenate([[0], change]).astype(np.int64)
+    count = np.diff(np.concatenate([start, [len(owner)]])).astype(np.int64)
+    veh_of = np.repeat(np.arange(len(start)), count)
+    all_h1 = np.concatenate([comb.h1, h1])
+    all_h2 = np.concatenate([comb.h2, h2])
+    va, vb = veh_of[all_h1], veh_of[all_h2]
+    keys = va * len(start) + vb
+    uniq, pair = np.unique(keys, return_inverse=True)
+    ua, ub = uniq // len(start), uniq % len(start)
+    n = len(pred.times)
+    k = np.clip(np.searchsorted(pred.times, t), 0, n - 1).astype(np.int64)
+    return Combinations(
+        start[ua],
+        start[ub],
+        count[ua] * count[ub],
+        pair.astype(np.int64),
+        all_h1.astype(np.int64),
+        all_h2.astype(np.int64),
+        np.concatenate([comb.t, t]),
+        np.concatenate([comb.k, k]),
+        np.concatenate([comb.l, k]),
+    )
+
+
+def rear_end_risks(pred: Predictions, cfg: RiskConfig, d: float) -> list[CollisionRisk]:
+    """The rear-end rule on hypotheses that share a path: for each pair of vehicles on one
+    path, the follower behind the leader (arc length), the leader standing or braking, the
+    gap under ``rear_gap_s`` at the follower's speed; ``p`` is the follower's hypothesis weight
+    times the ramp of (deceleration the follower needs to stop behind the leader's stopping
+    point, less what it shows) from ``rear_comply`` to ``rear_hard``, summed over the paths
+    they share. ``d``: the collision distance (centre to centre beyond a car length)."""
+    assert pred.weight is not None and pred.accel is not None
+    s, v, a, w = pred.s, pred.speed, pred.accel, pred.weight
+    ok = np.isfinite(s)
+    out: dict[tuple[int, int], list[Any]] = {}
+    for p in np.unique(pred.path[ok]):
+        rows = np.flatnonzero(ok & (pred.path == p))
+        if len(rows) < 2:
+            continue
+        rows = rows[np.argsort(s[rows])]
+        for i, j in zip(rows[:-1], rows[1:], strict=True):  # follower i, its leader j
+            if pred.owner[i] == pred.owner[j]:
+                continue
+            gap = s[j] - s[i] - FOLLOW_LENGTH_M
+            vf, vl = v[i], v[j]
+            # Closer than touching is not a follower (two tracks on one vehicle, or a crash
+            # already under way: too late to warn either way).
+            if gap < MIN_GAP_M or vf < cfg.stopped_v or gap > cfg.rear_gap_s * vf or vf <= vl:
+                continue
+            leader_brakes = bool(a[j] <= -cfg.braking)  # unknown (NaN): not braking
+            if not (vl < cfg.stopped_v or leader_brakes):
+                continue
+            leader_stop = 0.0 if vl < cfg.stopped_v else vl**2 / (2.0 * -a[j])
+            room = max(gap + leader_stop - max(d - FOLLOW_LENGTH_M, 0.0), 0.25)
+            need = vf**2 / (2.0 * room)
+            shown = cfg.unknown_decel if np.isnan(a[i]) else max(-a[i], 0.0)
+            missing = need - shown
+            ramp = float(
+                np.clip((missing - cfg.rear_comply) / (cfg.rear_hard - cfg.rear_comply), 0, 1)
+            )
+            if ramp <= 0:
+                continue
+            ids = (int(pred.owner[i]), int(pred.owner[j]))
+            key = (min(ids), max(ids))
+            in_s = max(gap, 0.0) / max(vf - vl, 1e-6)
+            at = pred.future[j, 0] if len(pred.times) else np.zeros(2)
+            pid = pred.path_ids[int(p)]
+            row = out.setdefault(key, [0.0, ids[0], in_s, float(at[0]), float(at[1]), 0.0, pid])
+            # The follower's weight on this path: both are in this lane now, whichever way the
+            # leader goes on (w_i w_j would make two cars of one queue a third as likely).
+            row[0] += float(w[i] * ramp)
+            row[5] += 1
+            if in_s < row[2]:
+                row[2:5] = [in_s, float(at[0]), float(at[1])]
+                row[6] = pid
+    risks = []
+    # paths: the shared path of the most urgent pair of hypotheses, for both vehicles.
+    for key, (pr, follower, in_s, x, y, n, pid) in out.items():
+        risks.append(
+            CollisionRisk(
+                ids=key,
+                p=float(min(pr, 1.0)),
+                n_comb=int(n),
+                n_col=int(n),
+                paths=(pid, pid),
+                at=(x, y),
+                in_s=float(in_s),
+                kind="rear-end",
+                yields=int(follower),
+            )
+        )
+    return sorted(risks, key=lambda r: r.ids)
+
+
+@dataclass
+class AlarmRule:
+    """A pair is an alarm while its ``p`` has been at or above ``p`` for ``hold`` consecutive
+    ticks: :meth:`level` is the lowest ``p`` of the pair's last ``hold`` ticks (what a
+    threshold sweep compares, so every threshold applies the same persistence)."""
+
+    p: float = 0.5
+    hold: int = 1
+    _recent: dict[tuple[int, int], list[float]] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.hold < 1:
+            raise ValueError(f"hold must be >= 1, got {self.hold!r}")
+
+    def update(self, risks: list[CollisionRisk]) -> dict[tuple[int, int], float]:
+        """One tick's risks -> each pair's held level (pairs absent this tick are reset)."""
+        now: dict[tuple[int, int], list[float]] = {}
+        for r in risks:
+            hist = (self._recent.get(r.ids, []) + [r.p])[-self.hold :]
+            now[r.ids] = hist
+        self._recent = now
+        return {ids: (min(h) if len(h) >= self.hold else 0.0) for ids, h in now.items()}
+
+
+class RiskModel:
+    """Rules-aware collision risk for one site, tick by tick (the collision service's)."""
+
+    def __init__(
+        self,
+        collision: CollisionConfig,
+        rules: SiteRules | None = None,
+        config: RiskConfig | None = None,
+        alarm: AlarmRule | None = None,
+    ) -> None:
+        self.collision = collision
+        self.rules = rules or SiteRules()
+        self.config = config or RiskConfig()
+        self.alarm = alarm or AlarmRule()
+        self.signals: dict[str, str] = {}
+
+    def set_signal(self, tls: str, state: str) -> None:
+        """The latest state string of traffic light ``tls``."""
+        self.signals[tls] = state
+
+    def _factors(
+        self, pred: Predictions, h1: IntArray, h2: IntArray
+    ) -> tuple[FloatArray, list[tuple[str, int]]]:
+        """Per colliding combination: the factor ``P(goes)`` of whoever must yield, and
+        (kind, row of the yielder or -1)."""
+        cfg, rules = self.config, self.rules
+        assert pred.accel is not None
+        f = np.ones(len(h1))
+        info: list[tuple[str, int]] = []
+        for c, (i, j) in enumerate(zip(h1.tolist(), h2.tolist(), strict=True)):
+            pa, pb = pred.path_ids[pred.path[i]], pred.path_ids[pred.path[j]]
+            conflict = rules.conflict(pa, pb)
+            if conflict is None:
+                known = pa in rules.links and pb in rules.links
+                f[c] = cfg.unruled if known else 1.0
+                info.append(("crossing", -1))
+                continue
+            ya, yb = rules.must_yield(conflict, self.signals)
+            yielder = -1
+            for yes, row, path, s_c in ((ya, i, pa, conflict.s_a), (yb, j, pb, conflict.s_b)):
+                if not yes or not np.isfinite(pred.s[row]):
+                    continue
+                target = _stop_target(
+                    rules, path, conflict.node, float(pred.s[row]), s_c, cfg.clear_m
+                )
+                g = p_goes(
+                    pred.s[row : row + 1],
+                    pred.speed[row : row + 1],
+                    pred.accel[row : row + 1],
+                    np.array([target]),
+                    cfg,
+                )[0]
+                f[c] *= g
+                yielder = row
+            info.append((conflict.kind, yielder))
+        return f, info
+
+    def _ppet_combinations(self, pred: Predictions, comb: Combinations) -> Combinations:
+        """``comb`` plus the hypothesis combinations whose predicted post-encroachment time at
+        a conflict of the rules, where one of them must yield, is at most ``ppet_s``."""
+        cfg, rules = self.config, self.rules
+        h = len(pred)
+        if cfg.ppet_s is None or h < 2:
+            return comb
+        ids = pred.path_ids
+        p_n = len(ids)
+        s_at = np.full((p_n, p_n), np.nan)
+        for i, a in enumerate(ids):
+            for j, b in enumerate(ids):
+                c = rules.conflict(a, b)
+                if c is not None and any(rules.must_yield(c, self.signals)):
+                    s_at[i, j] = c.s_a
+        if np.isnan(s_at).all():
+            return comb
+        h1, h2 = np.triu_indices(h, k=1)
+        keep = (pred.owner[h1] != pred.owner[h2]) & ~np.isnan(s_at[pred.path[h1], pred.path[h2]])
+        h1, h2 = h1[keep].astype(np.int64), h2[keep].astype(np.int64)
+        if not len(h1):
+            return comb
+        assert pred.accel is not None
+        t1 = _arrival(
+            s_at[pred.path[h1], pred.path[h2]] - pred.s[h1], pred.speed[h1], pred.accel[h1]
+        )
+        t2 = _arrival(
+            s_at[pred.path[h2], pred.path[h1]] - pred.s[h2], pred.speed[h2], pred.accel[h2]
+        )
+        first = np.minimum(t1, t2)
+        with np.errstate(invalid="ignore"):  # inf - inf: neither arrives
+            near = (first <= cfg.ppet_horizon_s) & (np.abs(t1 - t2) <= cfg.ppet_s)
+        h1, h2, first = h1[near], h2[near], first[near]
+        have = set(zip(comb.h1.tolist(), comb.h2.tolist(), strict=True))
+        new = [
+            k
+            for k, pair in enumerate(zip(h1.tolist(), h2.tolist(), strict=True))
+            if pair not in have
+        ]
+        if not new:
+            return comb
+        return _union(pred, comb, h1[new], h2[new], first[new])
+
+    def assess(self, pred: Predictions) -> list[CollisionRisk]:
+        """This tick's risks (crossing and merging by expectation, rear-end by the rule), each
+        with its alarm level."""
+        comb = colliding_combinations(pred, self.collision)
+        if self.rules:
+            comb = self._ppet_combinations(pred, comb)
+        if not self.rules:
+            risks = risks_of(pred, comb)
+        else:
+            factor, info = self._factors(pred, comb.h1, comb.h2)
+            risks = risks_of(pred, comb, factor)
+            # Kind and yielder: those of the combination that weighs most in each pair.
+            best: dict[tuple[int, int], tuple[float, str, int]] = {}
+            assert pred.weight is not None
+            contrib = pred.weight[comb.h1] * pred.weight[comb.h2] * factor
+            for c, (kind, yrow) in enumerate(info):
+                ida, idb = int(pred.owner[comb.h1[c]]), int(pred.owner[comb.h2[c]])
+                key = (min(ida, idb), max(ida, idb))
+                if key not in best or contrib[c] > best[key][0]:
+                    best[key] = (
+                        float(contrib[c]),
+                        kind,
+                        int(pred.owner[yrow]) if yrow >= 0 else -1,
+                    )
+            risks = [replace(r, kind=best[r.ids][1], yields=best[r.ids][2]) for r in risks]
+        rear = rear_end_risks(pred, self.config, self.collision.d)
+        by_ids = {r.ids: r for r in risks}
+        for r in rear:
+            other = by_ids.get(r.ids)
+            if other is None or r.p > other.p:
+                by_ids[r.ids] = r
+        merged = sorted(by_ids.values(), key=lambda r: r.ids)
+        levels = self.alarm.update(merged)
+        return [replace(r, level=levels[r.ids]) for r in merged]

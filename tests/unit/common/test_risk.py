@@ -1,0 +1,273 @@
+"""Expectation against intention: a red-light runner is warned, a driver braking to its stop
+line is not, a follower closing on a stopped queue is; signals decide who yields."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from vtwin.common.collision import CollisionConfig, CollisionRisk
+from vtwin.common.messages import TracksMessage, decode_tracks, encode
+from vtwin.common.paths import PathMap, RoutePath
+from vtwin.common.pipeline import CollisionStage, predictions_from_tracks, tracks_message
+from vtwin.common.prediction import Predictions, travel
+from vtwin.common.risk import AlarmRule, RiskConfig, RiskModel, p_goes, rear_end_risks
+from vtwin.common.rules import PathConflict, PathLink, RulesError, SiteRules
+
+TIMES = 3.0 * np.arange(1, 31) / 30
+PATHS = {
+    "ns": RoutePath("ns", np.array([[0.0, -60.0], [0.0, 60.0]])),
+    "ew": RoutePath("ew", np.array([[-60.0, 0.0], [60.0, 0.0]])),
+}
+# ns crosses ew at arc length 60 on both; ns yields by priority; both have a stop line at 52.
+RULES = SiteRules(
+    (PathConflict("ns", "ew", "crossing", 60.0, 60.0, "J", yields="a"),),
+    {"ns": (PathLink("J", 52.0, "T", 0),), "ew": (PathLink("J", 52.0, "T", 1),)},
+)
+
+
+def _pred(vehicles: list[tuple[int, str, float, float, float]], braking_forecast: bool = False):
+    """One hypothesis per vehicle ``(id, path, s, v, a)``; the forecast at constant speed
+    unless ``braking_forecast`` (then it follows ``a``)."""
+    ids = [p for p, *_ in vehicles]
+    futures, s, v, a, path = [], [], [], [], []
+    for _, pid, s0, v0, a0 in vehicles:
+        acc = np.array([a0 if braking_forecast else 0.0])
+        along = s0 + travel(np.array([v0]), acc, TIMES, 1.5)[0]
+        futures.append(PATHS[pid].at(along))
+        s.append(s0)
+        v.append(v0)
+        a.append(a0)
+        path.append(["ew", "ns"].index(pid))
+    return Predictions(
+        owner=np.array(ids, dtype=np.int64),
+        path=np.array(path, dtype=np.int64),
+        index=np.zeros(len(ids), dtype=np.int64),
+        s=np.array(s),
+        speed=np.array(v),
+        future=np.stack(futures),
+        times=TIMES,
+        path_ids=("ew", "ns"),
+        accel=np.array(a),
+    )
+
+
+def _risk(model: RiskModel, pred: Predictions) -> CollisionRisk | None:
+    risks = model.assess(pred)
+    return risks[0] if risks else None
+
+
+# ns at s=36 and 12 m/s meets ew (s=40, 10 m/s) at the crossing in 2 s.
+CROSSING = [(1, "ns", 36.0, 12.0, 0.0), (2, "ew", 40.0, 10.0, 0.0)]
+
+
+def test_red_light_runner_is_warned_and_named_as_the_one_that_must_stop() -> None:
+    model = RiskModel(CollisionConfig(), RULES)
+    model.set_signal("T", "rG")
+    r = _risk(model, _pred(CROSSING))
+    assert r is not None and r.p >= 0.5
+    assert r.kind == "crossing" and r.yields == 1
+
+
+def test_driver_braking_to_its_stop_line_is_not_warned() -> None:
+    model = RiskModel(CollisionConfig(), RULES)
+    model.set_signal("T", "rG")
+    # It brakes at 4.6 m/s^2: it stops at 36 + 144 / 9.2 = 51.7 m, before the line. Even
+    # with a forecast that ignores the braking, the expectation says it complies.
+    braking = [(1, "ns", 36.0, 12.0, -4.6), CROSSING[1]]
+    r = _risk(model, _pred(braking))
+    assert r is None or r.p < 0.05
+
+
+def test_green_for_both_with_priority_to_the_other_and_no_rules_count_as_the_forecast() -> None:
+    protected = RiskModel(CollisionConfig(), RULES)
+    protected.set_signal("T", "GG")  # neither must yield: the forecast alone
+    assert _risk(protected, _pred(CROSSING)).p == pytest.approx(1.0)
+    bare = RiskModel(CollisionConfig(), SiteRules())
+    assert _risk(bare, _pred(CROSSING)).p == pytest.approx(1.0)
+
+
+def test_without_a_signal_feed_the_junction_priority_decides() -> None:
+    model = RiskModel(CollisionConfig(), RULES)
+    far = [(1, "ns", 43.0, 6.0, 0.0), (2, "ew", 60.0 - 10.0 * 17.0 / 6.0, 10.0, 0.0)]
+    # ns must yield (priority); 9 m before its stop line at 6 m/s it can still stop at
+    # 2 m/s^2: only the floor counts. With ew yielding instead, ew (20 m before its line at
+    # 10 m/s, not braking) counts more.
+    assert _risk(model, _pred(far)).p == pytest.approx(RiskConfig().floor)
+    flipped = SiteRules((dataclasses.replace(RULES.conflicts[0], yields="b"),), RULES.links)
+    r = _risk(RiskModel(CollisionConfig(), flipped), _pred(far))
+    assert r.yields == 2 and r.p > 2 * RiskConfig().floor
+
+
+def test_permissive_green_yields_to_protected_green() -> None:
+    model = RiskModel(CollisionConfig(), RULES)
+    model.set_signal("T", "Gg")  # ns protected, ew permissive: ew must yield
+    r = _risk(model, _pred(CROSSING))
+    assert r.yields == 2
+    assert r.p < 1.0
+
+
+def test_follower_closing_on_a_stopped_queue_is_warned_and_a_braking_one_is_not() -> None:
+    cfg = RiskConfig()
+    # 11.5 m bumper to bumper at 13 m/s: stopping takes 7.3 m/s^2.
+    closing = _pred([(1, "ns", 34.0, 13.0, 0.0), (2, "ns", 50.0, 0.0, 0.0)])
+    (r,) = rear_end_risks(closing, cfg, d=1.5)
+    assert r.kind == "rear-end" and r.yields == 1 and r.p > 0.5
+    braking = _pred([(1, "ns", 34.0, 13.0, -6.5), (2, "ns", 50.0, 0.0, 0.0)])
+    assert rear_end_risks(braking, cfg, d=1.5) == []
+    # A leader cruising ahead (not braking) is ordinary following.
+    cruising = _pred([(1, "ns", 34.0, 13.0, 0.0), (2, "ns", 45.0, 11.0, 0.0)])
+    assert rear_end_risks(cruising, cfg, d=1.5) == []
+    # The model reports it too, with the rear-end kind.
+    model = RiskModel(CollisionConfig(), RULES)
+    assert _risk(model, closing).kind == "rear-end"
+
+
+@given(
+    s=st.floats(0, 50),
+    v=st.floats(0, 20),
+    a=st.floats(-8, 2),
+    dv=st.floats(0, 5),
+)
+def test_p_goes_is_a_probability_that_grows_with_speed(
+    s: float, v: float, a: float, dv: float
+) -> None:
+    cfg = RiskConfig()
+    stop = np.array([52.0])
+    g1 = p_goes(np.array([s]), np.array([v]), np.array([a]), stop, cfg)[0]
+    g2 = p_goes(np.array([s]), np.array([v + dv]), np.array([a]), stop, cfg)[0]
+    assert cfg.floor <= g1 <= 1.0
+    if v >= cfg.stopped_v:
+        assert g2 >= g1 - 1e-12
+
+
+def test_alarm_rule_needs_p_held_for_its_ticks() -> None:
+    rule = AlarmRule(0.5, hold=3)
+
+    def tick(p: float) -> float:
+        r = CollisionRisk((1, 2), p, 1, 1, ("", ""), (0.0, 0.0), 1.0)
+        return rule.update([r])[(1, 2)]
+
+    assert [tick(p) for p in (0.9, 0.9, 0.9, 0.4, 0.9)] == [0.0, 0.0, 0.9, 0.4, 0.4]
+    assert rule.update([]) == {}
+    with pytest.raises(ValueError, match="hold"):
+        AlarmRule(hold=0)
+
+
+def test_collision_stage_applies_a_signal_from_its_capture_time_on() -> None:
+    stage = CollisionStage(CollisionConfig(), lambda xy: "J", RiskModel(CollisionConfig(), RULES))
+    pred = _pred(CROSSING)
+    msg = _as_message(pred, t=100.0)
+    stage.set_signal("T", "GG", t=100.0)
+    stage.set_signal("T", "rG", t=100.5)  # not yet at t=100
+    _, risks = stage.step(msg)
+    assert risks[0].p == pytest.approx(1.0)
+    _, risks = stage.step(_as_message(pred, t=100.5))
+    assert risks[0].p < 1.0 and risks[0].yields == 1
+
+
+def _as_message(pred: Predictions, t: float) -> TracksMessage:
+    from vtwin.common.pipeline import TickResult
+    from vtwin.common.tracking import TrackSnapshot
+
+    n = len(pred)
+    snap = TrackSnapshot(
+        ids=pred.owner.copy(),
+        xy=pred.future[:, 0].copy(),
+        velocity=np.zeros((n, 2)),
+        confirmed=np.ones(n, dtype=bool),
+        det=np.full(n, -1),
+        last_hit=np.full(n, t),
+    )
+    msg = tracks_message(0, TickResult(t, snap, pred), [], 3.0)
+    return decode_tracks(encode(msg))
+
+
+def test_hypothesis_kinematics_survive_the_wire() -> None:
+    pred = _pred(CROSSING)
+    back = predictions_from_tracks(_as_message(pred, 1.0))
+    order = np.argsort(back.owner)
+    assert np.allclose(back.s[order], [36.0, 40.0])
+    assert np.allclose(back.speed[order], [12.0, 10.0])
+    assert np.allclose(back.accel[order], 0.0)
+
+
+def test_rules_round_trip_and_bad_rules_name_the_entry() -> None:
+    doc = RULES.to_dict()
+    back = SiteRules.from_dict(doc, {"ns", "ew"})
+    assert back.conflicts == RULES.conflicts and back.links == RULES.links
+    assert back.conflict("ew", "ns").yields == "b"
+    bad = {**doc, "conflicts": [{**doc["conflicts"][0], "b": "nope"}]}
+    with pytest.raises(RulesError, match=r"conflicts\[0\]\.b names path 'nope'"):
+        SiteRules.from_dict(bad, {"ns", "ew"})
+    with pytest.raises(RulesError, match="s_a must be a number"):
+        SiteRules.from_dict({"conflicts": [{**doc["conflicts"][0], "s_a": "x"}]}, None)
+    with pytest.raises(RulesError, match="yields"):
+        PathConflict("a", "b", "crossing", 1.0, 1.0, yields="c")
+
+
+def test_paths_file_keeps_its_rules(tmp_path) -> None:
+    pmap = PathMap(list(PATHS.values()), rules=RULES)
+    pmap.save(tmp_path / "paths.json")
+    back = PathMap.load(tmp_path / "paths.json")
+    assert back.rules.conflicts == RULES.conflicts
+    # A map without rules writes none and reads back without.
+    PathMap(list(PATHS.values())).save(tmp_path / "bare.json")
+    assert not PathMap.load(tmp_path / "bare.json").rules
+
+
+def test_predicted_pet_warns_a_runner_before_the_forecasts_meet() -> None:
+    # ns runs the red at 14 m/s, 28 m before its line: it reaches the crossing (s=60) in
+    # 36 / 14 = 2.57 s; ew (green, 10 m/s) 0.7 s later, 7 m short of it when ns is there.
+    # The forecasts do not meet (1.5 m, 0.3 s); the predicted post-encroachment time is 0.7 s.
+    runner = [(1, "ns", 24.0, 14.0, 0.0), (2, "ew", 60.0 - 10.0 * (36 / 14 + 0.7), 10.0, 0.0)]
+    off = RiskModel(CollisionConfig(), RULES, RiskConfig(ppet_s=None))
+    off.set_signal("T", "rG")
+    assert _risk(off, _pred(runner)) is None
+    on = RiskModel(CollisionConfig(), RULES, RiskConfig(ppet_s=0.8))
+    on.set_signal("T", "rG")
+    r = _risk(on, _pred(runner))
+    assert r is not None and r.yields == 1 and r.p > 0.3
+    # The same two with green for ns: nobody must yield, the pPET test does not apply.
+    on.set_signal("T", "GG")
+    assert _risk(on, _pred(runner)) is None
+    # And 1.5 s apart: no conflict.
+    apart = [runner[0], (2, "ew", 60.0 - 10.0 * (36 / 14 + 1.5), 10.0, 0.0)]
+    on.set_signal("T", "rG")
+    assert _risk(on, _pred(apart)) is None
+
+
+def test_arrival_times_brake_stop_and_pass() -> None:
+    from vtwin.common.risk import _arrival
+
+    t = _arrival(
+        np.array([20.0, 20.0, 20.0, -1.0, -5.0, 20.0]),
+        np.array([10.0, 10.0, 10.0, 5.0, 5.0, 10.0]),
+        np.array([0.0, -5.0, 2.0, 0.0, 0.0, np.nan]),
+    )
+    assert t[0] == pytest.approx(2.0)
+    assert np.isinf(t[1])  # stops after 10 m
+    assert t[2] == pytest.approx((-10 + np.sqrt(100 + 80)) / 2)
+    assert t[3] == 0.0 and np.isinf(t[4])  # on the point now / long past it
+    assert t[5] == pytest.approx(2.0)  # unknown acceleration: constant speed
+
+
+def test_every_message_the_stage_publishes_decodes() -> None:
+    """Regression: rear-end risks once had empty path names, which every subscriber (watch,
+    the logger) rejected."""
+    from vtwin.common.messages import decode_collision
+
+    stage = CollisionStage(CollisionConfig(), lambda xy: "J", RiskModel(CollisionConfig(), RULES))
+    closing = _pred([(1, "ns", 34.0, 13.0, 0.0), (2, "ns", 50.0, 0.0, 0.0)])
+    out, risks = stage.step(_as_message(closing, 1.0))
+    assert [r.kind for r in risks] == ["rear-end"]
+    for m in out:
+        assert decode_collision(encode(m)) == m
+        assert m.paths == ("ns", "ns") and m.kind == "rear-end" and m.yields == 1
+    cleared, _ = stage.step(_as_message(_pred([(3, "ew", 0.0, 5.0, 0.0)]), 1.05))
+    assert [(m.p, m.kind) for m in cleared] == [(0.0, "rear-end")]
+    assert decode_collision(encode(cleared[0])) == cleared[0]
