@@ -36,7 +36,8 @@ TARGETS = {
     "idf1": (">=", 0.9),
 }
 LABELS = {
-    "ours": "ours",
+    "ours": "ours (rules of the road)",
+    "kinematic": "kinematic (previous release)",
     "paper": "paper (Alg. 2-5 as written)",
     "ttc": "TTC < 3 s (our tracks)",
     "norfair": "norfair + our prediction",
