@@ -31,7 +31,15 @@ from vtwin.services.bus import (
     wait_for_services,
 )
 
-__all__ = ["Recorder", "StatusBoard", "StatusStore", "add_parser", "run", "watch"]
+__all__ = [
+    "Recorder",
+    "StatusBoard",
+    "StatusStore",
+    "add_parser",
+    "collision_row",
+    "run",
+    "watch",
+]
 
 
 class StatusStore:
@@ -127,6 +135,21 @@ class StatusBoard(StatusStore):
         return " | ".join(parts) or "waiting for status..."
 
 
+def collision_row(m: CollisionMessage, key: str) -> str:
+    """One collision message as ``vtwin watch`` prints it: capture time, zone, pair, ``p``,
+    seconds to the meeting, the conflict kind and who must yield when the service says, the
+    key, and ``!`` on an alarm (the collision service's alarm rule; ``p >= 0.5`` from a
+    service that does not say)."""
+    pair = f"{m.ids[0]}-{m.ids[1]}"
+    alarm = m.alarm if m.alarm is not None else m.p >= 0.5
+    kind = m.kind or ""
+    if m.yields is not None:
+        kind += f" ({m.yields} yields)"
+    return f"{m.t:15.2f} {m.zone:>8} {pair:>11} {m.p:5.2f} {m.in_s:5.2f} {kind:>20}  {key}" + (
+        " !" if alarm else ""
+    )
+
+
 def watch(
     keyexpr: str, opts: ZenohOptions, stop: StopFlag, out: TextIO = sys.stdout, limit: int = 0
 ) -> int:
@@ -148,13 +171,7 @@ def watch(
             except MessageError as e:
                 print(f"{'':>15} rejected message on {key}: {e}", file=out)
                 continue
-            pair = f"{m.ids[0]}-{m.ids[1]}"
-            flag = " !" if m.p >= 0.5 else ""
-            print(
-                f"{m.t:15.2f} {m.zone:>8} {pair:>11} {m.p:5.2f} {m.in_s:5.2f}  {key}{flag}",
-                file=out,
-                flush=True,
-            )
+            print(collision_row(m, key), file=out, flush=True)
             rows += 1
             if limit and rows >= limit:
                 break

@@ -125,3 +125,19 @@ def test_lease_and_credentials_come_from_the_environment(tmp_path: Path) -> None
     from_file = ZenohOptions.from_args(_args("--zenoh-config", str(cfg_file)), {})
     assert from_file.connect == ()
     assert "tls/router:7447" in from_file.to_config().get_json("connect/endpoints")
+
+
+def test_watch_rows_show_kind_who_yields_and_the_services_alarm() -> None:
+    from vtwin.common.messages import CollisionMessage
+    from vtwin.services.watch import collision_row
+
+    key = "vtwin/twin/zone/A/collision"
+    new = CollisionMessage(
+        1.0, (3, 7), 0.42, 4, 2, ("a", "b"), (0.0, 0.0), 1.2, "A", "crossing", 7, True
+    )
+    row = collision_row(new, key)
+    assert "crossing (7 yields)" in row and row.endswith(f"{key} !")  # the service's alarm
+    quiet = CollisionMessage(1.0, (3, 7), 0.9, 4, 2, ("a", "b"), (0.0, 0.0), 1.2, "A", alarm=False)
+    assert not collision_row(quiet, key).endswith("!")
+    old = CollisionMessage(1.0, (3, 7), 0.6, 4, 2, ("a", "b"), (0.0, 0.0), 1.2, "A")
+    assert collision_row(old, key).endswith(f"{key} !")  # an old service: p >= 0.5
