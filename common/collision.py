@@ -263,10 +263,7 @@ def colliding_combinations(
     h = len(pred)
     if h < 2:
         return Combinations.none()
-    owner = pred.owner
-    change = np.flatnonzero(np.diff(owner) != 0) + 1
-    start = np.concatenate([[0], change]).astype(np.int64)
-    count = np.diff(np.concatenate([start, [h]])).astype(np.int64)
+    start, count = pred.blocks()
     n_veh = len(start)
     if n_veh < 2:
         return Combinations.none()

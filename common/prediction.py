@@ -182,8 +182,7 @@ class Predictions:
             if got != shape:
                 raise ValueError(f"Predictions.{name} has shape {got}, expected {shape}")
         if h:
-            change = np.flatnonzero(np.diff(self.owner) != 0) + 1
-            starts = np.concatenate([[0], change])
+            starts, _ = self.blocks()
             if len(np.unique(self.owner)) != len(starts):
                 raise ValueError("Predictions.owner must list each track's hypotheses together")
         if self.weight is None:
@@ -211,6 +210,15 @@ class Predictions:
             times,
             tuple(path_ids),
         )
+
+    def blocks(self) -> tuple[IntArray, IntArray]:
+        """Each vehicle's first hypothesis row and its number of hypotheses, in row order
+        (the hypotheses of a track are adjacent)."""
+        h = len(self.owner)
+        change = np.flatnonzero(np.diff(self.owner) != 0) + 1
+        start = np.concatenate([[0], change]).astype(np.int64)
+        count = np.diff(np.concatenate([start, [h]])).astype(np.int64)
+        return start, count
 
     def by_track(self) -> dict[int, list[int]]:
         """Hypothesis rows of each track id."""

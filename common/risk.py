@@ -43,13 +43,15 @@ from vtwin.common.collision import (
     risks_of,
 )
 from vtwin.common.prediction import Predictions
-from vtwin.common.rules import SiteRules
+from vtwin.common.rules import PathConflict, SiteRules
 
 __all__ = ["AlarmRule", "RiskConfig", "RiskModel", "p_goes", "rear_end_risks"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 MIN_GAP_M = 0.5  # bumper to bumper, below which a same-path pair is not a follower and leader
+# A conflict seen from one path, and whether that path and the other must stop or yield now.
+YieldAt = tuple[PathConflict, bool, bool]
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,11 @@ class RiskConfig:
             raise ValueError(f"unruled must be in [0, 1], got {self.unruled!r}")
 
 
+def _ramp(missing: Any, lo: float, hi: float) -> Any:
+    """0 up to ``lo``, 1 from ``hi``, linear between (the missing deceleration's ramp)."""
+    return np.clip((missing - lo) / (hi - lo), 0, 1)
+
+
 def p_goes(
     s: FloatArray, v: FloatArray, a: FloatArray, stop_s: FloatArray, cfg: RiskConfig
 ) -> FloatArray:
@@ -131,7 +138,7 @@ def p_goes(
     need = v**2 / (2.0 * np.maximum(d, 0.25))
     shown = np.where(np.isnan(a), cfg.unknown_decel, np.maximum(-np.nan_to_num(a), 0.0))
     missing = need - shown
-    ramp = np.clip((missing - cfg.comply_decel) / (cfg.hard_decel - cfg.comply_decel), 0, 1)
+    ramp = _ramp(missing, cfg.comply_decel, cfg.hard_decel)
     g = cfg.floor + (1.0 - cfg.floor) * ramp
     g = np.where(d <= 0, 1.0, g)
     return np.asarray(np.where(v < cfg.stopped_v, cfg.floor, g), dtype=np.float64)
@@ -175,10 +182,7 @@ def _union(
 ) -> Combinations:
     """``comb`` with the combinations ``h1``/``h2`` (meeting at ``t`` s) added, vehicle pairs
     renumbered."""
-    owner = pred.owner
-    change = np.flatnonzero(np.diff(owner) != 0) + 1
-    start = np.concatenate([[0], change]).astype(np.int64)
-    count = np.diff(np.concatenate([start, [len(owner)]])).astype(np.int64)
+    start, count = pred.blocks()
     veh_of = np.repeat(np.arange(len(start)), count)
     all_h1 = np.concatenate([comb.h1, h1])
     all_h2 = np.concatenate([comb.h2, h2])
@@ -234,9 +238,7 @@ def rear_end_risks(pred: Predictions, cfg: RiskConfig, d: float) -> list[Collisi
             need = vf**2 / (2.0 * room)
             shown = cfg.unknown_decel if np.isnan(a[i]) else max(-a[i], 0.0)
             missing = need - shown
-            ramp = float(
-                np.clip((missing - cfg.rear_comply) / (cfg.rear_hard - cfg.rear_comply), 0, 1)
-            )
+            ramp = float(_ramp(missing, cfg.rear_comply, cfg.rear_hard))
             if ramp <= 0:
                 continue
             ids = (int(pred.owner[i]), int(pred.owner[j]))
@@ -274,8 +276,9 @@ def rear_end_risks(pred: Predictions, cfg: RiskConfig, d: float) -> list[Collisi
 @dataclass
 class AlarmRule:
     """A pair is an alarm while its ``p`` has been at or above ``p`` for ``hold`` consecutive
-    ticks: :meth:`level` is the lowest ``p`` of the pair's last ``hold`` ticks (what a
-    threshold sweep compares, so every threshold applies the same persistence)."""
+    ticks: the level :meth:`update` gives is the lowest ``p`` of the pair's last ``hold``
+    ticks (what a threshold sweep compares, so every threshold applies the same
+    persistence)."""
 
     p: float = 0.5
     hold: int = 1
@@ -315,58 +318,81 @@ class RiskModel:
         """The latest state string of traffic light ``tls``."""
         self.signals[tls] = state
 
+    def _yield_table(self, pred: Predictions) -> dict[tuple[int, int], YieldAt]:
+        """Per ordered pair of the tick's path indices that conflict by the rules: the
+        conflict seen from the first, and whether each must stop or yield now (signals as
+        last set). Computed once a tick, from the rules' own conflicts."""
+        index = {p: k for k, p in enumerate(pred.path_ids)}
+        table: dict[tuple[int, int], YieldAt] = {}
+        for c in self.rules.conflicts:
+            ia, ib = index.get(c.a), index.get(c.b)
+            if ia is None or ib is None:
+                continue
+            ya, yb = self.rules.must_yield(c, self.signals)
+            table[(ia, ib)] = (c, ya, yb)
+            table[(ib, ia)] = (c.swapped(), yb, ya)
+        return table
+
     def _factors(
-        self, pred: Predictions, h1: IntArray, h2: IntArray
+        self, pred: Predictions, comb: Combinations, table: dict[tuple[int, int], YieldAt]
     ) -> tuple[FloatArray, list[tuple[str, int]]]:
         """Per colliding combination: the factor ``P(goes)`` of whoever must yield, and
         (kind, row of the yielder or -1)."""
         cfg, rules = self.config, self.rules
         assert pred.accel is not None
-        f = np.ones(len(h1))
+        f = np.ones(len(comb.h1))
         info: list[tuple[str, int]] = []
-        for c, (i, j) in enumerate(zip(h1.tolist(), h2.tolist(), strict=True)):
-            pa, pb = pred.path_ids[pred.path[i]], pred.path_ids[pred.path[j]]
-            conflict = rules.conflict(pa, pb)
-            if conflict is None:
+        goes: dict[tuple[int, int], float] = {}  # (row, the other's path): P(goes)
+        for c, (i, j) in enumerate(zip(comb.h1.tolist(), comb.h2.tolist(), strict=True)):
+            ia, ib = int(pred.path[i]), int(pred.path[j])
+            entry = table.get((ia, ib))
+            if entry is None:
+                pa, pb = pred.path_ids[ia], pred.path_ids[ib]
                 known = pa in rules.links and pb in rules.links
                 f[c] = cfg.unruled if known else 1.0
                 info.append(("crossing", -1))
                 continue
-            ya, yb = rules.must_yield(conflict, self.signals)
+            conflict, ya, yb = entry
             yielder = -1
-            for yes, row, path, s_c in ((ya, i, pa, conflict.s_a), (yb, j, pb, conflict.s_b)):
+            for yes, row, other, path, s_c in (
+                (ya, i, ib, conflict.a, conflict.s_a),
+                (yb, j, ia, conflict.b, conflict.s_b),
+            ):
                 if not yes or not np.isfinite(pred.s[row]):
                     continue
-                target = _stop_target(
-                    rules, path, conflict.node, float(pred.s[row]), s_c, cfg.clear_m
-                )
-                g = p_goes(
-                    pred.s[row : row + 1],
-                    pred.speed[row : row + 1],
-                    pred.accel[row : row + 1],
-                    np.array([target]),
-                    cfg,
-                )[0]
-                f[c] *= g
+                key = (row, other)
+                if key not in goes:
+                    target = _stop_target(
+                        rules, path, conflict.node, float(pred.s[row]), s_c, cfg.clear_m
+                    )
+                    goes[key] = float(
+                        p_goes(
+                            pred.s[row : row + 1],
+                            pred.speed[row : row + 1],
+                            pred.accel[row : row + 1],
+                            np.array([target]),
+                            cfg,
+                        )[0]
+                    )
+                f[c] *= goes[key]
                 yielder = row
             info.append((conflict.kind, yielder))
         return f, info
 
-    def _ppet_combinations(self, pred: Predictions, comb: Combinations) -> Combinations:
+    def _ppet_combinations(
+        self, pred: Predictions, comb: Combinations, table: dict[tuple[int, int], YieldAt]
+    ) -> Combinations:
         """``comb`` plus the hypothesis combinations whose predicted post-encroachment time at
         a conflict of the rules, where one of them must yield, is at most ``ppet_s``."""
-        cfg, rules = self.config, self.rules
+        cfg = self.config
         h = len(pred)
         if cfg.ppet_s is None or h < 2:
             return comb
-        ids = pred.path_ids
-        p_n = len(ids)
+        p_n = len(pred.path_ids)
         s_at = np.full((p_n, p_n), np.nan)
-        for i, a in enumerate(ids):
-            for j, b in enumerate(ids):
-                c = rules.conflict(a, b)
-                if c is not None and any(rules.must_yield(c, self.signals)):
-                    s_at[i, j] = c.s_a
+        for (i, j), (c, ya, yb) in table.items():
+            if ya or yb:
+                s_at[i, j] = c.s_a
         if np.isnan(s_at).all():
             return comb
         h1, h2 = np.triu_indices(h, k=1)
@@ -399,12 +425,12 @@ class RiskModel:
         """This tick's risks (crossing and merging by expectation, rear-end by the rule), each
         with its alarm level."""
         comb = colliding_combinations(pred, self.collision)
-        if self.rules:
-            comb = self._ppet_combinations(pred, comb)
         if not self.rules:
             risks = risks_of(pred, comb)
         else:
-            factor, info = self._factors(pred, comb.h1, comb.h2)
+            table = self._yield_table(pred)
+            comb = self._ppet_combinations(pred, comb, table)
+            factor, info = self._factors(pred, comb, table)
             risks = risks_of(pred, comb, factor)
             # Kind and yielder: those of the combination that weighs most in each pair.
             best: dict[tuple[int, int], tuple[float, str, int]] = {}

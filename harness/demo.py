@@ -27,14 +27,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from vtwin.common.messages import CollisionMessage, encode
+from vtwin.common.messages import CollisionMessage
 from vtwin.common.pipeline import TickResult, tick_from_messages
 from vtwin.common.site import SiteConfig
 from vtwin.harness.annotate import mosaic, render_scenario
 from vtwin.harness.scoring import ScenarioRun
 from vtwin.services.bus import DEFAULT_ROUTER, Keys, ZenohOptions
 from vtwin.services.history import query_history
-from vtwin.services.signals import timeline
+from vtwin.services.signals import send, timeline
 from vtwin.services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
 from vtwin.services.watch import Recorder
 from vtwin.twin.pathbuild import suite_paths
@@ -106,8 +106,9 @@ def _bus_run(
                 first_start = min(first_start, start_at)
                 start_detectors(group, opts, pairs, start_at)
                 # The scenario's signal states, stamped like its frames (as `vtwin up` does).
-                for sig in timeline(suite / sid / "truth.msgpack", start_at):
-                    rec.session.put(Keys(site.site).signal(sig.tls), encode(sig))
+                send(
+                    rec.session, Keys(site.site), timeline(suite / sid / "truth.msgpack", start_at)
+                )
                 n = int(round(info["duration_s"] * info["fps"]))
                 bar = tqdm(total=n, desc=f"{label} scenario (live)", disable=quiet, file=sys.stderr)
                 warned: set[tuple[int, int]] = set()

@@ -30,7 +30,7 @@ from vtwin.common.messages import (
 from vtwin.common.paths import PathMap
 from vtwin.common.pipeline import CollisionStage, FusionStage, TickResult
 from vtwin.common.site import SiteConfig
-from vtwin.twin.truth import ScenarioTruth
+from vtwin.services.signals import timeline
 
 __all__ = ["DetectedFrame", "ReplayFrame", "detect_videos", "replay_videos"]
 
@@ -113,8 +113,8 @@ def replay_videos(
     collision = CollisionStage.for_site(site, path_map.rules)
     truth = scenario_dir / "truth.msgpack"
     if truth.is_file():
-        for t, tls, state, _ in ScenarioTruth.load(truth).signal_changes():
-            collision.set_signal(tls, state, start + t)
+        for sig in timeline(truth, start):
+            collision.set_signal(sig.tls, sig.state, sig.t)
     for fr in detect_videos(site, scenario_dir, detector, fps, start):
         t1 = time.perf_counter()
         tracks, tick = fusion.step(fr.t, fr.detections)

@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import zenoh
 
 from vtwin.common.messages import SignalMessage, encode
 from vtwin.common.site import SiteConfig
@@ -28,7 +31,7 @@ from vtwin.services.bus import (
     open_session,
 )
 
-__all__ = ["SignalsOptions", "add_parser", "run", "run_signals", "timeline"]
+__all__ = ["SignalsOptions", "add_parser", "run", "run_signals", "send", "timeline"]
 
 log = logging.getLogger("vtwin.signals")
 
@@ -51,6 +54,12 @@ def timeline(truth: Path, start_at: float) -> list[SignalMessage]:
     return [SignalMessage(start_at + t, tls, st, nxt) for t, tls, st, nxt in changes]
 
 
+def send(session: zenoh.Session, keys: Keys, msgs: Sequence[SignalMessage]) -> None:
+    """Publish a signal timeline on ``session`` (each message on its light's key)."""
+    for m in msgs:
+        session.put(keys.signal(m.tls), encode(m))
+
+
 def run_signals(opts: SignalsOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
     site = SiteConfig.load(opts.site)
@@ -59,18 +68,15 @@ def run_signals(opts: SignalsOptions, stop: StopFlag | None = None) -> int:
     if not msgs:
         log.info("%s: no traffic signals in this scenario; nothing to publish", opts.truth)
         return 0
+    lights = len({m.tls for m in msgs})
     with open_session(opts.zenoh) as session:
-        pubs = {tls: session.declare_publisher(keys.signal(tls)) for tls in {m.tls for m in msgs}}
         log.info(
-            "signal feed for site %s: %d change(s) of %d light(s)", site.site, len(msgs), len(pubs)
+            "signal feed for site %s: %d change(s) of %d light(s)", site.site, len(msgs), lights
         )
         while True:
-            for m in msgs:
-                pubs[m.tls].put(encode(m))
+            send(session, keys, msgs)
             if opts.once or stop.wait(opts.period_s):
                 break
-        for p in pubs.values():
-            p.undeclare()
     return 0
 
 

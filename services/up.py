@@ -20,11 +20,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vtwin.common.messages import encode
 from vtwin.common.site import SiteConfig
 from vtwin.services.bus import DEFAULT_ROUTER, Keys, StopFlag, add_site_argument
 from vtwin.services.logger import DEFAULT_DB
-from vtwin.services.signals import timeline
+from vtwin.services.signals import send, timeline
 
 __all__ = ["ProcessGroup", "UpOptions", "add_parser", "resolve_sources", "run", "run_up"]
 
@@ -91,13 +90,7 @@ class ProcessGroup:
                 c.proc.wait()
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        for roles in (
-            ("detector",),
-            ("tracker",),
-            ("collision",),
-            ("logger",),
-            ("router",),
-        ):
+        for roles in (("detector",), ("tracker",), ("collision",), ("logger",), ("router",)):
             self.stop(roles, grace_s)
         self.stop(None, grace_s)
 
@@ -223,8 +216,7 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
         )
         with StatusBoard(site.site, opts.listen) as board:
             while True:
-                for m in feed:
-                    board.put(keys.signal(m.tls), encode(m))
+                send(board.session, keys, feed)
                 if stop.wait(2.0):
                     break
                 if not opts.quiet:

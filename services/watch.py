@@ -97,10 +97,11 @@ class StatusBoard(StatusStore):
         if self._session is not None:
             self._session.close()
 
-    def put(self, key: str, payload: bytes) -> None:
-        """Publish on this session (``vtwin up`` replays a scenario's signal feed with it)."""
-        if self._session is not None:
-            self._session.put(key, payload)
+    @property
+    def session(self) -> zenoh.Session:
+        """The open session (``vtwin up`` replays a scenario's signal feed on it)."""
+        assert self._session is not None, "use StatusBoard in a with block"
+        return self._session
 
     def line(self) -> str:
         parts = []
