@@ -13,12 +13,16 @@ COPY common ./common
 COPY twin ./twin
 COPY services ./services
 COPY harness ./harness
+COPY survey ./survey
 COPY training ./training
 COPY benchmarks ./benchmarks
 COPY cli ./cli
 # Zenoh configs (plain and TLS) for --zenoh-config / $VTWIN_ZENOH_CONFIG.
 COPY deploy/zenoh /etc/vtwin/zenoh
-RUN pip install . && rm -rf /src/build && useradd --create-home vtwin
+# /data belongs to the service user: a named volume mounted there starts as a copy of it, so
+# the logger can write its database.
+RUN pip install . && rm -rf /src/build && useradd --create-home vtwin \
+    && mkdir /data && chown vtwin:vtwin /data
 WORKDIR /home/vtwin
 USER vtwin
 ENTRYPOINT []

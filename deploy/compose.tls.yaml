@@ -24,6 +24,9 @@ x-client-secrets: &client-secrets
 services:
   router:
     command: ["vtwin", "router", "--zenoh-config", "/etc/vtwin/zenoh/router-tls.json5"]
+    # TLS and passwords: the port is published on every interface (the plain one on loopback).
+    ports: !override
+      - "${VTWIN_HOST_PORT:-7447}:7447"
     secrets:
       - router.key
       - router.pem
@@ -33,6 +36,7 @@ services:
     environment:
       <<: *tls-env
       VTWIN_SOURCE: /site/${VTWIN_SCENARIO:-s000}/{camera}.mp4
+      VTWIN_START_AT: clock
     secrets: *client-secrets
 
   tracker:

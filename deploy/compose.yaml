@@ -4,12 +4,18 @@
 #   vtwin twin suite --out deploy/twin-site --scenarios 1 --collision-share 1
 #   vtwin paths build --site deploy/twin-site/site.yaml --out deploy/twin-site/paths.json
 #   docker compose -f deploy/compose.yaml up --build --scale detector=4
-#   vtwin watch            # on the host: subscribes vtwin/**/collision via localhost:7447
+#   vtwin watch            # on the host: subscribes vtwin/**/collision via 127.0.0.1:7447
 #
 # VTWIN_SITE_DIR (default ./twin-site) is mounted read-only at /site; detectors read
 # /site/$VTWIN_SCENARIO/<camera>.mp4 (set VTWIN_SOURCE to an RTSP pattern for real cameras,
-# e.g. rtsp://cams.local/{camera}). The router image is ours (`vtwin router`), the same
-# eclipse-zenoh version as the services (pinned in pyproject.toml).
+# e.g. rtsp://cams.local/{camera}), file replays looped in step with the wall clock so that
+# detectors started one after another show the same instant. The router image is ours
+# (`vtwin router`), the same eclipse-zenoh version as the services (pinned in pyproject.toml).
+#
+# This router is plain TCP without authentication, so its port is published on the host's
+# loopback only (VTWIN_HOST_PORT, default 7447): clients on this host and the containers reach
+# it, nothing else. Anything wider (detectors on other boxes, clients over the network) takes
+# compose.tls.yaml on top: TLS and a password per client.
 name: vtwin
 
 x-service: &service
@@ -43,7 +49,7 @@ services:
     restart: unless-stopped
     command: ["vtwin", "router", "--listen", "tcp/0.0.0.0:7447"]
     ports:
-      - "7447:7447"
+      - "127.0.0.1:${VTWIN_HOST_PORT:-7447}:7447"
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1)"]
       interval: 5s
@@ -52,10 +58,11 @@ services:
 
   detector:
     <<: *service
-    command: ["vtwin", "detector", "--camera", "auto"]
+    command: ["vtwin", "detector", "--camera", "auto", "--loop"]
     environment:
       <<: *env
       VTWIN_SOURCE: /site/${VTWIN_SCENARIO:-s000}/{camera}.mp4
+      VTWIN_START_AT: clock
     deploy:
       replicas: 4
 

@@ -5,8 +5,9 @@ shell) and puts frames into a queue of ``--queue`` frames that drops the *oldest
 inference falls behind, so latency stays bounded; drops are counted and reported in status.
 Files are replayed at their frame rate (``--replay-speed`` slows or speeds that up,
 ``--as-fast-as-possible`` drops nothing and waits for inference; ``--loop`` starts again at the
-end), frame ``k`` stamped ``start + k / fps``; live sources are stamped with the wall clock
-when grabbed.
+end), frame ``k`` stamped ``start + k / fps``; ``--start-at clock`` keeps every file's replay in
+step with the wall clock (compose uses it: its detectors start one by one). Live sources are
+stamped with the wall clock when grabbed.
 
 ``--camera auto`` claims the first camera of the site that no other detector holds, through
 liveliness tokens ``vtwin/<site>/alive/detector/<cam>/<instance>``; two detectors that claim
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import threading
 import time
@@ -69,13 +71,49 @@ class DetectorOptions:
     realtime: bool = True
     loop: bool = False  # files: start again at the end (capture times keep increasing)
     replay_speed: float = 1.0  # files: multiple of real time; capture times stay the video's
-    start_at: float | None = None  # epoch of frame 0 for file replays; default: now
+    # Files: epoch of frame 0 (default: now), or CLOCK: in step with the wall clock (below).
+    start_at: float | str | None = None
     fps: float | None = None  # override the source's frame rate
     threads: int = DetectorConfig.threads
     score: float = DetectorConfig.score_threshold
     queue: int = 2
     instance: str = ""
     status_period_s: float = 1.0
+
+
+CLOCK = "clock"
+
+
+def replay_start(
+    start_at: float | str | None, fps: float, cap: cv2.VideoCapture | None, now: float
+) -> tuple[float, int]:
+    """Where a file replay starts: ``(start, first)``, frame ``seq`` stamped ``start + seq / fps``
+    for ``seq`` from ``first``. With ``CLOCK`` the clip is on air since the Unix epoch, frame
+    ``seq % frames`` at ``seq / fps``: every detector of a site, whenever it starts (compose
+    starts containers one by one, restarts one that ended), joins the same instant of the
+    scenario, so its cameras agree without a start time handed to each. ``cap`` is positioned
+    at that frame."""
+    if start_at != CLOCK:
+        return (float(start_at) if start_at is not None else now), 0
+    frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap is not None else 0
+    if frames <= 0:
+        raise ValueError("--start-at clock needs a video file with a known frame count")
+    first = math.ceil(now * fps)
+    assert cap is not None
+    cap.set(cv2.CAP_PROP_POS_FRAMES, first % frames)
+    return 0.0, first
+
+
+def start_time(text: str) -> float | str:
+    """``--start-at``'s value: an epoch time, or ``clock``."""
+    if text.strip().lower() == CLOCK:
+        return CLOCK
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: an epoch time in seconds, or 'clock'"
+        ) from None
 
 
 def is_live(source: str) -> bool:
@@ -263,6 +301,11 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
     cams = [c.id for c in site.cameras]
     if not opts.replay_speed > 0:
         raise ValueError(f"--replay-speed must be > 0, got {opts.replay_speed}")
+    if opts.start_at == CLOCK and (opts.replay_speed != 1.0 or not opts.realtime):
+        raise ValueError(
+            "--start-at clock plays in real time: no --replay-speed or "
+            "--as-fast-as-possible with it"
+        )
     if opts.camera != "auto" and opts.camera not in cams:
         raise ValueError(f"{opts.site}: no camera {opts.camera!r}; the site has {', '.join(cams)}")
     config = DetectorConfig(threads=opts.threads, score_threshold=opts.score)
@@ -301,7 +344,9 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
         frames: BoundedQueue[tuple[int, float, np.ndarray]] = BoundedQueue(opts.queue)
         live = None if cap is not None else LiveSource(source, stop, name=cam)
         fps = opts.fps or (float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if cap else 0.0) or 10.0
-        start = opts.start_at if opts.start_at is not None else time.time()
+        start, first = (
+            replay_start(opts.start_at, fps, cap, time.time()) if is_file else (time.time(), 0)
+        )
         ended = threading.Event()
         read_error: list[str] = []
 
@@ -319,7 +364,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
 
         def reader() -> None:
             assert cap is not None
-            seq = 0
+            seq = first
             try:
                 while not stop.is_set():
                     if is_file and opts.realtime:
@@ -327,7 +372,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                         if wait > 0 and stop.wait(wait):
                             break
                     ok, frame = cap.read()
-                    if not ok and is_file and opts.loop and seq > 0:
+                    if not ok and is_file and opts.loop and seq > first:
                         cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
                         ok, frame = cap.read()
                     if not ok:
@@ -444,7 +489,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="replay files without real-time pacing and without dropping frames",
     )
     p.add_argument(
-        "--start-at", type=float, default=d.start_at, help="epoch time of frame 0 (files)"
+        "--start-at",
+        type=start_time,
+        default=start_time(os.environ["VTWIN_START_AT"])
+        if os.environ.get("VTWIN_START_AT")
+        else d.start_at,
+        help="files: epoch time of frame 0 (default: now), or 'clock': in step with the wall "
+        "clock, so detectors started at different moments show the same instant; with --loop "
+        "they keep playing in step ($VTWIN_START_AT)",
     )
     p.add_argument("--fps", type=float, default=d.fps, help="override the source's frame rate")
     p.add_argument(

@@ -26,6 +26,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import yaml
 from tqdm import tqdm
 
 from vtwin.common.geometry import apply_homography
@@ -117,12 +118,19 @@ class SuiteOptions:
             raise ValueError(f"image size must be 16..4096 px, got {self.width}x{self.height}")
 
 
-def cameras_from_file(file: Path, net: Network) -> tuple[list[Zone], list[CameraSpec]]:
+def cameras_from_file(file: Path, net: Network) -> tuple[str, list[Zone], list[CameraSpec]]:
     """Cameras given by the user: a site file (``common/site.py`` format) whose cameras have
-    ``intrinsics`` and ``pose``. Each camera's zone is centred where its optical axis meets
-    the ground, 30 m across the junctions there."""
+    ``intrinsics`` and ``pose``; returns the site's name, zones and cameras.
+
+    The file's names are kept: its ``site:`` (else ``twin``), its camera ids, and its zone ids.
+    A camera whose optical axis meets the ground inside one of the file's zones belongs to it
+    (the zone's centre and reach from its polygon); any other gets a zone ``Z<k>`` of its own,
+    30 m across the junctions where its axis meets the ground. Sources are not kept: the twin
+    renders each camera as ``<id>.mp4``."""
     site = SiteConfig.load(file)
-    zones, cams = [], []
+    named = "site" in (yaml.safe_load(file.read_text()) or {})
+    zones: dict[str, Zone] = {}
+    cams = []
     for k, cam in enumerate(site.cameras):
         model = cam.pinhole()
         if model is None:
@@ -130,10 +138,17 @@ def cameras_from_file(file: Path, net: Network) -> tuple[list[Zone], list[Camera
         centre = apply_homography(model.image_to_world(), [[model.cx, model.cy]])[0]
         if not np.all(np.isfinite(centre)) or model.pitch_deg <= 1.0:
             raise ValueError(f"{file}: cameras[{k}] does not look at the ground")
-        zone = zone_at(net, f"Z{k + 1}", (float(centre[0]), float(centre[1])), 30.0)
-        zones.append(zone)
+        mine = next((z for z in site.zones if z.contains(centre)[0]), None)
+        if mine is not None:
+            poly = np.asarray(mine.polygon, dtype=np.float64)
+            mid = poly.mean(axis=0)
+            reach = float(np.max(np.linalg.norm(poly - mid, axis=1)))
+            zone = zone_at(net, mine.id, (float(mid[0]), float(mid[1])), reach)
+        else:
+            zone = zone_at(net, f"Z{k + 1}", (float(centre[0]), float(centre[1])), 30.0)
+        zones.setdefault(zone.id, zone)
         cams.append(CameraSpec(cam.id, zone.id, model))
-    return zones, cams
+    return (site.site if named else "twin"), list(zones.values()), cams
 
 
 def build_site(
@@ -162,8 +177,9 @@ def build_site(
             shutil.copyfile(net_file, net_path)
         net = Network.load(net_path)
         zones = auto_zones(net, n_cameras)
+    name = "twin"
     if cameras_file is not None:
-        zones, cams = cameras_from_file(cameras_file, net)
+        name, zones, cams = cameras_from_file(cameras_file, net)
     else:
         cams = place_cameras(zones, net, n_cameras, width, height, min_px_per_m=min_px_per_m)
     layout = TwinLayout(
@@ -175,7 +191,7 @@ def build_site(
     if not layout.manoeuvres:
         raise ValueError(f"{net_path}: no routes pass through the camera zones")
     layout.save(out / "layout.json")
-    layout.site_config(name="twin").save(out / "site.yaml")
+    layout.site_config(name=name).save(out / "site.yaml")
     return layout
 
 
@@ -494,7 +510,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--cameras-file",
         type=Path,
         default=d.cameras_file,
-        help="a site YAML whose cameras (intrinsics + pose) to use instead of automatic placement",
+        help="your site file: its cameras (intrinsics + pose) instead of automatic placement, "
+        "its site name, camera and zone ids kept (sources become the twin's renders); give "
+        "--net, a SUMO network of your junction in the site's frame",
     )
     p.set_defaults(run=run)
 

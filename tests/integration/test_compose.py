@@ -25,8 +25,29 @@ REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "deploy" / "compose.yaml"
 
 
+class _ComposeLoader(yaml.SafeLoader):
+    """YAML with Compose's merge tags (``!override``, ``!reset``) read as plain values."""
+
+
+for _tag in ("!override", "!reset"):
+    _ComposeLoader.add_constructor(
+        _tag,
+        lambda loader, node: (
+            loader.construct_sequence(node)
+            if isinstance(node, yaml.SequenceNode)
+            else loader.construct_mapping(node)
+            if isinstance(node, yaml.MappingNode)
+            else loader.construct_scalar(node)
+        ),
+    )
+
+
+def _load(path: Path) -> dict[str, Any]:
+    return yaml.load(path.read_text(), Loader=_ComposeLoader)  # noqa: S506 (a SafeLoader)
+
+
 def _compose() -> dict[str, Any]:
-    return yaml.safe_load(COMPOSE.read_text())
+    return _load(COMPOSE)
 
 
 def _interpolate(value: str, env: dict[str, str]) -> str:
@@ -79,6 +100,8 @@ def test_compose_is_consistent_with_the_code() -> None:
             listen = cmd[cmd.index("--listen") + 1]
             router_port = listen.rsplit(":", 1)[1]
             assert any(str(p).endswith(f":{router_port}") for p in svc["ports"])
+            # No authentication on the plain router: published on the host's loopback only.
+            assert all(str(p).startswith("127.0.0.1:") for p in svc["ports"]), svc["ports"]
             assert "healthcheck" in svc
         else:
             assert env["VTWIN_ZENOH_CONNECT"] == f"tcp/router:{router_port or 7447}"
@@ -87,7 +110,14 @@ def test_compose_is_consistent_with_the_code() -> None:
             check = " ".join(svc["healthcheck"]["test"])
             assert env["VTWIN_HEALTH_FILE"] in check, f"{name}: healthcheck reads another file"
     assert services["detector"]["deploy"]["replicas"] >= 1
-    assert (REPO / "deploy" / "Dockerfile").is_file()
+    # The image installs the package: every folder pyproject maps to a vtwin package is copied.
+    import tomllib
+
+    dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
+    folders = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    for folder in folders["package-dir"].values():
+        assert f"COPY {folder} ./{folder}" in dockerfile, f"the image misses {folder}/"
+    assert "chown vtwin" in dockerfile and "/data" in dockerfile, "the logger's /data"
     assert "7447" in (router_port or "")
 
 
@@ -143,12 +173,21 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
         with Recorder("twin", endpoint) as rec:
             for name in ("logger", "collision", "tracker", "detector"):
                 start(name)
-            deadline = time.time() + 60
-            while time.time() < deadline:
-                detectors = procs[-4:]
-                if all(p.poll() is not None for p in detectors):
-                    break
+            # The detectors loop their files in step with the clock (as in compose): wait for
+            # the collision's risk to come and to clear (2 s without a message), then stop them
+            # as `compose down` does.
+            deadline = time.time() + 90
+            while rec.counts()[1] == 0 and time.time() < deadline:
                 time.sleep(0.2)
+            quiet = (rec.counts()[1], time.time())
+            while time.time() < deadline and time.time() - quiet[1] < 2.0:
+                if rec.counts()[1] != quiet[0]:
+                    quiet = (rec.counts()[1], time.time())
+                time.sleep(0.1)
+            for p in procs[-4:]:
+                p.send_signal(signal.SIGTERM)
+            for p in procs[-4:]:
+                p.wait(timeout=15)
             time.sleep(1.5)
             _, cols = rec.take()
         assert [p.returncode for p in procs[-4:]] == [0, 0, 0, 0]
@@ -196,7 +235,7 @@ def test_the_tls_override_is_consistent_with_the_code_and_the_configs() -> None:
     from vtwin.cli import build_parser
 
     base = _compose()["services"]
-    doc = yaml.safe_load((REPO / "deploy" / "compose.tls.yaml").read_text())
+    doc = _load(REPO / "deploy" / "compose.tls.yaml")
     assert set(doc["services"]) == set(base)
     assert "COPY deploy/zenoh /etc/vtwin/zenoh" in (REPO / "deploy" / "Dockerfile").read_text()
     declared = set(doc["secrets"])

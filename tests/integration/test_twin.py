@@ -421,3 +421,58 @@ def test_twin_net_writes_a_netgenerate_network(tmp_path: Path) -> None:
 
     net = Network.load(out)
     assert len(net.junctions) > 5 and len(net.edges) > 5
+
+
+def test_a_hand_written_site_goes_through_twin_suite_paths_build_and_eval(tmp_path: Path) -> None:
+    """A user's one-camera site file (its own site name, camera and zone ids, an RTSP source)
+    made into a twin suite of their junction's network, then `paths build` and `eval`, as the
+    commands are typed: the user's names are kept all the way."""
+    import yaml
+
+    net = netgenerate("grid", tmp_path / "grid.net.xml")
+    site_file = tmp_path / "mysite" / "site.yaml"
+    site_file.parent.mkdir()
+    site_file.write_text(
+        yaml.safe_dump(
+            {
+                "site": "elm-street",
+                "cameras": [
+                    {
+                        "id": "north-pole",
+                        "source": "rtsp://cams.local/north",
+                        "image_size": [640, 360],
+                        "intrinsics": {"fx": 320.0, "fy": 320.0, "cx": 320.0, "cy": 180.0},
+                        "pose": {
+                            "position": [98.7868, 98.7868, 30.0],
+                            "yaw_deg": 45.0,
+                            "pitch_deg": 45.0,
+                        },
+                    }
+                ],
+                "zones": [
+                    {"id": "junction", "polygon": [[95, 95], [145, 95], [145, 145], [95, 145]]}
+                ],
+            }
+        )
+    )
+    suite = tmp_path / "suite"
+    made = vtwin(
+        "twin", "suite", "--net", str(net), "--cameras-file", str(site_file), "--out", str(suite),
+        "--scenarios", "2", "--duration", "8", "--fps", "10", "--no-video", "--seed", "3",
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    site = SiteConfig.load(suite / "site.yaml")
+    assert site.site == "elm-street"
+    assert [c.id for c in site.cameras] == ["north-pole"]
+    assert [z.id for z in site.zones] == ["junction"]
+    assert site.cameras[0].source == "north-pole.mp4"  # the twin renders the camera
+    built = vtwin(
+        "paths", "build", "--site", str(suite / "site.yaml"), "--out", str(suite / "paths.json")
+    )
+    assert built.returncode == 0, built.stderr
+    assert len(PathMap.load(suite / "paths.json")) > 0
+    res = vtwin("eval", str(suite), "--from", "truth", "--method", "ours", "--json")
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["scenarios"] == 2 and out["collisions"] >= 1
+    assert out["mota"] > 0.5
