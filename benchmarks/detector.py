@@ -1,7 +1,7 @@
 """``vtwin bench detector``: frames per second of our detector and of a YOLO11n-shaped network
-at the same input size, both on onnxruntime with one intra-op thread, measured in one run on
-the same rendered 1280x720 frames (letterbox + inference + decode + NMS); and our model's
-mAP@0.5 on held-out renders."""
+at the same input size, and of our INT8 version, all on onnxruntime with one intra-op thread,
+measured in one run on the same rendered 1280x720 frames (letterbox + inference + decode +
+NMS); and mAP@0.5 of ours and of the INT8 one on held-out renders."""
 
 from __future__ import annotations
 
@@ -37,7 +37,11 @@ def _fps(det: Detector, frames: list[np.ndarray], n: int) -> tuple[float, float]
 FRAMES = 100
 
 
-def measure(model: Path, frames: int = FRAMES, quick: bool = False) -> dict[str, Any]:
+def measure(
+    model: Path, frames: int = FRAMES, quick: bool = False, int8: Path | None = None
+) -> dict[str, Any]:
+    """``model`` against a YOLO11n-shaped network, and (``int8``) against its INT8 version,
+    all timed in this run."""
     import dataclasses
 
     from vtwin.benchmarks.yolo11n import build_yolo11n
@@ -66,7 +70,24 @@ def measure(model: Path, frames: int = FRAMES, quick: bool = False) -> dict[str,
         ref = Detector(build_yolo11n(Path(tmp) / "yolo11n.onnx", ours.height, ours.width), cfg)
         fps, ms = _fps(ours, imgs, frames)
         ref_fps, ref_ms = _fps(ref, imgs, frames)
+        if int8 is not None:
+            q_fps, q_ms = _fps(Detector(int8, cfg), imgs, frames)
     scores = score_detector(model, held)
+    extra: dict[str, Any] = {}
+    if int8 is not None:
+        q_scores = score_detector(int8, held)
+        extra = {
+            "int8": {
+                "model": int8.name,
+                "fps_1thread": round(q_fps, 1),
+                "inference_ms": round(q_ms, 2),
+                "speedup_vs_float": round(q_fps / fps, 2),
+                "map50": q_scores["map50"],
+                "map50_95": q_scores["map50_95"],
+                "recall": q_scores["recall"],
+                "map50_loss": round(scores["map50"] - q_scores["map50"], 4),
+            }
+        }
     return {
         "fps_1thread": round(fps, 1),
         "yolo11n_fps_1thread": round(ref_fps, 1),
@@ -79,6 +100,7 @@ def measure(model: Path, frames: int = FRAMES, quick: bool = False) -> dict[str,
         "yolo11n_inference_ms": round(ref_ms, 2),
         "held_out_images": scores["images"],
         "held_out_truths": scores["truths"],
+        **extra,
     }
 
 
@@ -89,6 +111,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     add_json_argument(p)
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: ours)")
+    p.add_argument(
+        "--int8",
+        type=Path,
+        default=None,
+        help="its INT8 version, timed and scored beside it (default with our model: ours)",
+    )
     p.add_argument("--frames", type=int, default=FRAMES, help="frames to time per model")
     p.add_argument(
         "--quick", action="store_true", help="a small held-out set and fewer frames (for tests)"
@@ -97,8 +125,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtwin.models import default_model
+    from vtwin.models import default_model, int8_model
 
     model = args.model or default_model()
-    print_result(measure(model, frames=args.frames, quick=args.quick), args.json)
+    int8 = args.int8 or (int8_model() if args.model is None and int8_model().is_file() else None)
+    print_result(measure(model, frames=args.frames, quick=args.quick, int8=int8), args.json)
     return 0

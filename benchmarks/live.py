@@ -6,6 +6,9 @@ detector process per camera replaying the scenario's videos."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,7 +20,67 @@ from vtwin.common.site import SiteConfig
 from vtwin.services.bus import Keys, ZenohOptions, open_session, wait_for_services
 from vtwin.services.watch import StatusStore
 
-__all__ = ["LivePipeline", "bench_suite", "live_pipeline"]
+__all__ = [
+    "CpuMeter",
+    "LivePipeline",
+    "busy_core",
+    "bench_suite",
+    "cpu_seconds",
+    "live_pipeline",
+]
+
+TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far, all its threads, seconds (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICKS
+
+
+def _machine_busy_s() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine so far, all cores (/proc/stat)."""
+    vals = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
+    return (sum(vals) - idle) / TICKS, sum(vals) / TICKS
+
+
+class CpuMeter:
+    """CPU time of named processes between :meth:`begin` and :meth:`end`, and the machine's."""
+
+    def __init__(self, pids: dict[str, int]) -> None:
+        self.pids = pids
+        self._t0 = 0.0
+        self._start: dict[str, float] = {}
+        self._machine0 = (0.0, 0.0)
+
+    def begin(self) -> None:
+        self._t0 = time.perf_counter()
+        self._start = {n: cpu_seconds(p) for n, p in self.pids.items()}
+        self._machine0 = _machine_busy_s()
+
+    def end(self) -> dict[str, Any]:
+        """Per process its CPU seconds and its share of one core; ``cpu_share``: all of them
+        over the window as a share of every core (0..1); ``machine_busy``: the whole
+        machine's share, whatever ran."""
+        wall = time.perf_counter() - self._t0
+        used = {n: cpu_seconds(p) - self._start[n] for n, p in self.pids.items()}
+        busy, total = _machine_busy_s()
+        cores = os.cpu_count() or 1
+        return {
+            "window_s": round(wall, 2),
+            "cores": cores,
+            "cpu_s": {n: round(v, 2) for n, v in sorted(used.items())},
+            "cpu_share": round(sum(used.values()) / (wall * cores), 3),
+            "machine_busy": round(
+                (busy - self._machine0[0]) / max(total - self._machine0[1], 1e-9), 3
+            ),
+        }
+
+
+def busy_core() -> subprocess.Popen[bytes]:
+    """A competing process that keeps one core busy (a spinning Python loop) until killed."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
 
 
 def bench_suite(cache: Path) -> Path:
@@ -45,11 +108,21 @@ class LivePipeline:
     site: SiteConfig
     info: dict[str, Any]
     cameras: int
+    start_at: float  # epoch of the replay's frame 0
+
+    def cpu_meter(self) -> CpuMeter:
+        """A meter over every process of the pipeline, by name (``detector-cam1``, ...)."""
+        return CpuMeter({c.name: c.proc.pid for c in self.group.running()})
 
 
 @contextmanager
 def live_pipeline(
-    name: str, listen: str, cache: Path, loop: bool = False, lead_s: float = 4.0
+    name: str,
+    listen: str,
+    cache: Path,
+    loop: bool = False,
+    lead_s: float = 4.0,
+    model: Path | None = None,
 ) -> Iterator[LivePipeline]:
     """Start everything (database and logs under ``cache`` named ``name``), the detectors
     starting their replay ``lead_s`` seconds from now; stop every process on exit."""
@@ -69,7 +142,7 @@ def live_pipeline(
     for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
         f.unlink(missing_ok=True)
     logs = cache / f"{name}-logs"
-    opts = UpOptions(site=site_file, listen=listen, db=db, loop=loop, log_dir=logs)
+    opts = UpOptions(site=site_file, listen=listen, db=db, loop=loop, log_dir=logs, model=model)
     group = ProcessGroup(child_env(listen), opts.log_dir)
     store = StatusStore(site.site)
     pairs = [(c.id, str(suite / info["id"] / f"{c.id}.mp4")) for c in site.cameras]
@@ -78,7 +151,8 @@ def live_pipeline(
         with open_session(ZenohOptions("client", (listen,))) as session:
             session.declare_subscriber(store.keyexpr, store.on_status)
             wait_for_services(session, Keys(site.site), ("tracker", "collision", "logger"))
-            start_detectors(group, opts, pairs, time.time() + lead_s)
-            yield LivePipeline(group, store, site, info, len(pairs))
+            start_at = time.time() + lead_s
+            start_detectors(group, opts, pairs, start_at)
+            yield LivePipeline(group, store, site, info, len(pairs), start_at)
     finally:
         group.stop_all()

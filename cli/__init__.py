@@ -57,12 +57,13 @@ GROUPS: dict[str, tuple[str, dict[str, str]]] = {
             "detector": "vtwin.benchmarks.detector",
             "pipeline": "vtwin.benchmarks.pipeline",
             "soak": "vtwin.benchmarks.soak",
+            "scale": "vtwin.benchmarks.scale",
             "real": "vtwin.benchmarks.real",
         },
     ),
     "train": (
         "train models (needs the 'train' extra: torch, onnx)",
-        {"detector": "vtwin.training.run"},
+        {"detector": "vtwin.training.run", "quantize": "vtwin.training.quantize"},
     ),
 }
 # The order `vtwin --help` lists them in.

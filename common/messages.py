@@ -464,6 +464,8 @@ def _build_tracks(d: Mapping[str, Any]) -> TracksMessage:
                 raise MessageError(
                     where, f"has {len(h.future)} points, the message's first hypothesis {n}"
                 )
+    if n is not None and n >= 2 and not msg.horizon_s > 0:
+        raise MessageError("horizon_s", f"must be > 0 for futures of {n} points")
     return msg
 
 

@@ -109,7 +109,8 @@ class Association:
 
 
 class PathMap:
-    """All paths of a site, with one cached K-D tree per path (built once, reused every tick)."""
+    """All paths of a site, with one cached K-D tree over every path's points (built once,
+    reused every tick)."""
 
     def __init__(
         self, paths: Sequence[RoutePath], spacing: float = 0.25, rules: SiteRules | None = None
@@ -123,8 +124,11 @@ class PathMap:
         self.spacing = float(spacing)
         self.rules = rules if rules is not None else SiteRules()
         self.index_of: dict[str, int] = {p.id: k for k, p in enumerate(self.paths)}
-        self._trees: list[cKDTree] = [cKDTree(p.points) for p in self.paths]
         pts = [p.points for p in self.paths]
+        # One tree for all paths: a tick's centroids make one query, not one per path.
+        self._tree = cKDTree(np.vstack(pts)) if pts else None
+        self._point_path = np.repeat(np.arange(len(pts)), [len(q) for q in pts])
+        self._point_index = np.concatenate([np.arange(len(q)) for q in pts]) if pts else None
         self.bounds = (
             np.vstack(pts).min(axis=0) if pts else np.zeros(2),
             np.vstack(pts).max(axis=0) if pts else np.zeros(2),
@@ -165,30 +169,30 @@ class PathMap:
         if not d_path > 0:
             raise ValueError(f"d_path must be > 0, got {d_path!r}")
         c = np.asarray(centroids, dtype=np.float64).reshape(-1, 2)
-        dets, paths, idxs, dists, arcs = [], [], [], [], []
-        for k, tree in enumerate(self._trees):
-            d, i = tree.query(c, k=1, distance_upper_bound=d_path)
-            ok = np.isfinite(d)
-            if ok.any():
-                sel = np.flatnonzero(ok)
-                dets.append(sel)
-                paths.append(np.full(len(sel), k))
-                idxs.append(i[ok])
-                dists.append(d[ok])
-                arcs.append(self._arc_between_points(k, i[ok], c[ok]))
-        if not dets:
-            e = np.zeros(0, dtype=np.int64)
+        e = np.zeros(0, dtype=np.int64)
+        if self._tree is None or not len(c):
             return Association(e, e.copy(), e.copy(), np.zeros(0), np.zeros(0))
-        det = np.concatenate(dets).astype(np.int64)
-        path = np.concatenate(paths).astype(np.int64)
-        order = np.lexsort((path, det))
-        return Association(
-            det=det[order],
-            path=path[order],
-            index=np.concatenate(idxs).astype(np.int64)[order],
-            dist=np.concatenate(dists)[order],
-            arc=np.concatenate(arcs)[order],
-        )
+        near = self._tree.query_ball_point(c, d_path)
+        counts = np.fromiter((len(n) for n in near), dtype=np.int64, count=len(c))
+        if not counts.sum():
+            return Association(e, e.copy(), e.copy(), np.zeros(0), np.zeros(0))
+        det = np.repeat(np.arange(len(c)), counts)
+        point = np.fromiter((q for n in near for q in n), dtype=np.int64, count=int(counts.sum()))
+        dist = np.hypot(*(self._tree.data[point] - c[det]).T)
+        path = self._point_path[point]
+        # Each path's nearest point to each centroid (ties: the lower point index).
+        assert self._point_index is not None
+        index = self._point_index[point]
+        order = np.lexsort((index, dist, path, det))
+        det, path, index, dist = det[order], path[order], index[order], dist[order]
+        first = np.ones(len(det), dtype=bool)
+        first[1:] = (det[1:] != det[:-1]) | (path[1:] != path[:-1])
+        det, path, index, dist = det[first], path[first], index[first], dist[first]
+        arc = np.empty(len(det))
+        for k in np.unique(path):
+            sel = path == k
+            arc[sel] = self._arc_between_points(int(k), index[sel], c[det[sel]])
+        return Association(det=det, path=path, index=index, dist=dist, arc=arc)
 
     # ---- persistence -------------------------------------------------------------------------
 

@@ -25,17 +25,20 @@ import sys
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 import zenoh
 
 __all__ = [
     "DEFAULT_ROUTER",
     "BoundedQueue",
     "Heartbeat",
+    "TickTimes",
     "Interrupted",
     "Keys",
     "StopFlag",
@@ -450,6 +453,26 @@ class StopFlag:
 
     def wait(self, timeout: float) -> bool:
         return self.event.wait(timeout)
+
+
+class TickTimes:
+    """How long a service spends on each tick (the last ``n``), for its status counts."""
+
+    def __init__(self, n: int = 1000) -> None:
+        self._s: deque[float] = deque(maxlen=n)
+
+    def add(self, seconds: float) -> None:
+        self._s.append(seconds)
+
+    def counts(self) -> dict[str, int]:
+        """``tick_us_p50`` and ``tick_us_p99`` (0 before the first tick)."""
+        if not self._s:
+            return {"tick_us_p50": 0, "tick_us_p99": 0}
+        us = np.asarray(self._s) * 1e6
+        return {
+            "tick_us_p50": int(np.percentile(us, 50)),
+            "tick_us_p99": int(np.percentile(us, 99)),
+        }
 
 
 class Heartbeat:

@@ -40,6 +40,7 @@ from vtwin.services.bus import (
     Heartbeat,
     Keys,
     StopFlag,
+    TickTimes,
     ZenohOptions,
     add_site_argument,
     add_zenoh_arguments,
@@ -97,6 +98,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     inbox: BoundedQueue[bytes] = BoundedQueue(opts.queue)
     rejected: Counter[str] = Counter()
     latency: deque[float] = deque(maxlen=1000)
+    tick_times = TickTimes()
     instance = instance_id()
 
     trackers: set[str] = set()  # tracker instances holding a token
@@ -149,6 +151,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     rejected[e.field.split("[")[0].split(".")[0] or "payload"] += 1
                     log.warning("rejected a tracks message: %s", e)
                     continue
+                t0 = time.perf_counter()
                 try:
                     out, _ = stage.step(msg)
                 except Exception:  # a bug on odd input must not stop the site: skip the tick
@@ -176,6 +179,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     elif not m.alarm:
                         alarmed.discard(pair)
                 latency.append(time.time() - msg.t if out else tick_latency)
+                tick_times.add(time.perf_counter() - t0)
             tracker = "up" if trackers else "down"
             # Once a second, and at once when the tracker comes or goes.
             if time.time() - last_status >= opts.status_period_s or tracker != last_tracker:
@@ -202,6 +206,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                                 "latency_us_p50": max(0, int(1000 * np.percentile(lat, 50))),
                                 "latency_us_p99": max(0, int(1000 * np.percentile(lat, 99))),
                                 "latency_n": len(latency),
+                                **tick_times.counts(),
                             },
                         )
                     )

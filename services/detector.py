@@ -32,7 +32,7 @@ import zenoh
 from vtwin.common.detection import Detector, DetectorConfig
 from vtwin.common.messages import DetectionsMessage, StatusMessage, encode
 from vtwin.common.site import SiteConfig
-from vtwin.models import default_model
+from vtwin.models import default_model, resolve_model
 from vtwin.services.bus import (
     BoundedQueue,
     Heartbeat,
@@ -282,8 +282,9 @@ def camera_model(site: SiteConfig, cam: str, override: Path | None) -> Path:
     """The detect model of ``cam``: ``override`` (``--model``), else the camera's ``model`` in
     the site file, else ours."""
     if override is not None:
-        return override
-    return site.camera(cam).model_file(site.base_dir) or default_model()
+        return resolve_model(override) or override
+    named = resolve_model(site.camera(cam).model)
+    return named or site.camera(cam).model_file(site.base_dir) or default_model()
 
 
 def _cam_of(key: str) -> str:
@@ -480,8 +481,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--model",
         type=Path,
         default=os.environ.get("VTWIN_MODEL") or None,
-        help="ONNX detect model, ours or a YOLO11/YOLOv8 export ($VTWIN_MODEL; default: the "
-        "camera's model in the site file, else ours)",
+        help="ONNX detect model: a file (ours or a YOLO11/YOLOv8 export), or 'vtwin' / "
+        "'vtwin-int8' for the shipped float / INT8 one ($VTWIN_MODEL; default: the camera's "
+        "model in the site file, else vtwin)",
     )
     p.add_argument(
         "--as-fast-as-possible",

@@ -38,6 +38,7 @@ from vtwin.services.bus import (
     Heartbeat,
     Keys,
     StopFlag,
+    TickTimes,
     ZenohOptions,
     add_site_argument,
     add_zenoh_arguments,
@@ -117,7 +118,10 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             keys.alive("detector", "**"), on_alive, history=True
         )
 
+        tick_times = TickTimes()
+
         def publish(tick: Tick[DetectionsMessage]) -> None:
+            t0 = time.perf_counter()
             try:
                 tracks, _ = stage.step(tick.t, {cam: m for cam, (_, m) in tick.frames.items()})
             except Exception:  # a bug on odd input must not stop the site: skip this tick
@@ -125,6 +129,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                 log.exception("tick at %.3f failed; skipped", tick.t)
                 return
             pub.put(encode(tracks))
+            tick_times.add(time.perf_counter() - t0)
 
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
         published, last_status = 0, 0.0
@@ -187,6 +192,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "late": aligner.late,
                                 "timed_out": aligner.timed_out,
                                 "ticks": published,
+                                **tick_times.counts(),
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                             },

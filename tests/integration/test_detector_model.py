@@ -12,6 +12,7 @@ import pytest
 from tests.helpers import vtwin
 from vtwin.common.detection import Detector
 from vtwin.common.evaluation import box_iou
+from vtwin.models import int8_model, resolve_model
 from vtwin.services.detector import default_model
 
 pytestmark = pytest.mark.integration
@@ -19,8 +20,12 @@ pytestmark = pytest.mark.integration
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 
-def test_the_committed_model_finds_every_vehicle_of_a_held_out_render() -> None:
-    det = Detector(default_model())
+@pytest.mark.parametrize("name", ["vtwin", "vtwin-int8"])
+def test_the_committed_model_finds_every_vehicle_of_a_held_out_render(name: str) -> None:
+    """The float model and its INT8 version (chosen by name, as --model and a site take it)."""
+    model = resolve_model(name)
+    assert model is not None and model.is_file()
+    det = Detector(model)
     assert (det.height, det.width, det.num_classes) == (256, 416, 3)
     assert det.class_names == ("car", "van", "bus")
     img = cv2.imread(str(DATA / "render_rand7.jpg"))
@@ -55,3 +60,31 @@ def test_bench_detector_prints_the_documented_json() -> None:
         assert key in out
     assert out["fps_1thread"] > 0 and out["yolo11n_fps_1thread"] > 0
     assert out["input"] == [256, 416] and 0 <= out["map50"] <= 1
+    # The INT8 model beside it, in the same run.
+    assert out["int8"]["model"] == int8_model().name and out["int8"]["fps_1thread"] > 0
+    assert out["int8"]["map50_loss"] == round(out["map50"] - out["int8"]["map50"], 4)
+
+
+def test_the_int8_model_card_holds_the_measured_figures() -> None:
+    """What `vtwin train quantize` measured when it wrote the committed INT8 model: on the full
+    held-out renders, mAP@0.5 within 0.01 of the float model, and faster on one thread."""
+    card = json.loads(int8_model().with_suffix(".json").read_text())
+    assert card["from"] == default_model().name and card["format"] in ("qdq", "qoperator")
+    assert card["map50"]["float"] - card["map50"][card["format"]] <= 0.01
+    assert card["speedup_vs_float"][card["format"]] > 1.0
+    assert int8_model().stat().st_size < default_model().stat().st_size / 2
+    meta = Detector(int8_model()).session.get_modelmeta().custom_metadata_map
+    assert meta["quantization"].startswith("int8 static")
+
+
+@pytest.mark.slow
+def test_train_quantize_writes_an_int8_model_that_keeps_its_accuracy(tmp_path: Path) -> None:
+    out = tmp_path / "int8.onnx"
+    res = vtwin("train", "quantize", "--quick", "--out", str(out), "--images", "16", timeout=900)
+    assert res.returncode == 0, res.stderr
+    card = json.loads(res.stdout)
+    assert out.is_file() and json.loads(out.with_suffix(".json").read_text()) == card
+    assert set(card["ms_per_frame_1thread"]) == {"float", "qdq", "qoperator"}
+    assert card["map50"]["float"] - card["map50"][card["format"]] <= 0.01
+    det = Detector(out)
+    assert det.class_names == ("car", "van", "bus")  # metadata kept

@@ -8,8 +8,6 @@ the veth's host address too: that link exists only between this test's two names
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -31,30 +29,13 @@ def _ip(*args: str) -> None:
 @pytest.fixture
 def namespace() -> Iterator[tuple[str, str, str]]:
     """``(netns, host veth, host address)``; removed afterwards."""
-    if shutil.which("ip") is None:
-        pytest.skip("network namespaces: the 'ip' command (iproute2) is not installed")
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces: creating one needs root")
-    tag = f"{os.getpid() % 10000}"
-    ns, host_if, ns_if = f"vtwin-{tag}", f"vth{tag}", f"vtc{tag}"
-    octet = 1 + os.getpid() % 250
-    host_ip, ns_ip = f"10.231.{octet}.1", f"10.231.{octet}.2"
+    from vtwin.benchmarks.netns import NamespaceUnavailable, veth_namespace
+
     try:
-        _ip("netns", "add", ns)
-    except subprocess.CalledProcessError as e:
-        pytest.skip(f"network namespaces not available here: {e.stderr.strip()}")
-    try:
-        _ip("link", "add", host_if, "type", "veth", "peer", "name", ns_if)
-        _ip("link", "set", ns_if, "netns", ns)
-        _ip("addr", "add", f"{host_ip}/30", "dev", host_if)
-        _ip("link", "set", host_if, "up")
-        _ip("netns", "exec", ns, "ip", "addr", "add", f"{ns_ip}/30", "dev", ns_if)
-        _ip("netns", "exec", ns, "ip", "link", "set", ns_if, "up")
-        _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
-        yield ns, host_if, host_ip
-    finally:
-        subprocess.run(["ip", "link", "del", host_if], capture_output=True)
-        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        with veth_namespace("vtwin", 231) as (ns, host_if, host_ip, _):
+            yield ns, host_if, host_ip
+    except NamespaceUnavailable as e:
+        pytest.skip(str(e))
 
 
 def test_a_detector_in_another_network_namespace_survives_a_cut_link(

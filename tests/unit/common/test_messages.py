@@ -155,6 +155,17 @@ def test_hypotheses_of_one_tracks_message_share_their_point_count() -> None:
         decode_tracks(msgpack.packb(d))
 
 
+def test_a_tracks_message_with_futures_over_no_time_is_rejected() -> None:
+    """Futures of two or more points spread over horizon_s 0 have no time step (the collision
+    stage divided by it); found by the decoder fuzz test."""
+    d = TRK.to_wire()
+    assert len(d["tracks"][0]["hyps"][0]["future"]) >= 2
+    d["horizon_s"] = 0.0
+    with pytest.raises(MessageError) as err:
+        decode_tracks(msgpack.packb(d))
+    assert err.value.field == "horizon_s" and "> 0" in str(err.value)
+
+
 json_like = st.recursive(
     st.none()
     | st.booleans()
