@@ -8,6 +8,7 @@ are metres in the site frame; boxes are pixels.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -350,10 +351,24 @@ def _list(v: Any, name: str, max_len: int, exact: int | None = None) -> list[Any
     return list(v)
 
 
+_NUMBER_TYPES = frozenset({int, float})
+
+
 def _matrix(v: Any, name: str, cols: int, max_rows: int) -> FloatArray:
     rows = _list(v, name, max_rows)
     if not rows:
         return np.zeros((0, cols))
+    # Fast path (a tracks message holds thousands of numbers): rows that are all lists of
+    # ``cols`` plain ints and floats (never bools) are checked in C; anything else is looked at
+    # element by element below, for the error that names it.
+    if (
+        set(map(type, rows)) == {list}
+        and set(map(len, rows)) == {cols}
+        and set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBER_TYPES
+    ):
+        arr = np.asarray(rows, dtype=np.float64)
+        if np.isfinite(arr).all():
+            return arr
     for k, row in enumerate(rows):
         r = _list(row, f"{name}[{k}]", cols, exact=cols)
         for j, x in enumerate(r):

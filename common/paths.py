@@ -129,6 +129,9 @@ class PathMap:
         self._tree = cKDTree(np.vstack(pts)) if pts else None
         self._point_path = np.repeat(np.arange(len(pts)), [len(q) for q in pts])
         self._point_index = np.concatenate([np.arange(len(q)) for q in pts]) if pts else None
+        self._points_per_path = np.array([len(q) for q in pts], dtype=np.int64)
+        self._offset = np.cumsum(self._points_per_path) - self._points_per_path
+        self._arc_all = np.concatenate([q.arc for q in self.paths]) if pts else np.zeros(0)
         self.bounds = (
             np.vstack(pts).min(axis=0) if pts else np.zeros(2),
             np.vstack(pts).max(axis=0) if pts else np.zeros(2),
@@ -141,20 +144,6 @@ class PathMap:
     def ids(self) -> list[str]:
         """Path ids, in map order."""
         return [p.id for p in self.paths]
-
-    def _arc_between_points(self, k: int, i: IntArray, c: FloatArray) -> FloatArray:
-        """Arc length of ``c`` projected on path ``k`` next to its nearest point ``i``: the
-        point's own arc length moved along the local direction, up to the neighbouring points
-        (the nearest point's alone steps by the path's spacing, which quantised speeds and
-        accelerations)."""
-        path = self.paths[k]
-        n = len(path.points)
-        lo, hi = np.maximum(i - 1, 0), np.minimum(i + 1, n - 1)
-        tan = path.points[hi] - path.points[lo]
-        tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
-        along = np.einsum("ij,ij->i", c - path.points[i], tan)
-        along = np.clip(along, path.arc[lo] - path.arc[i], path.arc[hi] - path.arc[i])
-        return np.asarray(path.arc[i] + along, dtype=np.float64)
 
     def associate(self, centroids: ArrayLike, d_path: float) -> Association:
         """Alg. 2 for a batch: every path whose nearest point is within ``d_path`` of a centroid.
@@ -188,11 +177,27 @@ class PathMap:
         first = np.ones(len(det), dtype=bool)
         first[1:] = (det[1:] != det[:-1]) | (path[1:] != path[:-1])
         det, path, index, dist = det[first], path[first], index[first], dist[first]
-        arc = np.empty(len(det))
-        for k in np.unique(path):
-            sel = path == k
-            arc[sel] = self._arc_between_points(int(k), index[sel], c[det[sel]])
-        return Association(det=det, path=path, index=index, dist=dist, arc=arc)
+        return Association(
+            det=det, path=path, index=index, dist=dist, arc=self._arcs(path, index, c[det])
+        )
+
+    def _arcs(self, path: IntArray, i: IntArray, c: FloatArray) -> FloatArray:
+        """Arc length of each ``c`` projected on its path ``path`` next to that path's nearest
+        point ``i``: the point's own arc length moved along the local direction, up to the
+        neighbouring points (the nearest point's alone steps by the path's spacing, which
+        quantised speeds and accelerations). Rows of any paths at once."""
+        assert self._tree is not None
+        n = self._points_per_path[path]
+        base = self._offset[path]
+        g, lo, hi = base + i, base + np.maximum(i - 1, 0), base + np.minimum(i + 1, n - 1)
+        pts = self._tree.data
+        tan = pts[hi] - pts[lo]
+        tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
+        along = np.einsum("ij,ij->i", c - pts[g], tan)
+        along = np.clip(
+            along, self._arc_all[lo] - self._arc_all[g], self._arc_all[hi] - self._arc_all[g]
+        )
+        return np.asarray(self._arc_all[g] + along, dtype=np.float64)
 
     # ---- persistence -------------------------------------------------------------------------
 

@@ -148,7 +148,9 @@ class CameraConfig:
     intrinsics: Intrinsics | None = _f(None, "pinhole intrinsics")
     pose: CameraPose | None = _f(None, "camera pose")
     model: str = _f(
-        "", "ONNX detect model for this camera, relative to the site file (default: --model)"
+        "",
+        "ONNX detect model for this camera, relative to the site file, or vtwin / vtwin-int8 "
+        "(default: --model)",
     )
 
     def model_file(self, base_dir: Path) -> Path | None:
