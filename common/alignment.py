@@ -65,6 +65,7 @@ class FrameAligner(Generic[P]):
         self.emitted_upto: int | None = None
         self.late = 0
         self.replaced = 0
+        self.stale = 0
         self.timed_out = 0
         self.complete = 0
 
@@ -76,7 +77,8 @@ class FrameAligner(Generic[P]):
         self._live = set(cameras)
 
     def add(self, cam: str, t: float, payload: P, now: float) -> bool:
-        """Add a frame; False (and counted late) if its slot was already emitted."""
+        """Add a frame; False if its slot was already emitted (counted ``late``) or the slot
+        holds this camera's frame of that time or a newer one (counted ``stale``)."""
         k = self.slot_of(t)
         if self.emitted_upto is not None and k <= self.emitted_upto:
             self.late += 1
@@ -84,7 +86,13 @@ class FrameAligner(Generic[P]):
         slot = self._slots.get(k)
         if slot is None:
             slot = self._slots[k] = _Slot(now)
-        if cam in slot.frames:
+        held = slot.frames.get(cam)
+        if held is not None:
+            if t <= held[0]:
+                # The same frame again (a flaky link, a replay) or an older one overtaken on
+                # the way: the slot keeps the newer frame it has.
+                self.stale += 1
+                return False
             self.replaced += 1  # a camera faster than the tick rate: keep its newest frame
         slot.frames[cam] = (t, payload)
         self._newest[cam] = max(self._newest.get(cam, k), k)

@@ -104,6 +104,12 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     trackers: set[str] = set()  # tracker instances holding a token
     last_seq = -1
     restarts = 0
+    # Time only moves forward: a tracks message not newer than the last one taken (sent twice
+    # by a flaky link, replayed, overtaken on the way) is dropped and counted, so no risk is
+    # counted twice and no pair goes back in time. A tracker that (re)declares its token
+    # starts afresh: its clock is the one that counts from then on.
+    last_t: list[float | None] = [None]
+    stale = 0
 
     def on_tracks(sample: zenoh.Sample) -> None:
         inbox.put(sample.payload.to_bytes())
@@ -116,6 +122,8 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     def on_tracker_alive(sample: zenoh.Sample) -> None:
         inst = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.PUT:
+            if inst not in trackers:
+                last_t[0] = None
             trackers.add(inst)
         else:
             trackers.discard(inst)
@@ -151,6 +159,10 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     rejected[e.field.split("[")[0].split(".")[0] or "payload"] += 1
                     log.warning("rejected a tracks message: %s", e)
                     continue
+                if last_t[0] is not None and msg.t <= last_t[0]:
+                    stale += 1
+                    continue
+                last_t[0] = msg.t
                 t0 = time.perf_counter()
                 try:
                     out, _ = stage.step(msg)
@@ -195,6 +207,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                             counts={
                                 "ticks": ticks,
                                 "tracker_restarts": restarts,
+                                "stale": stale,
                                 "published": published,
                                 "alarms": alarms,
                                 "dropped": inbox.dropped,

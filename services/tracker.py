@@ -190,6 +190,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "dropped": inbox.dropped,
                                 "queued": len(inbox),
                                 "late": aligner.late,
+                                "stale": aligner.stale,
                                 "timed_out": aligner.timed_out,
                                 "ticks": published,
                                 **tick_times.counts(),

@@ -34,6 +34,22 @@ def test_a_slow_camera_is_waited_for_at_most_max_wait() -> None:
     assert a.late == 1
 
 
+def test_a_frame_sent_twice_or_overtaken_keeps_the_newer_frame_of_its_slot() -> None:
+    """A flaky link delivers a camera's frame twice, or an older frame after a newer one of
+    the same slot: the slot keeps the newer one, the others are counted ``stale``."""
+    a = _aligner()
+    assert a.add("c1", 10.02, "new", now=0.0)
+    assert not a.add("c1", 10.02, "again", now=0.01)  # the same frame again
+    assert not a.add("c1", 10.01, "old", now=0.01)  # an older one, overtaken on the way
+    assert a.add("c1", 10.03, "newer", now=0.01)  # a faster camera: its newest is kept
+    a.add("c2", 10.0, "b", now=0.02)
+    (tick,) = a.ready(now=0.02)
+    assert tick.frames["c1"] == (10.03, "newer")
+    assert (a.stale, a.replaced, a.late) == (2, 1, 0)
+    assert not a.add("c1", 10.03, "newer", now=0.03)  # once emitted: late
+    assert a.late == 1
+
+
 def test_a_camera_that_sent_a_later_frame_counts_as_done_with_the_earlier_slot() -> None:
     a = _aligner()
     a.add("c1", 10.0, "a", now=0.0)
@@ -75,4 +91,4 @@ def test_ticks_come_in_time_order_and_no_frame_is_lost_or_used_twice(
     assert slots == sorted(slots) and len(set(slots)) == len(slots)
     used = sum(len(t.frames) for t in emitted)
     assert used + a.replaced == accepted
-    assert accepted + a.late == len(frames)
+    assert accepted + a.late + a.stale == len(frames)
