@@ -109,6 +109,7 @@ class LivePipeline:
     info: dict[str, Any]
     cameras: int
     start_at: float  # epoch of the replay's frame 0
+    db: Path  # the logger's file
 
     def cpu_meter(self) -> CpuMeter:
         """A meter over every process of the pipeline, by name (``detector-cam1``, ...)."""
@@ -153,6 +154,6 @@ def live_pipeline(
             wait_for_services(session, Keys(site.site), ("tracker", "collision", "logger"))
             start_at = time.time() + lead_s
             start_detectors(group, opts, pairs, start_at)
-            yield LivePipeline(group, store, site, info, len(pairs), start_at)
+            yield LivePipeline(group, store, site, info, len(pairs), start_at, db)
     finally:
         group.stop_all()

@@ -1,11 +1,14 @@
 """``vtwin bench soak``: the whole distributed pipeline (router, four detectors on looping twin
 videos at 20 fps in real time, tracker, collision service, logger) for ``--duration`` seconds
 (default 300). Prints per process the resident memory (VmRSS) after a warm-up and at the end,
-its growth, and the services' queue and drop counters; the target is < 10% growth."""
+its growth, its CPU over the measured time, every queue's high-water mark, frames dropped and
+late, and collision messages published against stored (the logger's file); the target is < 5%
+growth and nothing lost. `vtwin bench soak --duration 3600` is the hour-long run."""
 
 from __future__ import annotations
 
 import argparse
+import sqlite3
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +33,7 @@ def rss_kib(pid: int) -> int:
 LISTEN = "tcp/127.0.0.1:7461"  # its own router, away from a running `vtwin up`
 DURATION_S = 300.0
 WARMUP_S = 20.0
+TARGET_GROWTH = 0.05  # resident memory after warm-up, per process
 
 
 def measure(
@@ -44,6 +48,8 @@ def measure(
         group = live.group
         time.sleep(2.0 + warmup_s)
         start = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+        meter = live.cpu_meter()
+        meter.begin()
         t0 = time.time()
         with tqdm(
             total=int(duration_s), unit="s", desc="soak", disable=bar_disabled(progress)
@@ -53,10 +59,17 @@ def measure(
                 bar.n = int(time.time() - t0)
                 bar.refresh()
         end = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+        cpu = meter.end()
+        group.stop(("detector",))
+        time.sleep(3.0)  # the last ticks through, then the final status counts
         statuses = live.store.statuses()
         alive = sorted(c.name for c in group.running())
+        db = live.db
     info = live.info
     growth = {n: round((end[n] - start[n]) / start[n], 4) for n in start if n in end}
+    with sqlite3.connect(db) as con:
+        stored = con.execute("SELECT COUNT(*) FROM collision").fetchone()[0]
+    dets = [s for s in statuses if s.service == "detector"]
     counts = {f"{s.service}/{s.instance}": s.counts for s in statuses}
     trk = next((s for s in statuses if s.service == "tracker"), None)
     col = next((s for s in statuses if s.service == "collision"), None)
@@ -69,8 +82,20 @@ def measure(
         "rss_kib_end": end,
         "rss_growth": growth,
         "max_rss_growth": max(growth.values()) if growth else None,
-        "target_growth": 0.10,
-        "meets_target": bool(growth) and max(growth.values()) < 0.10,
+        "target_growth": TARGET_GROWTH,
+        "cpu_cores": {n: round(v / cpu["window_s"], 3) for n, v in cpu["cpu_s"].items()},
+        "cpu_share": cpu["cpu_share"],
+        "queue_high": {
+            f"{s.service}/{s.instance}": s.counts.get("queue_high", 0) for s in statuses
+        },
+        "frames_dropped": sum(s.counts.get("dropped", 0) for s in dets),
+        "frames_late": trk.counts.get("late", 0) if trk else None,
+        "collision_published": col.counts.get("published", 0) if col else 0,
+        "collision_stored": stored,
+        "meets_target": bool(growth)
+        and max(growth.values()) < TARGET_GROWTH
+        and col is not None
+        and col.counts.get("published", 0) == stored,
         "queued_at_end": {f"{s.service}/{s.instance}": s.counts.get("queued", 0) for s in statuses},
         "tracker": {k: trk.counts.get(k, 0) for k in ("received", "dropped", "late", "ticks")}
         if trk

@@ -384,7 +384,8 @@ def instance_id() -> str:
 class BoundedQueue(Generic[T]):
     """A thread-safe FIFO of at most ``capacity`` items that drops the *oldest* when full.
 
-    ``put`` never blocks (it runs on Zenoh's callback threads); ``dropped`` counts what fell out.
+    ``put`` never blocks (it runs on Zenoh's callback threads); ``dropped`` counts what fell out,
+    ``high_water`` is the most it ever held.
     """
 
     def __init__(self, capacity: int) -> None:
@@ -395,6 +396,7 @@ class BoundedQueue(Generic[T]):
         self._cond = threading.Condition()
         self.put_count = 0
         self.dropped = 0
+        self.high_water = 0
 
     def put(self, item: T) -> None:
         with self._cond:
@@ -403,6 +405,7 @@ class BoundedQueue(Generic[T]):
                 self.dropped += 1
             self._items.append(item)
             self.put_count += 1
+            self.high_water = max(self.high_water, len(self._items))
             self._cond.notify()
 
     def get(self, timeout: float | None = None) -> T | None:

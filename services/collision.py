@@ -212,6 +212,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                                 "alarms": alarms,
                                 "dropped": inbox.dropped,
                                 "queued": len(inbox),
+                                "queue_high": inbox.high_water,
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                                 "latency_ms_p50": max(0, int(np.percentile(lat, 50))),

@@ -410,6 +410,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                     "frames": frames.put_count,
                     "dropped": frames.dropped,
                     "queued": len(frames),
+                    "queue_high": frames.high_water,
                     "published": published,
                     "infer_us": int(infer_ms * 1000),
                 },

@@ -332,6 +332,7 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
                                 "stored": stored[0],
                                 "dropped": inbox.dropped,
                                 "queued": len(inbox),
+                                "queue_high": inbox.high_water,
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                             },

@@ -189,6 +189,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "received": inbox.put_count,
                                 "dropped": inbox.dropped,
                                 "queued": len(inbox),
+                                "queue_high": inbox.high_water,
                                 "late": aligner.late,
                                 "stale": aligner.stale,
                                 "timed_out": aligner.timed_out,

@@ -1,0 +1,26 @@
+"""`vtwin bench soak`, the short version CI keeps (the hour-long run is for the notes): the whole
+pipeline on looping videos, what it reports, and that every collision message published is
+stored once the detectors stop."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.helpers import vtwin
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def test_bench_soak_short_reports_memory_cpu_queues_and_nothing_lost() -> None:
+    res = vtwin("bench", "soak", "--duration", "8", "--warmup", "3", "--json", timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout)
+    assert set(out["processes_alive_at_end"]) == {"router", "logger", "collision", "tracker"}
+    names = set(out["rss_kib_start"])
+    assert {"tracker", "collision", "logger", "detector-cam1"} <= names
+    assert set(out["cpu_cores"]) == names and 0 < out["cpu_share"] <= 1
+    assert all(v >= 1 for k, v in out["queue_high"].items() if k.startswith("tracker/"))
+    assert out["collision_published"] > 0
+    assert out["collision_published"] == out["collision_stored"], out
