@@ -131,8 +131,16 @@ def docker_engine() -> Iterator[Engine]:
             daemon.kill()
             daemon.wait()
         log.close()
-        subprocess.run(["umount", "-R", str(root)], capture_output=True)  # left-over mounts
-        shutil.rmtree(root, ignore_errors=True)
+        _unmount_under(root)  # the daemon leaves its netns mount behind
+        shutil.rmtree(root)
+
+
+def _unmount_under(root: Path) -> None:
+    """Unmount whatever is still mounted below ``root``, deepest first."""
+    prefix = f"{root}/"
+    mounts = [line.split()[1] for line in Path("/proc/mounts").read_text().splitlines()]
+    for m in sorted((m for m in mounts if m.startswith(prefix)), key=len, reverse=True):
+        subprocess.run(["umount", "-l", m], capture_output=True)
 
 
 def _debian_mirror() -> str:

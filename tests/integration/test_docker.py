@@ -115,3 +115,7 @@ def test_compose_up_on_a_real_engine_stores_every_collision_message_across_a_log
         left = engine.docker("ps", "-aq", "--filter", f"label=com.docker.compose.project={project}")
         engine_cm.__exit__(None, None, None)
     assert not left.strip(), "containers left after compose down"
+    # The daemon the test started is gone with its folders (no mount left behind either).
+    if "DOCKER_HOST" in engine.env:
+        root = Path(engine.env["DOCKER_HOST"].removeprefix("unix://")).parent
+        assert not root.exists(), f"{root} left behind"
