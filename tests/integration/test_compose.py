@@ -176,19 +176,29 @@ def test_compose_services_run_as_local_processes_and_collisions_reach_the_logger
             # The detectors loop their files in step with the clock (as in compose): wait for
             # the collision's risk to come and to clear (2 s without a message), then stop them
             # as `compose down` does.
+            # Detectors join the clip wherever it is: wait for the collision itself (a risk
+            # from p 0.5), which comes round every loop.
             deadline = time.time() + 90
-            while rec.counts()[1] == 0 and time.time() < deadline:
+            while time.time() < deadline and not any(
+                m.p >= 0.5 for _, m in rec.collisions_since(0)
+            ):
                 time.sleep(0.2)
-            quiet = (rec.counts()[1], time.time())
-            while time.time() < deadline and time.time() - quiet[1] < 2.0:
-                if rec.counts()[1] != quiet[0]:
-                    quiet = (rec.counts()[1], time.time())
-                time.sleep(0.1)
+
+            def until_quiet(limit_s: float) -> None:  # 2 s without a collision message
+                end = time.time() + limit_s
+                quiet = (rec.counts()[1], time.time())
+                while time.time() < end and time.time() - quiet[1] < 2.0:
+                    if rec.counts()[1] != quiet[0]:
+                        quiet = (rec.counts()[1], time.time())
+                    time.sleep(0.1)
+
+            until_quiet(deadline - time.time())
             for p in procs[-4:]:
                 p.send_signal(signal.SIGTERM)
             for p in procs[-4:]:
                 p.wait(timeout=15)
-            time.sleep(1.5)
+            until_quiet(20.0)  # what was under way when they stopped has gone through
+            time.sleep(1.0)  # the logger's batch writer
             _, cols = rec.take()
         assert [p.returncode for p in procs[-4:]] == [0, 0, 0, 0]
         claimed = sorted(

@@ -46,7 +46,9 @@ def test_duplicated_reordered_and_replayed_messages_are_dropped_and_counted(
         group.start("router", ["router", "--listen", endpoint])
         assert wait_for_endpoint(endpoint, 15)
         group.start("collision", ["collision", "--site", site])
-        group.start("tracker", ["tracker", "--site", site])
+        # A long wait for slow cameras: on a loaded machine a slot must not time out between
+        # its frames (they come over one link, in the order sent).
+        group.start("tracker", ["tracker", "--site", site, "--max-wait-ms", "3000"])
         with Recorder("twin", endpoint) as rec:
             rec.wait_for_services(("tracker", "collision"))
             s = rec.session
@@ -61,13 +63,20 @@ def test_duplicated_reordered_and_replayed_messages_are_dropped_and_counted(
             def det(cam: str, t: float, seq: int) -> bytes:
                 return encode(DetectionsMessage(cam, seq, t, (1280, 720), box))
 
-            t0 = time.time() + 0.5
+            # The tracker waits for every camera it knows to be alive before it makes a tick.
+            _until(
+                "the tracker sees the four cameras alive",
+                lambda: (
+                    (st := _status(rec, "tracker", 0.0)) is not None
+                    and all(st.cams.get(c) == "waiting" for c in cams)
+                ),
+            )
+            t0 = (round(time.time() / 0.05) + 10) * 0.05  # a slot's centre, 0.5 s ahead
             # Slot of t0 (50 ms slots): cam1's frame, the same frame again, then an older frame
             # of the same slot overtaken on the way; then the other cameras complete the slot.
             pubs["cam1"].put(det("cam1", t0, 10))
             pubs["cam1"].put(det("cam1", t0, 10))
             pubs["cam1"].put(det("cam1", t0 - 0.01, 9))
-            time.sleep(0.1)
             for c in cams[1:]:
                 pubs[c].put(det(c, t0, 10))
             _until("the tick of the first slot", lambda: len(rec.tracks) >= 1)
@@ -94,7 +103,15 @@ def test_duplicated_reordered_and_replayed_messages_are_dropped_and_counted(
             def tracks(seq: int, t: float) -> bytes:
                 return encode(TracksMessage(seq, t, 3.0, ()))
 
-            before = _status(rec, "collision", 0.0).counts
+            # First the collision service takes the tracker's four ticks.
+            _until(
+                "the collision service's first ticks",
+                lambda: (
+                    (st := _status(rec, "collision", sent_at)) is not None
+                    and st.counts["ticks"] >= 4
+                ),
+            )
+            before = _status(rec, "collision", sent_at).counts
             for seq, t in (
                 (1000, base),
                 (1000, base),
