@@ -164,16 +164,74 @@ def predict_reference(
     return out
 
 
+def _first_meeting(
+    r1: FloatArray, r2: FloatArray, horizon_s: float, d: float, dt: float
+) -> tuple[float, float, FloatArray, FloatArray] | None:
+    """Alg. 5's inner loops for one path combination, as written: a K-D tree of ``r2``, the
+    points of ``r1`` in order, the first neighbour within ``d`` whose time is within ``dt``."""
+    m1, m2 = len(r1), len(r2)
+    if m1 < 2 or m2 < 2:
+        return None
+    g1 = [((k / (m1 - 1)) * horizon_s, r1[k]) for k in range(m1)]
+    g2 = [((k / (m2 - 1)) * horizon_s, r2[k]) for k in range(m2)]
+    k2 = KDTree(r2)
+    for t1, x1 in g1:
+        for ell in k2.query_ball_point(x1, d):
+            t2, x2 = g2[ell]
+            if abs(t1 - t2) <= dt:
+                return t1, t2, x1, x2
+    return None
+
+
+def _combination_hits(
+    h1: Sequence[FloatArray], h2: Sequence[FloatArray], horizon_s: float, d: float, dt: float
+) -> NDArray[np.bool_]:
+    """``(len(h1), len(h2))``: whether each path combination meets as :func:`_first_meeting`
+    decides it, for all combinations of two vehicles in one array operation."""
+    out = np.zeros((len(h1), len(h2)), dtype=bool)
+    i1 = [i for i, r in enumerate(h1) if len(r) >= 2]
+    i2 = [j for j, r in enumerate(h2) if len(r) >= 2]
+    if not i1 or not i2:
+        return out
+
+    def stack(
+        h: Sequence[FloatArray], idx: list[int]
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+        pts = np.concatenate([h[i] for i in idx])
+        t = np.concatenate([(np.arange(len(h[i])) / (len(h[i]) - 1)) * horizon_s for i in idx])
+        starts = np.cumsum([0] + [len(h[i]) for i in idx[:-1]])
+        return pts, t, starts
+
+    a, ta, sa = stack(h1, i1)
+    b, tb, sb = stack(h2, i2)
+    if np.any(np.maximum(a.min(0), b.min(0)) - np.minimum(a.max(0), b.max(0)) > d):
+        return out  # the two vehicles' futures are more than d apart along some axis
+    dx = a[:, None, 0] - b[None, :, 0]
+    dy = a[:, None, 1] - b[None, :, 1]
+    hit = (dx * dx + dy * dy <= d * d) & (np.abs(ta[:, None] - tb[None, :]) <= dt)
+    hit = np.logical_or.reduceat(np.logical_or.reduceat(hit, sa, axis=0), sb, axis=1)
+    out[np.ix_(i1, i2)] = hit
+    return out
+
+
 def collision_reference(
-    futures: Mapping[int, Mapping[str, ArrayLike]], d: float, dt: float, horizon_s: float
+    futures: Mapping[int, Mapping[str, ArrayLike]],
+    d: float,
+    dt: float,
+    horizon_s: float,
+    literal: bool = True,
 ) -> list[CollisionRisk]:
-    """Alg. 5 exactly as written: uniform ``N_col / N_comb`` over path combinations.
+    """Alg. 5: uniform ``N_col / N_comb`` over path combinations.
 
     Args:
         futures: ``{vehicle: {path: (M, 2) predicted points}}``.
         d: spatial threshold, metres.
         dt: temporal tolerance, seconds.
         horizon_s: the horizon ``T`` the ``M`` points are spread over.
+        literal: ``True``: as written, a K-D tree per second trajectory inside the pair loop
+            (the baseline the benchmarks compare with). ``False``: the same summary (tested
+            equal, meeting point included), with each vehicle pair's combinations decided in
+            one array operation and the loops run only for the first that meets.
 
     Returns:
         The collision summary ``S`` as :class:`CollisionRisk`, ids sorted.
@@ -190,31 +248,23 @@ def collision_reference(
         n_comb = len(p1s) * len(p2s)
         n_col = 0
         ex: tuple[str, str, float, FloatArray] | None = None
-        for p1 in p1s:
-            r1 = y[v1][p1]
-            m1 = len(r1)
-            if m1 < 2:
+        if literal:
+            candidates = [(p1, p2) for p1 in p1s for p2 in p2s]
+        else:
+            hits = _combination_hits([y[v1][p] for p in p1s], [y[v2][p] for p in p2s],
+                                     horizon_s, d, dt)  # fmt: skip
+            candidates = [(p1s[i], p2s[j]) for i, j in zip(*np.nonzero(hits), strict=True)]
+        for p1, p2 in candidates:
+            if not literal and ex is not None:
+                n_col += 1  # decided by the array operation; only the first needs the loops
                 continue
-            g1 = [((k / (m1 - 1)) * horizon_s, r1[k]) for k in range(m1)]
-            for p2 in p2s:
-                r2 = y[v2][p2]
-                m2 = len(r2)
-                if m2 < 2:
-                    continue
-                g2 = [((k / (m2 - 1)) * horizon_s, r2[k]) for k in range(m2)]
-                k2 = KDTree(r2)
-                c = 0
-                for t1, x1 in g1:
-                    for ell in k2.query_ball_point(x1, d):
-                        t2, x2 = g2[ell]
-                        if abs(t1 - t2) <= dt:
-                            c = 1
-                            if ex is None:
-                                ex = (p1, p2, (t1 + t2) / 2, (x1 + x2) / 2)
-                            break
-                    if c == 1:
-                        break
-                n_col += c
+            meet = _first_meeting(y[v1][p1], y[v2][p2], horizon_s, d, dt)
+            if meet is None:
+                continue
+            n_col += 1
+            if ex is None:
+                t1, t2, x1, x2 = meet
+                ex = (p1, p2, (t1 + t2) / 2, (x1 + x2) / 2)
         if n_col > 0 and ex is not None:
             summary.append(
                 CollisionRisk(
@@ -238,6 +288,8 @@ class ReferencePipeline:
     ID leaves the active set, so a recycled ID starts clean (kinder than literal, which would
     splice two vehicles' histories). Future point ``n`` lies ``n * K`` frames ahead, so the
     horizon ``T`` over which Alg. 5 spreads the ``N`` points is ``(N - 1) * K / fps``.
+    Alg. 5 runs with ``literal=False`` unless asked: the same summary, without its K-D tree per
+    path combination (that took about a second per frame of our town's traffic).
     """
 
     def __init__(
@@ -251,8 +303,10 @@ class ReferencePipeline:
         d: float,
         dt: float,
         fps: float,
+        literal: bool = False,
     ) -> None:
         self.tracker = ReferenceTracker(d_trk)
+        self.literal = literal
         self.paths = {p: np.asarray(r, dtype=np.float64) for p, r in paths.items()}
         self.trees = build_reference_trees(self.paths)
         self.d_path, self.l_samples, self.k_stride = d_path, l_samples, k_stride
@@ -274,4 +328,6 @@ class ReferencePipeline:
             futures[v] = predict_reference(
                 h, self.paths, self.l_samples, self.k_stride, self.n_future
             )
-        return active, collision_reference(futures, self.d, self.dt, self.horizon_s)
+        return active, collision_reference(
+            futures, self.d, self.dt, self.horizon_s, literal=self.literal
+        )

@@ -49,7 +49,8 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Pat
         cap = cv2.VideoCapture(sc["video"])
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 240
         cap.release()
-        assert sc["ticks"] >= 230
+        # A tick is missing only where every camera dropped that frame.
+        assert sc["ticks"] >= sc["frames"] - 2 - sc["dropped_frames"], sc
         assert sc["stored_in_logger"] == sc["collision_messages"]
     assert str(tmp_path) in res.stdout
     ev = vtwin("eval", str(tmp_path / "suite"), "--from", "video", "--json")

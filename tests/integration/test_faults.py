@@ -103,11 +103,18 @@ def test_logger_killed_mid_scenario_and_restarted_stores_every_message_once(
     """kill -9 the logger while collision messages flow, restart it on the same file: the
     collision service's AdvancedPublisher cache and the logger's history query fill the gap."""
     db = tmp_path / "log.sqlite"
-    with running_scenario(bus_suite, tmp_path, wait_for=5) as run:
+    with running_scenario(bus_suite, tmp_path, wait_for=5, replay_speed=0.5) as run:
         group, rec = run.group, run.rec
         _kill(group, "logger")
         killed_at = len(rec.collisions)
+        # Down until messages were published without it (not a fixed time: a slow machine
+        # may publish nothing in a second or two), and at least 1.5 s.
         time.sleep(1.5)
+        _until(
+            "collision messages while the logger is down",
+            lambda: len(rec.collisions) > killed_at + 2,
+            20,
+        )  # noqa: E501
         missed_while_down = len(rec.collisions) - killed_at
         restarted = time.time()
         group.start("logger-2", ["logger", "--db", str(db), "--site", str(run.opts.site)], "logger")

@@ -245,3 +245,20 @@ def test_ttc_baseline_warns_a_crossing_pair_and_not_a_far_one() -> None:
     assert risk.ids == (2, 4) and risk.p == 1.0
     assert 0.8 < risk.in_s < 1.0  # they meet at the origin after 1 s, 1.5 m before that
     assert ttc_risks(ids, xy, vel, radius=1.5, horizon_s=0.5) == []
+
+
+@settings(max_examples=150, deadline=None)
+@given(scenes(), st.data())
+def test_the_array_form_of_alg5_gives_the_literal_summary(
+    scene: tuple[dict, float, float], data: st.DataObject
+) -> None:
+    """``literal=False`` decides combinations in one array operation: the same summary as the
+    loops as written, the meeting point and its paths included, with futures of any length."""
+    futures, d, dt = scene
+    horizon = float(TIMES[::3][-1])
+    for hyps in futures.values():
+        for p in list(hyps):
+            hyps[p] = hyps[p][: data.draw(st.integers(0, len(hyps[p])))]
+    assert collision_reference(futures, d, dt, horizon, literal=False) == collision_reference(
+        futures, d, dt, horizon
+    )
