@@ -206,7 +206,14 @@ class FusionStage:
         self._index = {v.id: k for k, v in enumerate(self.views)}
         prediction = thr.prediction()
         if previous:
-            prediction = replace(prediction, turn_lateral=None, weight_floor=0.0)
+            prediction = replace(
+                prediction,
+                turn_lateral=None,
+                weight_floor=0.0,
+                evidence_s=None,
+                turn_prior=False,
+                continue_paths=False,
+            )
         self.pipeline = SitePipeline(
             path_map, thr.tracker(), prediction, thr.collision(), peer=peer
         )

@@ -55,8 +55,9 @@ class PredictionConfig:
             coasts on its last velocity, and a stale track left behind when another track took
             over its detections "collided" with that one (measured on the twin).
         weight_sigma: hypotheses are weighted by how closely the vehicle followed each path
-            over the retained history, ``exp(-mean(d^2) / (2 sigma^2))`` with ``d`` the
-            association distance (m), normalised per vehicle; None weighs them all alike (the
+            over the retained history (``evidence_s``: its whole life),
+            ``exp(-mean(d^2) / (2 sigma^2))`` with ``d`` the association distance (m),
+            normalised per vehicle; None weighs them all alike (the
             paper). Where paths share geometry (an approach before the split) the weights are
             equal, so both agree there.
         min_age: ticks a track must have been recorded before it is predicted (default: the
@@ -81,6 +82,31 @@ class PredictionConfig:
             (a car at 16 m/s ten metres before a junction is not turning left).
         weight_floor: no hypothesis weighs less than this share of its best one before
             normalising (a rare manoeuvre keeps some weight).
+        evidence_s: the route posterior's memory. Not None: each hypothesis's lateral-offset
+            log-likelihood ``-d^2 / (2 sigma^2)`` (``d`` capped at ``d_path``, the cap where the
+            track is off the path) is summed over the track's whole life, every tick counting
+            ``dt / evidence_s`` (neighbouring ticks are not independent looks). What the paths
+            share cancels when normalising; where they part, every tick since counts. A path
+            the track joins later starts level with its best one; the term multiplies the
+            windowed one above. None (the default): the windowed term alone. Measured on the
+            tuning suite (docs/risk.md), the whole-life term changed nothing with
+            ``evidence_tol`` 0.5 and lost detections without it: a built path's steady
+            lateral error, summed over seconds, picked between paths of one lane.
+        evidence_tol: offsets up to this many metres are no evidence against a path (a built
+            path's own lateral error: summed over seconds, a steady 0.3 m between two paths
+            of one lane would otherwise decide between them).
+        turn_prior: weight each hypothesis by how often its path is taken (the path map's
+            ``turn_counts``, plus the tracks this predictor saw finish on a path), floored at
+            ``weight_floor`` of the most taken path. Without counts, all paths alike.
+        finish_share: a finished track counts for the path its last weights gave at least
+            this share (a track that ended undecided counts for none).
+        continue_paths: a hypothesis whose path ends within the horizon (what is left of it
+            is shorter than the vehicle's reach, ``speed * horizon_s``, and ``min_reach_m``)
+            is dropped where the same vehicle is also on a path that goes on at least
+            ``continue_m`` further: the next zone's path is where it goes, not a straight line
+            past the end of the one it leaves. (On our town, the vehicle crossing from one
+            zone to the next had two of its five hypotheses on the ending paths: 40% of its
+            weight on futures that could meet nothing at the junction ahead.)
     """
 
     d_path: float = 2.5
@@ -99,6 +125,13 @@ class PredictionConfig:
     turn_slack: float = 3.0
     turn_sigma: float = 1.0
     weight_floor: float = 0.05
+    evidence_s: float | None = None
+    evidence_tol: float = 0.5
+    turn_prior: bool = True
+    finish_share: float = 0.9
+    continue_paths: bool = True
+    min_reach_m: float = 10.0
+    continue_m: float = 10.0
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -120,6 +153,10 @@ class PredictionConfig:
                 f"accel_ticks must be 0 or >= max(span, 3) = {max(self.span, 3)}, "
                 f"got {self.accel_ticks!r}"
             )
+        if self.evidence_s is not None and not self.evidence_s > 0:
+            raise ValueError(f"evidence_s must be > 0 or None, got {self.evidence_s!r}")
+        if not 0.0 < self.finish_share <= 1.0:
+            raise ValueError(f"finish_share must be in (0, 1], got {self.finish_share!r}")
         if not (self.max_decel >= 0 and self.max_accel >= 0):
             raise ValueError(
                 f"max_decel and max_accel must be >= 0, got {self.max_decel!r}, {self.max_accel!r}"
@@ -248,6 +285,8 @@ class AssociationHistory:
 
     ``s[row, slot, path]`` is the arc length of the track's association with that path at that
     tick, NaN where not associated; ``index`` holds the path point index (-1 where none).
+    ``evidence[row, path]`` is the route log-likelihood summed over the track's whole life
+    (:meth:`add_evidence`), NaN for paths the track was never associated with.
     """
 
     def __init__(self, n_paths: int, capacity: int) -> None:
@@ -261,6 +300,7 @@ class AssociationHistory:
         self.dist = np.full((0, capacity, n_paths), np.nan)
         self.ids = np.zeros(0, dtype=np.int64)
         self.age = np.zeros(0, dtype=np.int64)  # ticks recorded per track
+        self.evidence = np.full((0, n_paths), np.nan)
         self.head = -1  # slot of the newest tick
         self.ticks = 0
 
@@ -287,7 +327,23 @@ class AssociationHistory:
         dist[assoc.det, self.head, assoc.path] = assoc.dist
         age = np.ones(len(ids), dtype=np.int64)
         age[old] += self.age[rows[old]]
+        evidence = np.full((len(ids), self.n_paths), np.nan)
+        evidence[old] = self.evidence[rows[old]]
         self.s, self.index, self.dist, self.ids, self.age = s, index, dist, ids, age
+        self.evidence = evidence
+
+    def add_evidence(self, loglik: FloatArray, cap: float, weight: float) -> None:
+        """Add one tick's route log-likelihood ``(V, P)`` (NaN: not associated now) times
+        ``weight``. Paths already in a track's evidence and not associated now get ``cap``; a
+        path associated for the first time starts at the track's best evidence so far."""
+        ev = self.evidence
+        fresh = np.isnan(ev) & ~np.isnan(loglik)
+        if fresh.any():
+            best = np.nanmax(np.where(np.isnan(ev), -np.inf, ev), axis=1, initial=-np.inf)
+            start = np.where(np.isfinite(best), best, 0.0)
+            ev[fresh] = np.broadcast_to(start[:, None], ev.shape)[fresh]
+        live = ~np.isnan(ev)
+        ev[live] += weight * np.where(np.isnan(loglik), cap, loglik)[live]
 
     def retained_slots(self, l_samples: int, k_stride: int) -> IntArray:
         """Slots of the downsampled history, newest first (fewer while the buffer fills)."""
@@ -306,6 +362,50 @@ class Predictor:
         )
         self._times = self.config.future_times()
         self._vcurve: dict[int, FloatArray] = {}
+        counts = path_map.rules.turn_counts if path_map.rules is not None else {}
+        self.turn_counts = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
+        self._last_t: float | None = None
+        self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
+        self._decided: dict[int, int] = {}  # track id -> path its weights settled on
+
+    def _count_finished(
+        self, ids: IntArray, owner: IntArray, path: IntArray, w: FloatArray
+    ) -> None:
+        """Tracks gone since the last tick count for the path their last weights gave at
+        least ``finish_share``; the live ones' current choice is remembered."""
+        live = set(ids.tolist())
+        for v in [v for v in self._decided if v not in live]:
+            self.turn_counts[self._decided.pop(v)] += 1.0
+        settled = w >= self.config.finish_share
+        undecided = set(owner[~settled].tolist()) - set(owner[settled].tolist())
+        for v in undecided:
+            self._decided.pop(v, None)
+        for v, p in zip(owner[settled].tolist(), path[settled].tolist(), strict=True):
+            self._decided[v] = p
+
+    def _route_evidence(self, t: float, assoc: Association) -> None:
+        """Whole-life route evidence (``evidence_s``)."""
+        cfg, hist = self.config, self.history
+        if cfg.evidence_s is None or cfg.weight_sigma is None:
+            return
+        two_s2 = 2 * cfg.weight_sigma**2
+        loglik = np.full(hist.evidence.shape, np.nan)
+        off = np.maximum(np.minimum(assoc.dist, cfg.d_path) - cfg.evidence_tol, 0.0)
+        loglik[assoc.det, assoc.path] = -(off**2) / two_s2
+        dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 1.0)
+        self._last_t = t
+        # The first tick of the first track has no dt: it counts as one typical tick would not;
+        # it only starts the evidence (level for all paths of a track).
+        cap = -(max(cfg.d_path - cfg.evidence_tol, 0.0) ** 2) / two_s2
+        hist.add_evidence(loglik, cap, dt / cfg.evidence_s)
+
+    def _prior(self, paths: IntArray) -> FloatArray:
+        """Log turn-ratio prior per hypothesis (0 where the site has no counts)."""
+        cfg, counts = self.config, self.turn_counts
+        if not cfg.turn_prior or not counts.any():
+            return np.zeros(len(paths))
+        c = np.maximum(counts, cfg.weight_floor * counts.max())
+        return np.asarray(np.log(c[paths] / counts.max()))
 
     def _acceleration(self, t: float, rows: IntArray, paths: IntArray) -> FloatArray:
         """Least-squares acceleration (m/s^2) of arc length over the last ``accel_ticks`` ticks,
@@ -414,7 +514,9 @@ class Predictor:
         assoc = self.path_map.associate(pos, cfg.d_path)
         hist = self.history
         hist.record(t, ids, assoc)
+        self._route_evidence(t, assoc)
         if not len(ids) or not len(self.path_map):
+            self._count_finished(ids, ids[:0], ids[:0], np.zeros(0))
             return Predictions.empty(self._times, self.path_map.ids)
 
         slots = hist.retained_slots(cfg.history_l, cfg.history_k)
@@ -453,6 +555,12 @@ class Predictor:
                 tan = self.path_map.paths[p].tangent(s_now[sel])
                 speed[sel] = np.einsum("ij,ij->i", vel[rows[sel]], tan)
         ok = speed >= -cfg.reverse_tol
+        if cfg.continue_paths and len(rows):
+            left = self._lengths[paths] - s_now
+            longest = np.full(len(ids), -np.inf)
+            np.maximum.at(longest, rows, np.where(ok, left, -np.inf))
+            reach = np.maximum(np.maximum(speed, 0.0) * cfg.horizon_s, cfg.min_reach_m)
+            ok &= ~((left < reach) & (longest[rows] > left + cfg.continue_m))
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
         accel = np.full(len(rows), np.nan)
@@ -469,11 +577,21 @@ class Predictor:
         if cfg.weight_sigma is not None and len(rows):
             d_ret = hist.dist[:, slots, :][rows, :, paths]  # (H, L)
             msd = np.nanmean(d_ret**2, axis=1)
-            weight = np.exp(-np.nan_to_num(msd, nan=cfg.d_path**2) / (2 * cfg.weight_sigma**2))
-            weight = np.maximum(weight, 1e-12)
+            logw = -np.nan_to_num(msd, nan=cfg.d_path**2) / (2 * cfg.weight_sigma**2)
+            if cfg.evidence_s is not None:
+                life = np.nan_to_num(hist.evidence[rows, paths], nan=-np.inf)
+                best = np.full(len(ids), -np.inf)
+                np.maximum.at(best, rows, life)
+                logw = logw + life - best[rows]
+            weight = np.maximum(np.exp(logw), 1e-12)
         if cfg.turn_lateral is not None and len(rows):
             excess = self._curve_excess(paths, s_now, speed, np.nan_to_num(accel))
             weight = np.maximum(weight * np.exp(-0.5 * (excess / cfg.turn_sigma) ** 2), 1e-12)
+        # What the track showed, without the prior, decides what a finished track counts for
+        # (with it, the counts would feed themselves).
+        shown = weight / np.bincount(rows, weights=weight, minlength=len(ids))[rows]
+        self._count_finished(ids, ids[rows], paths, shown)
+        weight = weight * np.exp(self._prior(paths))
         if len(rows):
             best = np.zeros(len(ids))
             np.maximum.at(best, rows, weight)

@@ -75,7 +75,7 @@ class Thresholds:
     n_future: int = _f(PredictionConfig.n_future, "future points per hypothesis [N]", 2, 1000)
     history_l: int = _f(PredictionConfig.history_l, "retained history samples [L]", 1, 100)
     history_k: int = _f(PredictionConfig.history_k, "ticks between retained samples [K]", 1, 100)
-    alarm_p: float = _f(0.5, "probability at which a risk is an alarm", 0, 1)
+    alarm_p: float = _f(0.65, "probability at which a risk is an alarm", 0, 1)
     alarm_hold: int = _f(1, "ticks a pair's p must stay >= alarm_p to be an alarm", 1, 1000)
     max_missed_s: float = _f(
         TrackerConfig.max_missed_s, "how long a track coasts without detections, s", 0, 10

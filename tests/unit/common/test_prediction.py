@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.helpers import straight_path
+from vtwin.common.geometry import resample_polyline
 from vtwin.common.paths import PathMap, RoutePath
 from vtwin.common.prediction import PredictionConfig, Predictor, travel
 from vtwin.common.reference import associate_reference, build_reference_trees, predict_reference
@@ -249,3 +250,108 @@ def test_a_fast_car_close_to_a_turn_is_not_weighted_as_turning() -> None:
     pred = Predictor(CROSS, PredictionConfig(d_path=1.0, turn_lateral=None, weight_floor=0.0))
     p, _ = _run(pred, routes["S_straight"], 14.0, 40, s0=38.0 - 14.0 * 39 / FPS)
     assert np.ptp(p.weight) < 0.05
+
+
+def _share(p, path_map: PathMap, path: str) -> float:
+    """The weight of ``path`` among the track's hypotheses (0 if it is not one)."""
+    i = path_map.ids.index(path)
+    return float(p.weight[p.path == i].sum())
+
+
+def _fork(spread: float = 30.0) -> PathMap:
+    """Two routes sharing 50 m of approach, then parting: one straight, one bearing off."""
+    base = [[0.0, 0.0], [50.0, 0.0]]
+    on = resample_polyline(np.array([*base, [100.0, 0.0]]), 0.25)
+    off = resample_polyline(np.array([*base, [100.0, spread]]), 0.25)
+    return PathMap([RoutePath("on", on), RoutePath("off", off)])
+
+
+def test_the_route_posterior_keeps_a_lane_followed_for_seconds_through_noisy_ticks() -> None:
+    """Two parallel lanes 1.6 m apart, a car on one with 0.6 m of position noise: summed over
+    the track's life the posterior stays on its lane; the mean over the last few ticks (the
+    previous release) swings with each noisy tick."""
+    a, b = straight_path("a", [0, 0], [300, 0]), straight_path("b", [0, 1.6], [300, 1.6])
+    pm = PathMap([a, b])
+    mins = {}
+    for name, cfg in {
+        "life": PredictionConfig(evidence_s=0.5, evidence_tol=0.0),
+        "window": PredictionConfig(),
+    }.items():
+        pred, rng, shares = Predictor(pm, cfg), np.random.default_rng(3), []
+        for k in range(120):
+            xy = a.at(10.0 * k / FPS)[None, :] + rng.normal(0, 0.6, (1, 2))
+            p = pred.predict(k / FPS, [1], xy)
+            if k >= 60 and len(p):
+                shares.append(_share(p, pm, "a"))
+        mins[name] = min(shares)
+    assert mins["life"] > 0.95
+    assert mins["window"] < mins["life"] - 0.2
+
+
+def test_where_two_routes_part_the_one_driven_takes_the_weight_within_a_second() -> None:
+    pm = _fork()
+    off = pm.paths[pm.ids.index("off")]
+    pred = Predictor(pm, PredictionConfig(turn_lateral=None))  # the lateral evidence alone
+    shares = {}
+    for k in range(100):
+        t = k / FPS
+        p = pred.predict(t, [1], off.at(15.0 * t)[None, :])
+        shares[k] = _share(p, pm, "off") if len(p) else float("nan")
+    assert shares[60] == pytest.approx(0.5, abs=0.02)  # 45 m: on the shared approach
+    # The routes are 1.5 m apart 52.5 m along, 0.17 s after the fork at 15 m/s.
+    assert shares[90] > 0.95  # 67.5 m: 0.8 s after the fork
+
+
+def test_turn_counts_weigh_routes_before_they_part_and_a_rare_one_keeps_its_floor() -> None:
+    from vtwin.common.rules import SiteRules
+
+    for counts, want in (({"on": 9.0, "off": 1.0}, 0.1), ({"on": 1000.0, "off": 0.0}, 0.05 / 1.05)):
+        pm0 = _fork()
+        pm = PathMap(pm0.paths, rules=SiteRules(turn_counts=counts))
+        on = pm.paths[pm.ids.index("on")]
+        pred = Predictor(pm, PredictionConfig())
+        for k in range(40):
+            p = pred.predict(k / FPS, [1], on.at(10.0 * k / FPS)[None, :])
+        assert _share(p, pm, "off") == pytest.approx(want, rel=0.02), counts
+        plain = Predictor(pm, PredictionConfig(turn_prior=False))
+        for k in range(40):
+            p = plain.predict(k / FPS, [1], on.at(10.0 * k / FPS)[None, :])
+        assert _share(p, pm, "off") == pytest.approx(0.5, abs=0.01)
+
+
+def test_a_track_that_finishes_on_a_route_counts_for_it_and_an_undecided_one_for_none() -> None:
+    pm = _fork()
+    off = pm.paths[pm.ids.index("off")]
+    pred = Predictor(pm, PredictionConfig(turn_lateral=None))
+    for k in range(100):  # 74 m along "off": decided
+        pred.predict(k / FPS, [1], off.at(15.0 * k / FPS)[None, :])
+    for k in range(100, 130):  # track 1 gone; track 2 on the shared approach: undecided
+        p = pred.predict(k / FPS, [2], off.at(15.0 * (k - 100) / FPS)[None, :])
+    assert pred.turn_counts.tolist() == [0.0, 1.0]  # pm.ids: on, off
+    # What track 1 did is now the prior of track 2, which has shown nothing yet.
+    assert _share(p, pm, "off") == pytest.approx(1 / 1.05, rel=1e-3)
+    pred.predict(130 / FPS, [], np.zeros((0, 2)))
+    assert dict(zip(pm.ids, pred.turn_counts.tolist(), strict=True)) == {"on": 0.0, "off": 1.0}
+
+
+def test_a_path_that_ends_hands_the_vehicle_to_the_path_that_goes_on() -> None:
+    """Zone B's exit lane ends where zone C's approach began 20 m before: a car on the overlap
+    is forecast along C's path only (B's would go straight past its end); the previous
+    release keeps both."""
+    b_exit = straight_path("B:exit", [0, 0], [60, 0])
+    c_on = straight_path("C:on", [40, 0], [200, 0])
+    pm = PathMap([b_exit, c_on])
+    for cfg, at_45 in (
+        (PredictionConfig(), {"C:on"}),
+        (PredictionConfig(continue_paths=False), {"B:exit", "C:on"}),
+    ):
+        pred = Predictor(pm, cfg)
+        kept = {}
+        for k in range(80):  # 8 m/s from x = 20 m
+            t = k / FPS
+            p = pred.predict(t, [1], np.array([[20.0 + 8.0 * t, 0.0]]))
+            kept[round(20.0 + 8.0 * t, 1)] = {pm.ids[i] for i in p.path}
+        assert kept[45.2] == at_45
+        assert kept[51.6] == at_45
+        # Before the overlap only B's path is there: nothing to hand over to.
+        assert kept[30.0] == {"B:exit"}
