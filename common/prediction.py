@@ -38,6 +38,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 CURVE_SMOOTH_M = 4.0  # heading smoothing for curve speeds, metres of arc
 CURVE_EDGE_M = 8.0  # path ends where curve speeds are not trusted, metres
+CONTINUES_M = 1.5  # a path passing this close to another's end continues it, metres
 
 
 @dataclass(frozen=True)
@@ -102,11 +103,13 @@ class PredictionConfig:
             this share (a track that ended undecided counts for none).
         continue_paths: a hypothesis whose path ends within the horizon (what is left of it
             is shorter than the vehicle's reach, ``speed * horizon_s``, and ``min_reach_m``)
-            is dropped where the same vehicle is also on a path that goes on at least
-            ``continue_m`` further: the next zone's path is where it goes, not a straight line
-            past the end of the one it leaves. (On our town, the vehicle crossing from one
-            zone to the next had two of its five hypotheses on the ending paths: 40% of its
-            weight on futures that could meet nothing at the junction ahead.)
+            is dropped where the same vehicle is also on a path that continues it (passes
+            within 1.5 m of its end) and goes on at least ``continue_m`` further: the next
+            zone's path is where it goes, not a straight line past the end of the one it
+            leaves. A shorter turn of the same zone, which parts before its end, stays. (On
+            our town, the vehicle crossing from one zone to the next had two of its five
+            hypotheses on the ending paths: 40% of its weight on futures that could meet
+            nothing at the junction ahead.)
     """
 
     d_path: float = 2.5
@@ -366,7 +369,32 @@ class Predictor:
         self.turn_counts = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
         self._last_t: float | None = None
         self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
+        # _continues[x, y]: path y passes by the end of path x (the road on, e.g. the next
+        # zone's path), unlike a turn of x's own zone that parted from it before its end.
+        self._continues = np.zeros((len(path_map), len(path_map)), dtype=bool)
+        if len(path_map):
+            ends = np.array([p.points[-1] for p in path_map.paths])
+            near = path_map.associate(ends, CONTINUES_M)
+            self._continues[near.det, near.path] = True
+            np.fill_diagonal(self._continues, False)
         self._decided: dict[int, int] = {}  # track id -> path its weights settled on
+
+    def _handed_on(
+        self, rows: IntArray, paths: IntArray, s_now: FloatArray, speed: FloatArray, ok: NDArray[np.bool_]
+    ) -> NDArray[np.bool_]:
+        """Hypotheses whose path ends within the vehicle's reach where the same vehicle is on
+        a path that continues it (passes within ``CONTINUES_M`` of its end) and goes on
+        ``continue_m`` further (``continue_paths``)."""
+        cfg = self.config
+        left = self._lengths[paths] - s_now
+        reach = np.maximum(speed * cfg.horizon_s, cfg.min_reach_m)
+        ending = np.flatnonzero((left < reach) & ok)
+        drop = np.zeros(len(rows), dtype=bool)
+        for h in ending:
+            mine = np.flatnonzero((rows == rows[h]) & ok)
+            nxt = mine[self._continues[paths[h], paths[mine]]]
+            drop[h] = bool(np.any(left[nxt] > left[h] + cfg.continue_m))
+        return drop
 
     def _count_finished(
         self, ids: IntArray, owner: IntArray, path: IntArray, w: FloatArray
@@ -556,11 +584,7 @@ class Predictor:
                 speed[sel] = np.einsum("ij,ij->i", vel[rows[sel]], tan)
         ok = speed >= -cfg.reverse_tol
         if cfg.continue_paths and len(rows):
-            left = self._lengths[paths] - s_now
-            longest = np.full(len(ids), -np.inf)
-            np.maximum.at(longest, rows, np.where(ok, left, -np.inf))
-            reach = np.maximum(np.maximum(speed, 0.0) * cfg.horizon_s, cfg.min_reach_m)
-            ok &= ~((left < reach) & (longest[rows] > left + cfg.continue_m))
+            ok &= ~self._handed_on(rows, paths, s_now, np.maximum(speed, 0.0), ok)
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
         accel = np.full(len(rows), np.nan)

@@ -355,3 +355,18 @@ def test_a_path_that_ends_hands_the_vehicle_to_the_path_that_goes_on() -> None:
         assert kept[51.6] == at_45
         # Before the overlap only B's path is there: nothing to hand over to.
         assert kept[30.0] == {"B:exit"}
+
+
+def test_a_short_turn_is_not_handed_to_the_longer_straight_route_beside_it() -> None:
+    """The right turn of a junction ends 25 m after the split, the straight route goes on:
+    a fast car on the shared approach keeps both (the straight one does not pass by the
+    turn's end, so it does not continue it)."""
+    straight = straight_path("straight", [0, 0], [200, 0])
+    turn = RoutePath(
+        "turn", resample_polyline(np.array([[0.0, 0.0], [50.0, 0.0], [60.0, -20.0]]), 0.25)
+    )
+    pm = PathMap([straight, turn])
+    pred = Predictor(pm, PredictionConfig(turn_lateral=None))
+    for k in range(60):  # 15 m/s: at 44 m, 28 m before the turn's end, reach 45 m
+        p = pred.predict(k / FPS, [1], np.array([[15.0 * k / FPS, 0.0]]))
+    assert {pm.ids[i] for i in p.path} == {"straight", "turn"}
