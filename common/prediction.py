@@ -380,7 +380,12 @@ class Predictor:
         self._decided: dict[int, int] = {}  # track id -> path its weights settled on
 
     def _handed_on(
-        self, rows: IntArray, paths: IntArray, s_now: FloatArray, speed: FloatArray, ok: NDArray[np.bool_]
+        self,
+        rows: IntArray,
+        paths: IntArray,
+        s_now: FloatArray,
+        speed: FloatArray,
+        ok: NDArray[np.bool_],
     ) -> NDArray[np.bool_]:
         """Hypotheses whose path ends within the vehicle's reach where the same vehicle is on
         a path that continues it (passes within ``CONTINUES_M`` of its end) and goes on
