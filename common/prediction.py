@@ -389,16 +389,20 @@ class Predictor:
     ) -> NDArray[np.bool_]:
         """Hypotheses whose path ends within the vehicle's reach where the same vehicle is on
         a path that continues it (passes within ``CONTINUES_M`` of its end) and goes on
-        ``continue_m`` further (``continue_paths``)."""
+        ``continue_m`` further (``continue_paths``). ``rows`` sorted, as ``np.nonzero`` gives
+        them."""
         cfg = self.config
         left = self._lengths[paths] - s_now
         reach = np.maximum(speed * cfg.horizon_s, cfg.min_reach_m)
         ending = np.flatnonzero((left < reach) & ok)
         drop = np.zeros(len(rows), dtype=bool)
-        for h in ending:
-            mine = np.flatnonzero((rows == rows[h]) & ok)
-            nxt = mine[self._continues[paths[h], paths[mine]]]
-            drop[h] = bool(np.any(left[nxt] > left[h] + cfg.continue_m))
+        # Every ending hypothesis against every hypothesis of its vehicle, in one operation.
+        lo = np.searchsorted(rows, rows[ending], "left")
+        n = np.searchsorted(rows, rows[ending], "right") - lo
+        e = np.repeat(ending, n)
+        g = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n - lo, n)
+        on = ok[g] & self._continues[paths[e], paths[g]] & (left[g] > left[e] + cfg.continue_m)
+        drop[e[on]] = True
         return drop
 
     def _count_finished(

@@ -244,37 +244,37 @@ def collision_reference(
     vehicles = [v for v in sorted(y) if y[v]]
     summary = []
     for v1, v2 in combinations(vehicles, 2):
-        p1s, p2s = list(y[v1]), list(y[v2])
-        n_comb = len(p1s) * len(p2s)
-        n_col = 0
-        ex: tuple[str, str, float, FloatArray] | None = None
+        a, b = y[v1], y[v2]
+        n_comb = len(a) * len(b)
         if literal:
-            candidates = [(p1, p2) for p1 in p1s for p2 in p2s]
+            pairs = [(p1, p2) for p1 in a for p2 in b]
         else:
-            hits = _combination_hits([y[v1][p] for p in p1s], [y[v2][p] for p in p2s],
-                                     horizon_s, d, dt)  # fmt: skip
-            candidates = [(p1s[i], p2s[j]) for i, j in zip(*np.nonzero(hits), strict=True)]
-        for p1, p2 in candidates:
-            if not literal and ex is not None:
-                n_col += 1  # decided by the array operation; only the first needs the loops
-                continue
-            meet = _first_meeting(y[v1][p1], y[v2][p2], horizon_s, d, dt)
-            if meet is None:
-                continue
-            n_col += 1
-            if ex is None:
-                t1, t2, x1, x2 = meet
-                ex = (p1, p2, (t1 + t2) / 2, (x1 + x2) / 2)
-        if n_col > 0 and ex is not None:
+            # Which combinations meet, in one array operation; the loops only for the first.
+            p1s, p2s = list(a), list(b)
+            hits = _combination_hits(list(a.values()), list(b.values()), horizon_s, d, dt)
+            pairs = [(p1s[i], p2s[j]) for i, j in zip(*np.nonzero(hits), strict=True)]
+        found = (
+            (p1, p2, m)
+            for p1, p2 in pairs
+            if (m := _first_meeting(a[p1], b[p2], horizon_s, d, dt)) is not None
+        )
+        if literal:
+            met = list(found)
+            n_col, first = len(met), (met[0] if met else None)
+        else:
+            n_col, first = len(pairs), next(found, None)
+        if first is not None:
+            p1, p2, (t1, t2, x1, x2) = first
+            at = (x1 + x2) / 2
             summary.append(
                 CollisionRisk(
                     ids=(v1, v2),
                     p=n_col / n_comb,
                     n_comb=n_comb,
                     n_col=n_col,
-                    paths=(ex[0], ex[1]),
-                    at=(float(ex[3][0]), float(ex[3][1])),
-                    in_s=float(ex[2]),
+                    paths=(p1, p2),
+                    at=(float(at[0]), float(at[1])),
+                    in_s=float((t1 + t2) / 2),
                 )
             )
     return summary

@@ -108,7 +108,7 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     # by a flaky link, replayed, overtaken on the way) is dropped and counted, so no risk is
     # counted twice and no pair goes back in time. A tracker that (re)declares its token
     # starts afresh: its clock is the one that counts from then on.
-    last_t: list[float | None] = [None]
+    last_t: float | None = None
     stale = 0
 
     def on_tracks(sample: zenoh.Sample) -> None:
@@ -120,10 +120,11 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
         signals_in.put(sample.payload.to_bytes())
 
     def on_tracker_alive(sample: zenoh.Sample) -> None:
+        nonlocal last_t
         inst = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.PUT:
             if inst not in trackers:
-                last_t[0] = None
+                last_t = None
             trackers.add(inst)
         else:
             trackers.discard(inst)
@@ -159,10 +160,10 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                     rejected[e.field.split("[")[0].split(".")[0] or "payload"] += 1
                     log.warning("rejected a tracks message: %s", e)
                     continue
-                if last_t[0] is not None and msg.t <= last_t[0]:
+                if last_t is not None and msg.t <= last_t:
                     stale += 1
                     continue
-                last_t[0] = msg.t
+                last_t = msg.t
                 t0 = time.perf_counter()
                 try:
                     out, _ = stage.step(msg)
