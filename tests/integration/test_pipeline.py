@@ -172,7 +172,7 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
 
 
 def _distributed_run(
-    bus_suite: Path, info: dict[str, Any], tmp_path: Path
+    bus_suite: Path, info: dict[str, Any], tmp_path: Path, speed: float = 0.5
 ) -> tuple[list[Any], float, int, dict[str, int]]:
     """``vtwin up`` on the scenario at half speed, to the end: the collision messages a client
     got, the capture time of frame 0, frames the detectors dropped, the tracker's counters."""
@@ -185,7 +185,7 @@ def _distributed_run(
         sys.executable, "-m", "vtwin.cli", "up", "--site", str(bus_suite / "site.yaml"),
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
-        "--exit-when-done", "--start-delay", "5", "--replay-speed", "0.5",
+        "--exit-when-done", "--start-delay", "5", "--replay-speed", str(speed),
     ]  # fmt: skip
     starts: list[float] = []
     # The router first: a client session waits until it reaches one.
@@ -220,7 +220,8 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     give the same collision messages when no frame was dropped, late or waited out. Replayed
     at half speed (capture times stay the video's) so a busy 2-core machine drops nothing; a
     run where the tracker still had to close a slot without some camera's frame (its status
-    counts it) is not comparable and is run once more, and fails if that happens again."""
+    counts it) is not comparable and is run once more at quarter speed, and fails if that
+    happens again."""
     from vtwin.common.detection import Detector
     from vtwin.common.paths import PathMap
     from vtwin.common.site import SiteConfig
@@ -229,7 +230,11 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 
     info = _collision_scenario(bus_suite)
     for attempt in range(2):
-        cols, start, dropped, counts = _distributed_run(bus_suite, info, tmp_path / f"{attempt}")
+        # The rerun at quarter speed: this VM's speed varies by half from hour to hour.
+        speed = 0.5 if attempt == 0 else 0.25
+        cols, start, dropped, counts = _distributed_run(
+            bus_suite, info, tmp_path / f"{attempt}", speed
+        )
         missed = dropped + counts.get("late", 0) + counts.get("timed_out", 0)
         if not missed:
             break
@@ -253,7 +258,7 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 
 def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
     """An 8-camera site: eight detector processes, every camera reported up by the tracker,
-    tracks published; half-speed replay so eight detectors fit on a 2-core machine."""
+    tracks published; quarter-speed replay so eight detectors fit on a 2-core machine."""
     from vtwin.services.watch import Recorder
     from vtwin.twin.pathbuild import PathBuildOptions, build_paths
     from vtwin.twin.suite import SuiteOptions, generate_suite
@@ -271,7 +276,7 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
         sys.executable, "-m", "vtwin.cli", "up", "--site", str(suite / "site.yaml"),
         "--cameras", "8", "--sources", str(suite / "s000"), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
-        "--exit-when-done", "--start-delay", "6", "--replay-speed", "0.5",
+        "--exit-when-done", "--start-delay", "6", "--replay-speed", "0.25",
     ]  # fmt: skip
     up = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     seen_up: set[str] = set()
