@@ -110,6 +110,9 @@ class UpOptions:
     log_dir: Path | None = None
     start_delay_s: float = 4.0
     quiet: bool = False
+    queue: int | None = None  # detectors' frame queue (default: the detector's)
+    max_wait_ms: float | None = None  # the tracker's wait for a slow camera (default: its own)
+    stall_s: float | None = None  # the tracker stops waiting for a camera silent this long
 
 
 def resolve_sources(
@@ -176,7 +179,12 @@ def start_services(group: ProcessGroup, opts: UpOptions) -> None:
     site = str(opts.site)
     group.start("logger", ["logger", "--db", str(opts.db), "--site", site])
     group.start("collision", ["collision", "--site", site])
-    group.start("tracker", ["tracker", "--site", site])
+    tracker = ["tracker", "--site", site]
+    if opts.max_wait_ms is not None:
+        tracker += ["--max-wait-ms", str(opts.max_wait_ms)]
+    if opts.stall_s is not None:
+        tracker += ["--stall-s", str(opts.stall_s)]
+    group.start("tracker", tracker)
 
 
 def start_detectors(
@@ -193,6 +201,8 @@ def start_detectors(
             args += ["--replay-speed", str(opts.replay_speed)]
         if opts.loop:
             args.append("--loop")
+        if opts.queue is not None:
+            args += ["--queue", str(opts.queue)]
         group.start(f"detector-{cam}", args, role="detector")
 
 
@@ -208,6 +218,12 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     from vtwin.services.watch import StatusBoard
 
     stop = stop or StopFlag()
+    if opts.queue is not None and opts.queue < 1:
+        raise ValueError(f"--queue must be at least 1 frame, got {opts.queue}")
+    if opts.max_wait_ms is not None and not opts.max_wait_ms >= 0:
+        raise ValueError(f"--max-wait-ms must be >= 0, got {opts.max_wait_ms}")
+    if opts.stall_s is not None and not opts.stall_s > 0:
+        raise ValueError(f"--stall-s must be > 0, got {opts.stall_s}")
     site = SiteConfig.load(opts.site)
     if not site.paths_file.is_file():
         raise ValueError(
@@ -299,6 +315,25 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=d.start_delay_s,
         help="seconds from start to frame 0 of file sources (detectors load their model)",
     )
+    p.add_argument(
+        "--queue",
+        type=int,
+        default=d.queue,
+        help="frames each detector buffers before dropping the oldest (default: the "
+        "detector's); with a large --max-wait-ms, a replay that drops nothing on a slow machine",
+    )
+    p.add_argument(
+        "--max-wait-ms",
+        type=float,
+        default=d.max_wait_ms,
+        help="longest the tracker waits for a slow camera's frame (default: the tracker's)",
+    )
+    p.add_argument(
+        "--stall-s",
+        type=float,
+        default=d.stall_s,
+        help="the tracker stops waiting for a camera silent this long (default: the tracker's)",
+    )
     p.set_defaults(run=run)
 
 
@@ -317,5 +352,8 @@ def run(args: argparse.Namespace) -> int:
         log_dir=args.log_dir,
         quiet=args.quiet,
         start_delay_s=args.start_delay,
+        queue=args.queue,
+        max_wait_ms=args.max_wait_ms,
+        stall_s=args.stall_s,
     )
     return run_up(opts, stop)

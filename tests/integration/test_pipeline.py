@@ -186,6 +186,9 @@ def _distributed_run(
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
         "--exit-when-done", "--start-delay", "5", "--replay-speed", str(speed),
+        # A detector that falls behind (this VM's speed moves by half from hour to hour) keeps
+        # its frames, and the tracker waits for them, instead of either dropping any.
+        "--queue", "60", "--max-wait-ms", "5000", "--stall-s", "5",
     ]  # fmt: skip
     starts: list[float] = []
     # The router first: a client session waits until it reaches one.
@@ -218,10 +221,11 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 ) -> None:
     """Same scenario, same model, same code: the services over Zenoh and the in-process replay
     give the same collision messages when no frame was dropped, late or waited out. Replayed
-    at half speed (capture times stay the video's) so a busy 2-core machine drops nothing; a
-    run where the tracker still had to close a slot without some camera's frame (its status
-    counts it) is not comparable and is run once more at quarter speed, and fails if that
-    happens again."""
+    at half speed (capture times stay the video's), each detector keeping 3 s of frames and
+    the tracker waiting up to 5 s for a slow or silent camera, so a detector that falls behind
+    on a busy 2-core machine loses nothing. A run where the tracker still had to close a slot
+    without some camera's frame (its status counts it) is not comparable and is run once more
+    at quarter speed, and fails if that happens again."""
     from vtwin.common.detection import Detector
     from vtwin.common.paths import PathMap
     from vtwin.common.site import SiteConfig
@@ -277,6 +281,7 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
         "--cameras", "8", "--sources", str(suite / "s000"), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
         "--exit-when-done", "--start-delay", "6", "--replay-speed", "0.25",
+        "--queue", "40", "--max-wait-ms", "5000",
     ]  # fmt: skip
     up = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     seen_up: set[str] = set()

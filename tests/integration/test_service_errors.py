@@ -35,6 +35,8 @@ SITE = REPO / "deploy" / "example-site" / "site.yaml"
         (["router", "--zenoh-config", "nope.json5"], "nope.json5: zenoh config file not found"),
         (["detector", "--site", str(SITE), "--camera", "cam1", "--source", "x.mp4",
           "--connect", "localhost"], "must look like tcp/127.0.0.1:7447"),
+        (["up", "--site", str(SITE), "--queue", "0"], "--queue must be at least 1 frame, got 0"),
+        (["up", "--site", str(SITE), "--max-wait-ms", "-5"], "--max-wait-ms must be >= 0"),
     ],
 )  # fmt: skip
 def test_bad_arguments_and_files_give_one_clear_line(args: list[str], message: str) -> None:
