@@ -73,6 +73,10 @@ class DetectionsMessage:
         t: capture time, seconds.
         size: image ``(width, height)`` in pixels.
         boxes: ``(M, 6) float64`` rows ``x1, y1, x2, y2, score, cls`` in pixels.
+
+    Optional within v1 (old decoders ignore it):
+        sent: when the message was sent, by the same clock as ``t`` (the detector host's):
+            the tracker measures that clock's offset from its own with it.
     """
 
     cam: str
@@ -80,6 +84,7 @@ class DetectionsMessage:
     t: float
     size: tuple[int, int]
     boxes: FloatArray = field(default_factory=lambda: np.zeros((0, 6)))
+    sent: float | None = None
 
     def __post_init__(self) -> None:
         b = np.asarray(self.boxes, dtype=np.float64)
@@ -97,6 +102,7 @@ class DetectionsMessage:
             "t": self.t,
             "size": list(self.size),
             "boxes": self.boxes.tolist(),
+            **({} if self.sent is None else {"sent": self.sent}),
         }
 
 
@@ -246,6 +252,10 @@ class StatusMessage:
             own camera).
         counts: counters (received, dropped, late, rejected, published, stored, ...).
         info: short free-form facts (last error, version).
+
+    Optional within v1 (old decoders ignore it):
+        offsets: per camera id, how far its host's clock is ahead of the tracker's, seconds
+            (negative: behind), as the tracker measures it.
     """
 
     t: float
@@ -254,6 +264,7 @@ class StatusMessage:
     cams: dict[str, str] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     info: dict[str, str] = field(default_factory=dict)
+    offsets: dict[str, float] = field(default_factory=dict)
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -264,6 +275,7 @@ class StatusMessage:
             "cams": dict(self.cams),
             "counts": dict(self.counts),
             "info": dict(self.info),
+            **({"offsets": dict(self.offsets)} if self.offsets else {}),
         }
 
 
@@ -424,6 +436,7 @@ def _build_detections(d: Mapping[str, Any]) -> DetectionsMessage:
         t=_num(_get(d, "t", ""), "t", 0.0),
         size=(_int(size[0], "size[0]", 1, 65536), _int(size[1], "size[1]", 1, 65536)),
         boxes=boxes,
+        sent=None if d.get("sent") is None else _num(d["sent"], "sent", 0.0),
     )
 
 
@@ -526,6 +539,7 @@ def _build_status(d: Mapping[str, Any]) -> StatusMessage:
         cams=_str_map(d.get("cams", {}), "cams", _str),
         counts=_str_map(d.get("counts", {}), "counts", lambda x, n: _int(x, n, 0)),
         info=_str_map(d.get("info", {}), "info", _str),
+        offsets=_str_map(d.get("offsets", {}), "offsets", _num),
     )
 
 

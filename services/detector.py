@@ -7,7 +7,10 @@ Files are replayed at their frame rate (``--replay-speed`` slows or speeds that 
 ``--as-fast-as-possible`` drops nothing and waits for inference; ``--loop`` starts again at the
 end), frame ``k`` stamped ``start + k / fps``; ``--start-at clock`` keeps every file's replay in
 step with the wall clock (compose uses it: its detectors start one by one). Live sources are
-stamped with the wall clock when grabbed.
+stamped with the wall clock when grabbed. Each message also says when it was sent (``sent``,
+the same clock), from which the tracker measures this host's clock against its own;
+``--clock-offset-s`` and ``--clock-drift`` make this detector stamp as a host whose clock is
+off would (fault drills: the tracker's correction can be seen working).
 
 ``--camera auto`` claims the first camera of the site that no other detector holds, through
 liveliness tokens ``vtwin/<site>/alive/detector/<cam>/<instance>``; two detectors that claim
@@ -79,9 +82,29 @@ class DetectorOptions:
     queue: int = 2
     instance: str = ""
     status_period_s: float = 1.0
+    clock_offset_s: float = 0.0  # fault drill: stamp as a host whose clock is this far ahead
+    clock_drift: float = 0.0  # fault drill: ... and gains this many seconds a second
 
 
 CLOCK = "clock"
+
+
+@dataclass(frozen=True)
+class HostClock:
+    """This host's clock as the detector stamps with it: the wall clock, or for a fault drill
+    the wall clock ``offset_s`` ahead, gaining ``drift`` seconds a second from ``since``."""
+
+    offset_s: float = 0.0
+    drift: float = 0.0
+    since: float = 0.0
+
+    def skew(self, wall: float) -> float:
+        """How far this clock is ahead of the wall clock at wall time ``wall``."""
+        return self.offset_s + self.drift * (wall - self.since)
+
+    def now(self) -> float:
+        wall = time.time()
+        return wall + self.skew(wall)
 
 
 def replay_start(
@@ -302,6 +325,8 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
     cams = [c.id for c in site.cameras]
     if not opts.replay_speed > 0:
         raise ValueError(f"--replay-speed must be > 0, got {opts.replay_speed}")
+    if not (math.isfinite(opts.clock_offset_s) and math.isfinite(opts.clock_drift)):
+        raise ValueError("--clock-offset-s and --clock-drift must be finite numbers")
     if opts.start_at == CLOCK and (opts.replay_speed != 1.0 or not opts.realtime):
         raise ValueError(
             "--start-at clock plays in real time: no --replay-speed or "
@@ -348,6 +373,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
         start, first = (
             replay_start(opts.start_at, fps, cap, time.time()) if is_file else (time.time(), 0)
         )
+        clock = HostClock(opts.clock_offset_s, opts.clock_drift, time.time())
         ended = threading.Event()
         read_error: list[str] = []
 
@@ -355,7 +381,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
             seq = 0
             try:
                 while (got := src.read()) is not None:
-                    frames.put((seq, got[0], got[1]))
+                    frames.put((seq, got[0] + clock.skew(got[0]), got[1]))
                     seq += 1
             except Exception as e:  # a broken decoder: report it, end this camera only
                 read_error.append(f"{type(e).__name__}: {e}")
@@ -378,7 +404,10 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                         ok, frame = cap.read()
                     if not ok:
                         break
-                    t = start + seq / fps if is_file else time.time()
+                    # The video's time; a drill's skewed clock shifts it as it would a live
+                    # camera's stamps (the replay itself stays paced by the wall clock).
+                    now = time.time()
+                    t = (start + seq / fps if is_file else now) + clock.skew(now)
                     frames.put((seq, t, frame))
                     seq += 1
                     if is_file and not opts.realtime:
@@ -439,6 +468,7 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
                 t=t,
                 size=(w, h),
                 boxes=d.rows(),
+                sent=clock.now(),
             )
             pub.put(encode(msg))
             published += 1
@@ -516,6 +546,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--queue", type=int, default=d.queue, help="frames buffered before the oldest drop"
     )
+    p.add_argument(
+        "--clock-offset-s",
+        type=float,
+        default=d.clock_offset_s,
+        help="fault drill: stamp frames as a host whose clock is this many seconds ahead "
+        "(negative: behind); the tracker measures and corrects it",
+    )
+    p.add_argument(
+        "--clock-drift",
+        type=float,
+        default=d.clock_drift,
+        help="fault drill: ... and whose clock gains this many seconds a second",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
@@ -536,5 +579,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         score=args.score,
         queue=args.queue,
+        clock_offset_s=args.clock_offset_s,
+        clock_drift=args.clock_drift,
     )
     return run_detector(opts, stop)

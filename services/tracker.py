@@ -8,6 +8,13 @@ merges, tracks, associates and predicts (:class:`vtwin.common.pipeline.FusionSta
 gone silent for ``stall_s`` after a frame (one yet to send its first is waited for); status
 on ``vtwin/<site>/status`` reports each camera ``up`` (frames flowing), ``waiting`` (token
 alive, no frame yet), ``stalled`` (token alive, frames stopped) or ``down`` (no token).
+
+Each camera's clock is measured against the tracker's from when its messages were sent and
+arrived (:class:`vtwin.common.clock.CameraClocks`) and reported in status (``offsets``); small
+steady offsets are corrected before alignment, so a camera host whose clock is off neither
+fuses its vehicles with the wrong instant nor goes late for good. A camera whose clock is off by
+more than ``--max-clock-offset-s`` is reported ``clock`` and its frames are not used (counted
+``clock_off``) until its host's clock is fixed.
 """
 
 from __future__ import annotations
@@ -17,12 +24,13 @@ import logging
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zenoh
 
 from vtwin.common.alignment import AlignConfig, FrameAligner, Tick
+from vtwin.common.clock import CameraClocks, ClockConfig
 from vtwin.common.messages import (
     DetectionsMessage,
     MessageError,
@@ -61,6 +69,7 @@ class TrackerOptions:
     queue: int = 1024
     status_period_s: float = 1.0
     stall_s: float = 1.0
+    max_clock_offset_s: float = ClockConfig.max_offset_s
 
 
 def load_site_and_paths(site_file: Path, paths: Path | None) -> tuple[SiteConfig, PathMap]:
@@ -75,6 +84,11 @@ def load_site_and_paths(site_file: Path, paths: Path | None) -> tuple[SiteConfig
 
 def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
+    if not opts.max_clock_offset_s > ClockConfig.deadband_s:
+        raise ValueError(
+            f"--max-clock-offset-s must be more than {ClockConfig.deadband_s} s (offsets "
+            f"within that are left alone), got {opts.max_clock_offset_s}"
+        )
     site, path_map = load_site_and_paths(opts.site, opts.paths)
     keys = Keys(site.site)
     stage = FusionStage(site, path_map)
@@ -83,6 +97,8 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         AlignConfig(period_s=opts.tick_s, max_wait_s=opts.max_wait_s)
     )
     inbox: BoundedQueue[tuple[float, bytes]] = BoundedQueue(opts.queue)
+    clocks = CameraClocks(ClockConfig(max_offset_s=opts.max_clock_offset_s))
+    clock_off = 0  # frames not used: their camera's clock too far off to correct
     rejected: Counter[str] = Counter()
     live: dict[str, set[str]] = {}  # camera -> instances holding its token
     live_lock = threading.Lock()
@@ -152,7 +168,30 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                     rejected["cam"] += 1
                     log.warning("rejected detections of unknown camera %r", msg.cam)
                     continue
-                aligner.add(msg.cam, msg.t, msg, arrived)
+                was_flagged = clocks.flagged(msg.cam)
+                if msg.sent is not None:
+                    clocks.observe(msg.cam, msg.sent, arrived)
+                t = clocks.correct(msg.cam, msg.t)
+                if clocks.flagged(msg.cam) != was_flagged:
+                    o = clocks.offset(msg.cam) or 0.0
+                    if was_flagged:
+                        log.info(
+                            "camera %s: clock %+.3f s off ours: its frames used again", msg.cam, o
+                        )
+                    else:
+                        log.warning(
+                            "camera %s: clock %+.3f s off ours, more than --max-clock-offset-s"
+                            " %.3g: its frames are not used until its host's clock is fixed",
+                            msg.cam,
+                            o,
+                            opts.max_clock_offset_s,
+                        )
+                if t is None:
+                    clock_off += 1
+                    continue
+                if t != msg.t:
+                    msg = replace(msg, t=t)
+                aligner.add(msg.cam, t, msg, arrived)
                 last_frame[msg.cam] = arrived
             with live_lock:
                 alive = {c for c, inst in live.items() if inst}
@@ -162,7 +201,11 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             now = time.time()
             # Waited for: alive, and not silent for stall_s since its last frame (a camera yet
             # to send its first frame is waited for, at most max_wait_s a slot, as at start-up).
-            up = {c for c in alive if now - last_frame.get(c, now) <= opts.stall_s}
+            up = {
+                c
+                for c in alive
+                if now - last_frame.get(c, now) <= opts.stall_s and not clocks.flagged(c)
+            }
             aligner.set_live(up)
             for tick in aligner.ready(time.time()):
                 publish(tick)
@@ -170,6 +213,8 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             cams = {
                 c: ("up" if c in last_frame else "waiting")
                 if c in up
+                else "clock"
+                if c in alive and clocks.flagged(c)
                 else "stalled"
                 if c in alive
                 else "down"
@@ -193,11 +238,13 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "late": aligner.late,
                                 "stale": aligner.stale,
                                 "timed_out": aligner.timed_out,
+                                "clock_off": clock_off,
                                 "ticks": published,
                                 **tick_times.counts(),
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                             },
+                            offsets={c: round(o, 4) for c, o in clocks.offsets().items()},
                         )
                     )
                 )
@@ -232,6 +279,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=d.stall_s,
         help="stop waiting for a camera whose frames stopped this long ago (status: stalled)",
     )
+    p.add_argument(
+        "--max-clock-offset-s",
+        type=float,
+        default=d.max_clock_offset_s,
+        help="correct a camera host's clock offset up to this; beyond it the camera is "
+        "reported 'clock' and its frames are not used",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
@@ -245,5 +299,6 @@ def run(args: argparse.Namespace) -> int:
         tick_s=args.tick_s,
         max_wait_s=args.max_wait_ms / 1000.0,
         stall_s=args.stall_s,
+        max_clock_offset_s=args.max_clock_offset_s,
     )
     return run_tracker(opts, stop)

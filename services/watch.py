@@ -114,11 +114,16 @@ class StatusBoard(StatusStore):
             if st.service == "tracker":
                 up = [c for c, v in st.cams.items() if v == "up"]
                 stalled = [c for c, v in st.cams.items() if v in ("stalled", "waiting")]
-                down = [c for c, v in st.cams.items() if v not in ("up", "stalled", "waiting")]
+                clock = [c for c, v in st.cams.items() if v == "clock"]
+                down = [c for c, v in st.cams.items() if v == "down"]
+                # Clocks off by more than a tick (50 ms), whether corrected or not.
+                off = [f"{c} {o:+.2f}s" for c, o in sorted(st.offsets.items()) if abs(o) > 0.05]
                 c = st.counts
                 parts.append(
                     f"tracker{stale}: cams up {','.join(up) or '-'} down {','.join(down) or '-'}"
                     + (f" stalled/waiting {','.join(stalled)}" if stalled else "")
+                    + (f" clock too far off {','.join(clock)}" if clock else "")
+                    + (f" clocks {', '.join(off)}" if off else "")
                     + f" ticks {c.get('ticks', 0)} late {c.get('late', 0)}"
                     f" dropped {c.get('dropped', 0)} rejected {c.get('rejected', 0)}"
                 )

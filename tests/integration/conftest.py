@@ -1,8 +1,14 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -53,4 +59,50 @@ def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
         )
     )
     build_paths(PathBuildOptions(site=out / "site.yaml", out=out / "paths.json", progress=False))
+    return out
+
+
+@contextmanager
+def router_and_tracker(site: Path, log: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """A router on a free loopback port and a tracker of ``site`` on it (its log to ``log``):
+    yields the endpoint and the tracker's process; stops both by PID."""
+    from vtwin.services.router import wait_for_endpoint
+
+    repo = Path(__file__).resolve().parents[2]
+    endpoint = free_endpoint()
+    cli = [sys.executable, "-m", "vtwin.cli"]
+    router = subprocess.Popen([*cli, "router", "--listen", endpoint], cwd=repo)
+    tracker = None
+    try:
+        assert wait_for_endpoint(endpoint, 15)
+        with open(log, "wb") as log_file:
+            tracker = subprocess.Popen(
+                [*cli, "tracker", "--site", str(site), "--connect", endpoint],
+                cwd=repo,
+                stderr=log_file,
+            )
+        yield endpoint, tracker
+    finally:
+        for p in (tracker, router):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                p.wait(timeout=10)
+
+
+def in_process_collisions(suite: Path, info: dict[str, Any], start: float) -> list[Any]:
+    """The collision messages of one scenario's videos through every stage in one process
+    (the committed model), frame 0 captured at ``start``."""
+    from vtwin.common.detection import Detector
+    from vtwin.common.paths import PathMap
+    from vtwin.common.site import SiteConfig
+    from vtwin.harness.replay import replay_videos
+    from vtwin.models import default_model
+
+    site = SiteConfig.load(suite / "site.yaml")
+    out = []
+    for fr in replay_videos(
+        site, PathMap.load(suite / "paths.json"), suite / info["id"],
+        Detector(default_model()), info["fps"], start=start,
+    ):  # fmt: skip
+        out.extend(fr.collisions)
     return out

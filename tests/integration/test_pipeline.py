@@ -19,7 +19,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[2]
 
-from tests.integration.conftest import free_endpoint  # noqa: E402
+from tests.integration.conftest import free_endpoint, in_process_collisions  # noqa: E402
 
 
 def descendants(pid: int) -> set[int]:
@@ -226,12 +226,6 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     on a busy 2-core machine loses nothing. A run where the tracker still had to close a slot
     without some camera's frame (its status counts it) is not comparable and is run once more
     at quarter speed, and fails if that happens again."""
-    from vtwin.common.detection import Detector
-    from vtwin.common.paths import PathMap
-    from vtwin.common.site import SiteConfig
-    from vtwin.harness.replay import replay_videos
-    from vtwin.models import default_model
-
     info = _collision_scenario(bus_suite)
     for attempt in range(2):
         # The rerun at quarter speed: this VM's speed varies by half from hour to hour.
@@ -245,13 +239,7 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     else:
         pytest.fail(f"frames dropped ({dropped}) or slots incomplete ({counts}) twice")
     assert counts.get("ticks") == int(info["duration_s"] * info["fps"]), counts
-    site = SiteConfig.load(bus_suite / "site.yaml")
-    local = []
-    for fr in replay_videos(
-        site, PathMap.load(bus_suite / "paths.json"), bus_suite / info["id"],
-        Detector(default_model()), info["fps"], start=start,
-    ):  # fmt: skip
-        local.extend(fr.collisions)
+    local = in_process_collisions(bus_suite, info, start)
     dist = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for _, m in cols)
     here = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for m in local)
     assert dist == here, counts

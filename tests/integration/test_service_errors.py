@@ -3,9 +3,6 @@ or, for malformed messages on the bus, a counted rejection while the service kee
 
 from __future__ import annotations
 
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -13,7 +10,7 @@ import msgpack
 import pytest
 
 from tests.helpers import vtwin
-from tests.integration.conftest import free_endpoint
+from tests.integration.conftest import free_endpoint, router_and_tracker
 
 pytestmark = pytest.mark.integration
 
@@ -36,6 +33,10 @@ SITE = REPO / "deploy" / "example-site" / "site.yaml"
         (["detector", "--site", str(SITE), "--camera", "cam1", "--source", "x.mp4",
           "--connect", "localhost"], "must look like tcp/127.0.0.1:7447"),
         (["up", "--site", str(SITE), "--queue", "0"], "--queue must be at least 1 frame, got 0"),
+        (["tracker", "--site", str(SITE), "--max-clock-offset-s", "0"],
+         "--max-clock-offset-s must be more than 0.02 s"),
+        (["detector", "--site", str(SITE), "--camera", "cam1", "--source", "x.mp4",
+          "--clock-offset-s", "nan"], "--clock-offset-s and --clock-drift must be finite"),
         (["up", "--site", str(SITE), "--max-wait-ms", "-5"], "--max-wait-ms must be >= 0"),
     ],
 )  # fmt: skip
@@ -124,22 +125,8 @@ def test_malformed_messages_are_counted_and_the_tracker_keeps_serving(
     from vtwin.common.messages import DetectionsMessage, decode_status, decode_tracks, encode
     from vtwin.services.bus import ZenohOptions, open_session
 
-    endpoint = free_endpoint()
-    env_args = ["--connect", endpoint]
-    router = subprocess.Popen(
-        [sys.executable, "-m", "vtwin.cli", "router", "--listen", endpoint], cwd=REPO
-    )
-    tracker = None
-    try:
-        from vtwin.services.router import wait_for_endpoint
-
-        assert wait_for_endpoint(endpoint, 15)
-        with open(tmp_path / "tracker.log", "wb") as log_file:
-            tracker = subprocess.Popen(
-                [sys.executable, "-m", "vtwin.cli", "tracker", "--site",
-                 str(bus_suite / "site.yaml"), *env_args],
-                cwd=REPO, stderr=log_file,
-            )  # fmt: skip
+    log_file = tmp_path / "tracker.log"
+    with router_and_tracker(bus_suite / "site.yaml", log_file) as (endpoint, tracker):
         statuses, tracks = [], []
         with open_session(ZenohOptions("client", (endpoint,))) as s:
             s.declare_subscriber(
@@ -178,13 +165,8 @@ def test_malformed_messages_are_counted_and_the_tracker_keeps_serving(
         assert last["rejected"] == len(bad), last
         assert last["rejected_cam"] == 1 and last["rejected_v"] == 1
         assert tracks, "no tick after the bad messages"
-        log = (tmp_path / "tracker.log").read_text()
-        assert "rejected a detections message: boxes[0][3]: must be finite" in log
-    finally:
-        for p in (tracker, router):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                p.wait(timeout=10)
+    log = log_file.read_text()
+    assert "rejected a detections message: boxes[0][3]: must be finite" in log
 
 
 def test_up_checks_every_input_before_starting(bus_suite: Path, tmp_path: Path) -> None:

@@ -230,3 +230,22 @@ def test_collision_message_optional_fields_round_trip_and_old_ones_decode() -> N
     wire = old.to_wire()
     assert "kind" not in wire and "alarm" not in wire
     assert decode_collision(encode(old)) == old
+
+
+def test_detections_say_when_they_were_sent_and_status_carries_clock_offsets() -> None:
+    from dataclasses import replace
+
+    from vtwin.common.messages import StatusMessage, decode_status
+
+    sent = replace(DET, sent=1700000000.31)
+    assert decode_detections(encode(sent)).sent == 1700000000.31
+    assert "sent" not in DET.to_wire() and decode_detections(encode(DET)).sent is None
+    st = StatusMessage(1.0, "tracker", "i", {"cam1": "clock"}, {}, {}, {"cam1": -0.4})
+    assert decode_status(encode(st)).offsets == {"cam1": -0.4}
+    assert "offsets" not in replace(st, offsets={}).to_wire()
+    with pytest.raises(MessageError) as e:
+        decode_detections(msgpack.packb({**DET.to_wire(), "sent": "noon"}))
+    assert e.value.field == "sent"
+    with pytest.raises(MessageError) as e:
+        decode_status(msgpack.packb({**st.to_wire(), "offsets": {"cam1": math.inf}}))
+    assert "offsets" in e.value.field

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -157,3 +158,20 @@ def test_watch_shows_a_pair_from_min_p_and_clears_it_once() -> None:
     assert states == [None, "alarm", "alarm", "risk", "clear", None, "alarm"]
     assert f.state(msg(0.9, ids=(1, 2))) == "alarm" and f.state(msg(0.0, ids=(1, 2))) == "clear"
     assert len(local_time(1_765_000_000.257)) == 11 and local_time(1_765_000_000.257)[-3:] == ".25"
+
+
+def test_the_status_line_names_cameras_whose_clock_is_off() -> None:
+    import time
+
+    from vtwin.common.messages import StatusMessage, encode
+    from vtwin.services.watch import StatusBoard
+
+    board = StatusBoard("twin", "tcp/127.0.0.1:1")  # never entered: no session
+    st = StatusMessage(
+        time.time(), "tracker", "i", {"cam1": "up", "cam2": "up", "cam3": "clock"},
+        {"ticks": 9}, {}, {"cam1": 0.004, "cam2": -0.5, "cam3": 3.0},
+    )  # fmt: skip
+    board.on_status(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: encode(st))))
+    line = board.line()
+    assert "cams up cam1,cam2 down -" in line and "clock too far off cam3" in line
+    assert "clocks cam2 -0.50s, cam3 +3.00s" in line  # cam1's 4 ms is not worth a word
