@@ -6,6 +6,13 @@ logger or router restart; the callback only enqueues. A writer thread commits in
 SQLite in WAL mode; the natural key ``(site, zone, t, a, b)`` drops duplicates, which
 recovery produces by design. Only this process writes the database.
 
+A disk that fills, turns read-only or a database another process keeps locked does not stop
+it: the rows a write could not store are held in memory (``--hold`` rows at most; beyond, the
+oldest are dropped and counted ``lost``) and written again every ``retry_s``; status says so
+(``info.disk``: the error; counts ``held``, ``lost``, ``disk_errors``) and so does its log,
+once when it starts and once when the held rows are stored. A database it cannot open at
+start is an error (one line, exit 1).
+
 History: ``vtwin/<site>/log/collision?since=T;until=T;pair=A,B;limit=N`` answers one reply,
 a msgpack map ``{v: 1, rows: [collision message maps + "site"], truncated: bool}``, in time
 order.
@@ -92,56 +99,71 @@ class LoggerOptions:
     flush_s: float = 0.1
     queue: int = 200_000
     status_period_s: float = 1.0
+    hold: int = 100_000  # rows held while the database cannot be written
+    retry_s: float = 1.0  # how often a failed write is tried again
 
 
 class CollisionLog:
     """The SQLite file: schema, batched idempotent inserts, history queries."""
 
-    def __init__(self, file: Path) -> None:
+    def __init__(self, file: Path, busy_s: float = 0.5) -> None:
+        """Open (or make) the file; RuntimeError names it when that fails. A write waits at
+        most ``busy_s`` for another process's lock."""
         file.parent.mkdir(parents=True, exist_ok=True)
         self.file = file
-        self.db = sqlite3.connect(str(file), check_same_thread=False)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
-        self.db.executescript(SCHEMA)
-        have = {r[1] for r in self.db.execute("PRAGMA table_info(collision)")}
-        for name, kind in ADDED_COLUMNS:
-            if name not in have:
-                self.db.execute(f"ALTER TABLE collision ADD COLUMN {name} {kind}")
-        self.db.commit()
+        try:
+            self.db = sqlite3.connect(str(file), check_same_thread=False, timeout=busy_s)
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=NORMAL")
+            self.db.executescript(SCHEMA)
+            have = {r[1] for r in self.db.execute("PRAGMA table_info(collision)")}
+            for name, kind in ADDED_COLUMNS:
+                if name not in have:
+                    self.db.execute(f"ALTER TABLE collision ADD COLUMN {name} {kind}")
+            self.db.commit()
+        except sqlite3.Error as e:
+            raise RuntimeError(f"{file}: cannot open the collision database: {e}") from None
         self._lock = threading.Lock()
 
     def insert(self, rows: list[tuple[str, CollisionMessage, float]]) -> int:
-        """Store ``(site, message, received)`` rows; returns how many were new."""
+        """Store ``(site, message, received)`` rows; returns how many were new. All or none:
+        on ``sqlite3.Error`` (disk full, read-only, locked) nothing is stored."""
         with self._lock:
-            before = self.db.total_changes
-            self.db.executemany(
-                f"INSERT OR IGNORE INTO collision ({COLUMNS}) VALUES ({','.join('?' * 17)})",
-                [
-                    (
-                        site,
-                        m.zone,
-                        m.t,
-                        m.ids[0],
-                        m.ids[1],
-                        m.p,
-                        m.n_comb,
-                        m.n_col,
-                        m.paths[0],
-                        m.paths[1],
-                        m.at[0],
-                        m.at[1],
-                        m.in_s,
-                        received,
-                        m.kind,
-                        m.yields,
-                        None if m.alarm is None else int(m.alarm),
-                    )
-                    for site, m, received in rows
-                ],
-            )
-            self.db.commit()
-            return self.db.total_changes - before
+            try:
+                return self._insert(rows)
+            except sqlite3.Error:
+                self.db.rollback()
+                raise
+
+    def _insert(self, rows: list[tuple[str, CollisionMessage, float]]) -> int:
+        before = self.db.total_changes
+        self.db.executemany(
+            f"INSERT OR IGNORE INTO collision ({COLUMNS}) VALUES ({','.join('?' * 17)})",
+            [
+                (
+                    site,
+                    m.zone,
+                    m.t,
+                    m.ids[0],
+                    m.ids[1],
+                    m.p,
+                    m.n_comb,
+                    m.n_col,
+                    m.paths[0],
+                    m.paths[1],
+                    m.at[0],
+                    m.at[1],
+                    m.in_s,
+                    received,
+                    m.kind,
+                    m.yields,
+                    None if m.alarm is None else int(m.alarm),
+                )
+                for site, m, received in rows
+            ],
+        )
+        self.db.commit()
+        return self.db.total_changes - before
 
     def history(
         self,
@@ -292,12 +314,50 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
         log.info("logger: %s (%d rows already)", opts.db, store.count())
         last_flush, last_status = time.time(), 0.0
         batch: list[tuple[str, CollisionMessage, float]] = []
+        disk_error: str | None = None  # why the last write failed; None: writing
+        disk_since, retry_at, held_max = 0.0, 0.0, 0
+        lost, disk_errors = 0, 0
 
-        def flush() -> None:
-            nonlocal batch
-            if batch:
+        def bound() -> None:
+            """While writes fail: at most ``hold`` rows, the newest; the rest counted lost."""
+            nonlocal batch, lost, held_max
+            if len(batch) > opts.hold:
+                lost += len(batch) - opts.hold
+                batch = batch[-opts.hold :]
+            held_max = max(held_max, len(batch))
+
+        def flush(final: bool = False) -> None:
+            nonlocal batch, disk_error, disk_since, retry_at, disk_errors
+            if not batch or (disk_error is not None and time.time() < retry_at and not final):
+                return
+            try:
                 stored[0] += store.insert(batch)
-                batch = []
+            except sqlite3.Error as e:  # full, read-only, locked: hold the rows, try again
+                disk_errors += 1
+                retry_at = time.time() + opts.retry_s
+                bound()
+                if disk_error is None:
+                    disk_since = time.time()
+                    log.warning(
+                        "%s: cannot write (%s); holding what arrives (at most %d rows), "
+                        "trying again every %g s",
+                        opts.db,
+                        e,
+                        opts.hold,
+                        opts.retry_s,
+                    )
+                disk_error = str(e)
+                return
+            if disk_error is not None:
+                log.info(
+                    "%s: writable again after %.1f s: %d held rows stored (%d lost)",
+                    opts.db,
+                    time.time() - disk_since,
+                    len(batch),
+                    lost,
+                )
+                disk_error = None
+            batch = []
 
         def accept(items: list[tuple[str, bytes, float]]) -> None:
             for key, payload, received in items:
@@ -312,12 +372,21 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
             heartbeat.beat()
             item = inbox.get(timeout=opts.flush_s)
             accept(([item] if item is not None else []) + inbox.drain())
+            if disk_error is not None:
+                bound()
             if len(batch) >= opts.batch or time.time() - last_flush >= opts.flush_s:
                 flush()
                 last_flush = time.time()
             if stop.is_set():
                 accept(inbox.drain())  # what is still queued, then stop
-                flush()
+                flush(final=True)
+                if batch:
+                    log.error(
+                        "%s: stopping with %d received rows not stored (%s)",
+                        opts.db,
+                        len(batch),
+                        disk_error,
+                    )
                 break
             if time.time() - last_status >= opts.status_period_s:
                 last_status = time.time()
@@ -333,9 +402,14 @@ def run_logger(opts: LoggerOptions, stop: StopFlag | None = None) -> int:
                                 "dropped": inbox.dropped,
                                 "queued": len(inbox),
                                 "queue_high": inbox.high_water,
+                                "held": len(batch) if disk_error is not None else 0,
+                                "held_high": held_max,
+                                "lost": lost,
+                                "disk_errors": disk_errors,
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
                             },
+                            info={} if disk_error is None else {"disk": disk_error},
                         )
                     )
                 )
@@ -355,6 +429,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=Path(os.environ.get("VTWIN_DB") or DEFAULT_DB),
         help="SQLite file ($VTWIN_DB)",
     )
+    p.add_argument(
+        "--hold",
+        type=int,
+        default=LoggerOptions.hold,
+        help="rows kept in memory while the database cannot be written (disk full, "
+        "read-only, locked); beyond, the oldest are dropped and counted 'lost'",
+    )
     add_site_argument(p, required=False)
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
@@ -363,5 +444,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     name = SiteConfig.load(args.site).site if args.site else LoggerOptions.site
-    opts = LoggerOptions(db=args.db, zenoh=ZenohOptions.from_args(args), site=name)
+    if args.hold < 1:
+        raise ValueError(f"--hold must be at least 1 row, got {args.hold}")
+    opts = LoggerOptions(db=args.db, zenoh=ZenohOptions.from_args(args), site=name, hold=args.hold)
     return run_logger(opts, stop)

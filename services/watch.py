@@ -135,7 +135,12 @@ class StatusBoard(StatusStore):
                     f" {c.get('latency_ms_p50', 0)} ms p99 {c.get('latency_ms_p99', 0)} ms"
                 )
             elif st.service == "logger":
-                parts.append(f"logger{stale}: {st.counts.get('stored', 0)} stored")
+                disk = st.info.get("disk")
+                parts.append(
+                    f"logger{stale}: {st.counts.get('stored', 0)} stored"
+                    + (f" DISK: {disk}, {st.counts.get('held', 0)} held" if disk else "")
+                    + (f", {st.counts['lost']} lost" if st.counts.get("lost") else "")
+                )
             elif st.service == "detector":
                 cam = next(iter(st.cams), "?")
                 parts.append(

@@ -175,3 +175,18 @@ def test_the_status_line_names_cameras_whose_clock_is_off() -> None:
     line = board.line()
     assert "cams up cam1,cam2 down -" in line and "clock too far off cam3" in line
     assert "clocks cam2 -0.50s, cam3 +3.00s" in line  # cam1's 4 ms is not worth a word
+
+
+def test_the_status_line_says_when_the_loggers_disk_cannot_be_written() -> None:
+    import time
+
+    from vtwin.common.messages import StatusMessage, encode
+    from vtwin.services.watch import StatusBoard
+
+    board = StatusBoard("twin", "tcp/127.0.0.1:1")
+    st = StatusMessage(
+        time.time(), "logger", "i", {}, {"stored": 40, "held": 12, "lost": 0},
+        {"disk": "database or disk is full"},
+    )  # fmt: skip
+    board.on_status(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: encode(st))))
+    assert board.line() == "logger: 40 stored DISK: database or disk is full, 12 held"
