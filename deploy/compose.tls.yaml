@@ -4,29 +4,29 @@
 #
 # Secrets come from ${VTWIN_SECRETS_DIR:-./secrets} (README, "Security", makes them with
 # openssl): ca.pem, router.key, router.pem (its certificate must name the host `router`, and
-# `localhost` for clients on the host), users (one `user:password` line per client) and
-# vtwin.password (the services' password; user `vtwin`). Compose mounts each at
-# /run/secrets/<name>. Only the router reads `users` and its key.
+# `localhost` for clients on the host), users (one `user:password` line per client) and one
+# <user>.password per service. Compose mounts each at /run/secrets/<name>. Only the router
+# reads `users` and its key. The router's access control comes from the site file
+# (`vtwin router --access-control`): each service publishes only its own messages under its
+# own user (detector, tracker, collision, logger); any other user may only read collision
+# messages and status and query the history.
 name: vtwin
 
 x-tls-env: &tls-env
   VTWIN_ZENOH_CONNECT: tls/router:7447
   VTWIN_ZENOH_CONFIG: /etc/vtwin/zenoh/client-tls.json5
-  VTWIN_ZENOH_USER: vtwin
-  VTWIN_ZENOH_PASSWORD_FILE: /run/secrets/vtwin.password
   VTWIN_SITE: /site/site.yaml
   VTWIN_HEALTH_FILE: /tmp/vtwin-alive
 
-x-client-secrets: &client-secrets
-  - ca.pem
-  - vtwin.password
-
 services:
   router:
-    command: ["vtwin", "router", "--zenoh-config", "/etc/vtwin/zenoh/router-tls.json5"]
+    command: ["vtwin", "router", "--zenoh-config", "/etc/vtwin/zenoh/router-tls.json5",
+              "--access-control", "/site/site.yaml"]
     # TLS and passwords: the port is published on every interface (the plain one on loopback).
     ports: !override
       - "${VTWIN_HOST_PORT:-7447}:7447"
+    volumes:
+      - ${VTWIN_SITE_DIR:-./twin-site}:/site:ro
     secrets:
       - router.key
       - router.pem
@@ -35,25 +35,33 @@ services:
   detector:
     environment:
       <<: *tls-env
+      VTWIN_ZENOH_USER: detector  # any camera of the site: replicas claim one each
+      VTWIN_ZENOH_PASSWORD_FILE: /run/secrets/detector.password
       VTWIN_SOURCE: /site/${VTWIN_SCENARIO:-s000}/{camera}.mp4
       VTWIN_START_AT: clock
-    secrets: *client-secrets
+    secrets: [ca.pem, detector.password]
 
   tracker:
     environment:
       <<: *tls-env
-    secrets: *client-secrets
+      VTWIN_ZENOH_USER: tracker
+      VTWIN_ZENOH_PASSWORD_FILE: /run/secrets/tracker.password
+    secrets: [ca.pem, tracker.password]
 
   collision:
     environment:
       <<: *tls-env
-    secrets: *client-secrets
+      VTWIN_ZENOH_USER: collision
+      VTWIN_ZENOH_PASSWORD_FILE: /run/secrets/collision.password
+    secrets: [ca.pem, collision.password]
 
   logger:
     environment:
       <<: *tls-env
+      VTWIN_ZENOH_USER: logger
+      VTWIN_ZENOH_PASSWORD_FILE: /run/secrets/logger.password
       VTWIN_DB: /data/collisions.sqlite
-    secrets: *client-secrets
+    secrets: [ca.pem, logger.password]
 
 secrets:
   ca.pem:
@@ -64,5 +72,11 @@ secrets:
     file: ${VTWIN_SECRETS_DIR:-./secrets}/router.pem
   users:
     file: ${VTWIN_SECRETS_DIR:-./secrets}/users
-  vtwin.password:
-    file: ${VTWIN_SECRETS_DIR:-./secrets}/vtwin.password
+  detector.password:
+    file: ${VTWIN_SECRETS_DIR:-./secrets}/detector.password
+  tracker.password:
+    file: ${VTWIN_SECRETS_DIR:-./secrets}/tracker.password
+  collision.password:
+    file: ${VTWIN_SECRETS_DIR:-./secrets}/collision.password
+  logger.password:
+    file: ${VTWIN_SECRETS_DIR:-./secrets}/logger.password

@@ -83,6 +83,9 @@ class ZenohOptions:
     lease_ms: int = DEFAULT_LEASE_MS
     user: str | None = None  # zenoh user/password authentication, with password_file
     password_file: Path | None = None
+    # A router's: its users' ``name:password`` file, and its access control block (JSON).
+    users_file: Path | None = None
+    access_control: str | None = None
 
     def __post_init__(self) -> None:
         if not 100 <= self.lease_ms <= 600_000:
@@ -171,6 +174,14 @@ class ZenohOptions:
                 raise ValueError(f"{self.password_file}: the zenoh password file is empty")
             cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+        if self.users_file is not None:
+            if not self.users_file.is_file():
+                raise ValueError(f"{self.users_file}: zenoh users file not found")
+            cfg.insert_json5(
+                "transport/auth/usrpwd/dictionary_file", json.dumps(str(self.users_file))
+            )
+        if self.access_control is not None:
+            cfg.insert_json5("access_control", self.access_control)
         # Advanced publishers' caches and the logger's natural key need timestamps.
         cfg.insert_json5("timestamping/enabled", "true")
         return cfg

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import socket
 import time
+from pathlib import Path
 
 from vtwin.services.bus import (
     DEFAULT_ROUTER,
@@ -61,9 +63,48 @@ def wait_for_endpoint(endpoint: str, timeout: float = 10.0) -> bool:
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("router", help="a Zenoh router for the services to connect to")
+    p.add_argument(
+        "--users",
+        type=Path,
+        default=None,
+        help="user/password authentication: a file of name:password lines, one per client",
+    )
+    p.add_argument(
+        "--access-control",
+        type=Path,
+        default=None,
+        metavar="SITE",
+        help="who may publish what, from this site file: each service and camera its own "
+        "user (detector-<camera>, tracker, collision, logger, signals), everyone else may "
+        "only read collision messages and status (needs --users or a config with usrpwd)",
+    )
+    p.add_argument(
+        "--private-history",
+        action="store_true",
+        help="with --access-control: only the services may query the logger's history",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_router(ZenohOptions.from_args(args, mode="router"), StopFlag().install())
+    opts = ZenohOptions.from_args(args, mode="router")
+    if args.private_history and args.access_control is None:
+        raise ValueError("--private-history needs --access-control SITE")
+    if args.access_control is not None:
+        from vtwin.common.site import SiteConfig
+        from vtwin.services.access import access_control
+
+        if args.users is None and opts.config_file is None:
+            raise ValueError(
+                "--access-control needs user names: give --users FILE (name:password lines) "
+                "or a --zenoh-config with transport/auth/usrpwd"
+            )
+        site = SiteConfig.load(args.access_control)
+        block = access_control(
+            site.site, [c.id for c in site.cameras], public_history=not args.private_history
+        )
+        opts = dataclasses.replace(opts, access_control=json.dumps(block))
+    if args.users is not None:
+        opts = dataclasses.replace(opts, users_file=args.users)
+    return run_router(opts, StopFlag().install())

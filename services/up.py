@@ -16,7 +16,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,7 +46,15 @@ class ProcessGroup:
     log_dir: Path | None = None
     children: list[Child] = field(default_factory=list)
 
-    def start(self, name: str, args: Sequence[str], role: str | None = None) -> Child:
+    def start(
+        self,
+        name: str,
+        args: Sequence[str],
+        role: str | None = None,
+        env: Mapping[str, str] | None = None,
+    ) -> Child:
+        """Start ``vtwin <args>``; ``env`` adds to the group's environment (a service's own
+        credentials)."""
         argv = [sys.executable, "-m", "vtwin.cli", *args]
         out = None
         if self.log_dir is not None:
@@ -54,7 +62,7 @@ class ProcessGroup:
             out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - child keeps it
         proc = subprocess.Popen(
             argv,
-            env=self.env,
+            env={**self.env, **(env or {})},
             stdout=out if out is not None else None,
             stderr=subprocess.STDOUT if out is not None else None,
             stdin=subprocess.DEVNULL,
