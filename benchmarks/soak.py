@@ -113,12 +113,18 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     add_json_argument(p)
     p.add_argument("--duration", type=float, default=DURATION_S, help="seconds measured")
+    p.add_argument(
+        "--minutes", type=float, default=None, help="minutes measured (instead of --duration)"
+    )
     p.add_argument("--warmup", type=float, default=WARMUP_S, help="seconds before the first RSS")
     p.add_argument("--listen", default=LISTEN, help="the bench's router")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    result = measure(args.duration, args.warmup, args.listen, progress=not args.json)
+    duration = args.duration if args.minutes is None else args.minutes * 60.0
+    if not duration > 0:
+        raise ValueError(f"the soak must measure more than 0 s, got {duration:g}")
+    result = measure(duration, args.warmup, args.listen, progress=not args.json)
     print_result(result, args.json)
     return 0

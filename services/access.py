@@ -15,7 +15,7 @@ user                      may
                           logger's history queries to its publication caches)
 ``logger``                read every collision message; answer ``vtwin/<site>/log/collision``
 ``signals``               publish the site's signal states
-anyone else (a viewer)    read collision messages and status; query the logger's history
+anyone else (a viewer)    read collision messages, status and who is up; query the history
                           (unless the site's history is private)
 ========================  =====================================================================
 
@@ -130,6 +130,7 @@ def access_control(
         ),  # fmt: skip
         *advanced_subscriber("viewer"),
         *reads("viewer-status", [f"{s}/status", f"{s}/status/**"]),
+        *follows("viewer-alive", [f"{s}/alive/**"]),  # which services are up
     ]
     if public_history:
         viewer += asks("viewer-history", [f"{s}/log/collision"])

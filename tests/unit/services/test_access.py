@@ -52,5 +52,7 @@ def test_only_each_service_may_publish_its_own_messages() -> None:
     assert _may(b, "viewer", "query", "ingress", "vtwin/main/log/collision")
     private = access_control("main", ["cam1"], public_history=False)
     assert not _may(private, "viewer", "query", "ingress", "vtwin/main/log/collision")
-    # Nobody but a detector holds a detector's liveliness token (a camera shown up).
+    # Anyone sees which services are up; nobody but a detector holds a detector's
+    # liveliness token (a camera shown up).
+    assert _may(b, "viewer", "liveliness_query", "ingress", "vtwin/main/alive/**")
     assert not _may(b, "viewer", "liveliness_token", "ingress", "vtwin/main/alive/detector/cam1/*")
