@@ -51,9 +51,11 @@ class CameraClocks:
         # the left: the window's largest is the first (a sliding-window maximum).
         self._window: dict[str, deque[tuple[float, float]]] = {}
 
-    def observe(self, cam: str, sent: float, arrived: float) -> None:
+    def observe(self, cam: str, sent: float, arrived: float) -> bool:
         """A message of ``cam`` sent at ``sent`` (its clock) arrived at ``arrived`` (ours);
-        messages are observed in the order they arrived."""
+        messages are observed in the order they arrived. True when this message flagged the
+        camera or took its flag away."""
+        was = self.flagged(cam)
         q = self._window.setdefault(cam, deque())
         d = sent - arrived
         while q and q[-1][1] <= d:
@@ -61,6 +63,7 @@ class CameraClocks:
         q.append((arrived, d))
         while q[0][0] < arrived - self.config.window_s:
             q.popleft()
+        return self.flagged(cam) != was
 
     def offset(self, cam: str) -> float | None:
         """How far ``cam``'s clock is ahead of ours, seconds (negative: behind); None until a

@@ -138,11 +138,11 @@ def access_control(
 
     for cam in [*cameras, None]:  # None: the user for any camera of the site
         d = "detector" if cam is None else f"detector-{cam}"
-        own = [f"{s}/cam/{c}/detections" for c in ([cam] if cam else cameras)]
-        own += [f"{s}/status/detector/{c}" for c in ([cam] if cam else cameras)]
+        cams = list(cameras) if cam is None else [cam]
+        own = [f"{s}/cam/{c}/detections" for c in cams] + [f"{s}/status/detector/{c}" for c in cams]
         role(d, [
             *writes(d, own),
-            *alive(d, [f"{s}/alive/detector/{c}/*" for c in ([cam] if cam else cameras)]),
+            *alive(d, [f"{s}/alive/detector/{c}/*" for c in cams]),
             # `--camera auto` sees which cameras other detectors hold.
             *follows(f"{d}-claims", [f"{s}/alive/detector/**"]),
         ])  # fmt: skip

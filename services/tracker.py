@@ -168,13 +168,9 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                     rejected["cam"] += 1
                     log.warning("rejected detections of unknown camera %r", msg.cam)
                     continue
-                was_flagged = clocks.flagged(msg.cam)
-                if msg.sent is not None:
-                    clocks.observe(msg.cam, msg.sent, arrived)
-                t = clocks.correct(msg.cam, msg.t)
-                if clocks.flagged(msg.cam) != was_flagged:
+                if msg.sent is not None and clocks.observe(msg.cam, msg.sent, arrived):
                     o = clocks.offset(msg.cam) or 0.0
-                    if was_flagged:
+                    if not clocks.flagged(msg.cam):
                         log.info(
                             "camera %s: clock %+.3f s off ours: its frames used again", msg.cam, o
                         )
@@ -186,6 +182,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                             o,
                             opts.max_clock_offset_s,
                         )
+                t = clocks.correct(msg.cam, msg.t)
                 if t is None:
                     clock_off += 1
                     continue

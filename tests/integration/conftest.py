@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -106,3 +107,14 @@ def in_process_collisions(suite: Path, info: dict[str, Any], start: float) -> li
     ):  # fmt: skip
         out.extend(fr.collisions)
     return out
+
+
+def detector_log_counts(log_dir: Path) -> tuple[int, int]:
+    """Frames the detectors published and dropped, summed over cameras, from the last line
+    each writes to its log (``N frames read, P published, D dropped``)."""
+    published = dropped = 0
+    for log in log_dir.glob("detector-*.log"):
+        for m in re.finditer(r"frames read, (\d+) published, (\d+) dropped", log.read_text()):
+            published += int(m.group(1))
+            dropped += int(m.group(2))
+    return published, dropped

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.integration.conftest import free_endpoint
+from tests.integration.conftest import detector_log_counts, free_endpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
 
@@ -60,8 +60,8 @@ def test_each_service_publishes_only_its_own_and_forgeries_are_refused(
     def as_user(user: str) -> dict[str, str]:
         return {"VTWIN_ZENOH_USER": user, "VTWIN_ZENOH_PASSWORD_FILE": str(pw[user])}
 
-    def session(user: str) -> Any:
-        return open_session(ZenohOptions("client", (endpoint,), user=user, password_file=pw[user]))
+    def client(user: str) -> ZenohOptions:
+        return ZenohOptions("client", (endpoint,), user=user, password_file=pw[user])
 
     got: list[Any] = []
     statuses: dict[str, Any] = {}
@@ -75,7 +75,10 @@ def test_each_service_publishes_only_its_own_and_forgeries_are_refused(
                     env=as_user("logger"))  # fmt: skip
         for svc in ("collision", "tracker"):
             group.start(svc, [svc, "--site", site], env=as_user(svc))
-        with session("viewer") as viewer, session("detector-cam1") as forger:
+        with (
+            open_session(client("viewer")) as viewer,
+            open_session(client("detector-cam1")) as forger,
+        ):
             viewer.declare_subscriber(
                 "vtwin/**/collision", lambda s: got.append(decode_collision(s.payload.to_bytes()))
             )
@@ -120,8 +123,7 @@ def test_each_service_publishes_only_its_own_and_forgeries_are_refused(
                 assert time.time() < deadline, "the detectors did not finish"
                 time.sleep(0.2)
             time.sleep(3.0)
-            rows = query_history("twin", ZenohOptions("client", (endpoint,), user="viewer",
-                                                       password_file=pw["viewer"]), {})  # fmt: skip
+            rows = query_history("twin", client("viewer"), {})
     finally:
         group.stop_all()
     published = statuses["collision"].counts["published"]
@@ -131,8 +133,7 @@ def test_each_service_publishes_only_its_own_and_forgeries_are_refused(
     # and the logger, once; the tracker got every camera's frames and nothing more.
     assert published > 0 and len(real) == published, (published, len(got))
     assert len(rows) == published and all(tuple(r["ids"]) != FORGED for r in rows)
-    logs = "\n".join(p.read_text() for p in (tmp_path / "logs").glob("detector-*.log"))
-    sent = sum(int(w.split()[0]) for w in logs.split("frames read, ")[1:])
+    sent, _ = detector_log_counts(tmp_path / "logs")
     assert tracker["received"] == sent and tracker["rejected"] == 0, (sent, tracker)
     # The forged tracks (far in the future) would have made every real tick after them stale.
     assert statuses["collision"].counts.get("stale", 0) == 0, statuses["collision"].counts

@@ -19,7 +19,11 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[2]
 
-from tests.integration.conftest import free_endpoint, in_process_collisions  # noqa: E402
+from tests.integration.conftest import (  # noqa: E402
+    detector_log_counts,
+    free_endpoint,
+    in_process_collisions,
+)
 
 
 def descendants(pid: int) -> set[int]:
@@ -134,7 +138,7 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
             procs |= descendants(up.pid)
         # A tick is missing only where every camera dropped that frame (replayed at half speed
         # so a busy 2-core machine drops few; the detectors' logs count what they dropped).
-        dropped = _detector_drops(tmp_path / "logs")
+        dropped = detector_log_counts(tmp_path / "logs")[1]
         assert len(tracks) >= n_frames - 2 - dropped, f"{len(tracks)} ticks of {n_frames}"
         start = min(starts)
         named = _truth_pair(bus_suite, info, tracks, cols, start)
@@ -207,13 +211,7 @@ def _distributed_run(
         if up.poll() is None:
             up.send_signal(signal.SIGTERM)
             up.wait(timeout=20)
-    return cols, min(starts), _detector_drops(tmp_path / "logs"), counts
-
-
-def _detector_drops(log_dir: Path) -> int:
-    """Frames the detectors dropped, summed over cameras, from their logs' last lines."""
-    logs = "\n".join(p.read_text() for p in log_dir.glob("detector-*.log"))
-    return sum(int(w.split()[0]) for w in logs.split("published, ")[1:])
+    return cols, min(starts), detector_log_counts(tmp_path / "logs")[1], counts
 
 
 def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(

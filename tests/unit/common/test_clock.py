@@ -54,6 +54,8 @@ def test_a_slow_detector_is_not_taken_for_a_clock_behind() -> None:
 
 def test_a_clock_too_far_off_is_flagged_until_it_is_fixed() -> None:
     clocks = CameraClocks(ClockConfig(max_offset_s=1.0))
+    assert clocks.observe("cam4", 999.0 - 3.0, 999.001)  # the first message flags it
+    assert not clocks.observe("cam4", 999.05 - 3.0, 999.051)  # still flagged: no change
     last = _feed(clocks, "cam4", -3.0, [0.002] * 20)
     assert clocks.flagged("cam4") and clocks.correct("cam4", 10.0) is None
     # The host's clock is set right: within a window the old offset is forgotten.
