@@ -1,9 +1,11 @@
 """``vtwin bench soak``: the whole distributed pipeline (router, four detectors on looping twin
 videos at 20 fps in real time, tracker, collision service, logger) for ``--duration`` seconds
 (default 300). Prints per process the resident memory (VmRSS) after a warm-up and at the end,
-its growth, its CPU over the measured time, every queue's high-water mark, frames dropped and
-late, and collision messages published against stored (the logger's file); the target is < 5%
-growth and nothing lost. `vtwin bench soak --duration 3600` is the hour-long run."""
+its growth (over the whole measured time and over its second half, which tells memory that
+levels off from memory that keeps growing), samples between, its CPU over the measured time,
+every queue's high-water mark, frames dropped and late, and collision messages published
+against stored (the logger's file); the target is < 5% growth and nothing lost.
+`vtwin bench soak --minutes 60` is the hour-long run."""
 
 from __future__ import annotations
 
@@ -51,10 +53,17 @@ def measure(
         meter = live.cpu_meter()
         meter.begin()
         t0 = time.time()
+        series: list[dict[str, Any]] = []
+        every = max(5.0, duration_s / 30.0)
+        next_sample = 0.0
         with tqdm(
             total=int(duration_s), unit="s", desc="soak", disable=bar_disabled(progress)
         ) as bar:
             while (left := t0 + duration_s - time.time()) > 0:
+                if (now := time.time() - t0) >= next_sample:
+                    rss = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+                    series.append({"t_s": round(now, 1), "rss_kib": rss})
+                    next_sample += every
                 time.sleep(min(1.0, left))
                 bar.n = int(time.time() - t0)
                 bar.refresh()
@@ -67,6 +76,8 @@ def measure(
         db = live.db
     info = live.info
     growth = {n: round((end[n] - start[n]) / start[n], 4) for n in start if n in end}
+    mid = next((s["rss_kib"] for s in series if s["t_s"] >= duration_s / 2), start)
+    growth_half = {n: round((end[n] - mid[n]) / mid[n], 4) for n in mid if n in end}
     with sqlite3.connect(db) as con:
         stored = con.execute("SELECT COUNT(*) FROM collision").fetchone()[0]
     dets = [s for s in statuses if s.service == "detector"]
@@ -82,6 +93,8 @@ def measure(
         "rss_kib_end": end,
         "rss_growth": growth,
         "max_rss_growth": max(growth.values()) if growth else None,
+        "rss_growth_second_half": growth_half,
+        "rss_kib_series": series,
         "target_growth": TARGET_GROWTH,
         "cpu_cores": {n: round(v / cpu["window_s"], 3) for n, v in cpu["cpu_s"].items()},
         "cpu_share": cpu["cpu_share"],

@@ -52,7 +52,10 @@ __all__ = ["CollisionOptions", "add_parser", "collision_publisher", "run", "run_
 
 log = logging.getLogger("vtwin.collision")
 
-CACHE_SAMPLES = 10_000  # per zone: what a restarted logger can recover
+# Per zone, what a restarted logger (or a late subscriber) can recover: a minute at 20 ticks a
+# second, one message per risky pair and tick. A count, not an age (Zenoh's cache is counted);
+# bounded small enough that it is full within minutes, so memory levels off.
+CACHE_SAMPLES = 1200
 
 
 @dataclass(frozen=True)
@@ -62,28 +65,42 @@ class CollisionOptions:
     queue: int = 64
     status_period_s: float = 1.0
     paths: Path | None = None  # the path map whose rules of the road apply (default: the site's)
+    cache: int = CACHE_SAMPLES  # collision messages kept per zone for late subscribers
+
+    def __post_init__(self) -> None:
+        if self.cache < 1:
+            raise ValueError(f"--cache must be at least 1 message per zone, got {self.cache}")
 
 
 def load_rules(site: SiteConfig, paths: Path | None = None) -> SiteRules:
-    """The rules of the road in the site's path map (``paths`` or the site's ``paths_file``);
-    none when there is no path map (every conflict is then judged by the forecast alone)."""
+    """The rules of the road along the site's path map (``paths`` or the site's
+    ``paths_file``): the site file's ``junctions``, else the path map's own; none when there is
+    no path map (every conflict is then judged by the forecast alone)."""
     pfile = paths or site.paths_file
     if not Path(pfile).exists():
         if paths is not None:
             raise PathMapError(f"{paths}: paths file not found")
         log.info("no path map at %s: no rules of the road, the forecast alone", pfile)
         return SiteRules()
-    return PathMap.load(pfile).rules
+    rules = site.rules(PathMap.load(pfile))
+    log.info(
+        "rules of the road from %s: %d conflicts, %d with a path that gives way",
+        site.where if site.junctions else pfile,
+        len(rules.conflicts),
+        sum(c.yields is not None for c in rules.conflicts),
+    )
+    return rules
 
 
-def collision_publisher(session: zenoh.Session, key: str) -> Any:
-    """The AdvancedPublisher collision messages go through (see docs/design.md)."""
+def collision_publisher(session: zenoh.Session, key: str, cache: int = CACHE_SAMPLES) -> Any:
+    """The AdvancedPublisher collision messages go through (see docs/design.md); it keeps the
+    last ``cache`` messages for subscribers that recover what they missed."""
     return zext.declare_advanced_publisher(
         session,
         key,
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
-        cache=zext.CacheConfig(max_samples=CACHE_SAMPLES),
+        cache=zext.CacheConfig(max_samples=cache),
         sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
         publisher_detection=True,
     )
@@ -182,7 +199,9 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
                 for m in out:
                     pub = pubs.get(m.zone)
                     if pub is None:
-                        pub = pubs[m.zone] = collision_publisher(session, keys.collision(m.zone))
+                        pub = pubs[m.zone] = collision_publisher(
+                            session, keys.collision(m.zone), opts.cache
+                        )
                     pub.put(encode(m))
                     published += 1
                     pair = (m.zone, m.ids)
@@ -241,11 +260,20 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--paths", type=Path, default=None, help="path map with the rules (default: the site's)"
     )
+    p.add_argument(
+        "--cache",
+        type=int,
+        default=CACHE_SAMPLES,
+        help="collision messages kept per zone for a restarted logger to recover "
+        f"(default {CACHE_SAMPLES}: a minute at 20 ticks a second)",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    opts = CollisionOptions(
+        site=args.site, zenoh=ZenohOptions.from_args(args), paths=args.paths, cache=args.cache
+    )
     stop = StopFlag().install()
-    opts = CollisionOptions(site=args.site, zenoh=ZenohOptions.from_args(args), paths=args.paths)
     return run_collision(opts, stop)

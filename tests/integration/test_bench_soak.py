@@ -21,6 +21,10 @@ def test_bench_soak_short_reports_memory_cpu_queues_and_nothing_lost() -> None:
     names = set(out["rss_kib_start"])
     assert {"tracker", "collision", "logger", "detector-cam1"} <= names
     assert set(out["cpu_cores"]) == names and 0 < out["cpu_share"] <= 1
+    # Memory sampled between start and end (every 5 s at least), and growth over the second half.
+    assert len(out["rss_kib_series"]) >= 2 and out["rss_kib_series"][0]["t_s"] < 1
+    assert set(out["rss_kib_series"][-1]["rss_kib"]) == names
+    assert set(out["rss_growth_second_half"]) == names
     assert all(v >= 1 for k, v in out["queue_high"].items() if k.startswith("tracker/"))
     assert out["collision_published"] > 0
     assert out["collision_published"] == out["collision_stored"], out

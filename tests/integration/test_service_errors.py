@@ -42,6 +42,8 @@ SITE = REPO / "deploy" / "example-site" / "site.yaml"
         (["detector", "--site", str(SITE), "--camera", "cam1", "--source", "x.mp4",
           "--clock-offset-s", "nan"], "--clock-offset-s and --clock-drift must be finite"),
         (["up", "--site", str(SITE), "--max-wait-ms", "-5"], "--max-wait-ms must be >= 0"),
+        (["collision", "--site", str(SITE), "--cache", "0"],
+         "--cache must be at least 1 message per zone, got 0"),
     ],
 )  # fmt: skip
 def test_bad_arguments_and_files_give_one_clear_line(args: list[str], message: str) -> None:
