@@ -78,6 +78,16 @@ class RoutePath:
         """Unit driving direction at arc lengths ``s``."""
         return tangent_at_arc(self.points, self.arc, s)
 
+    def arc_of(self, xy: ArrayLike) -> float:
+        """Arc length of the point of the path nearest ``xy`` (extended straight past its
+        ends, so a stop line before the first point gets a negative arc length)."""
+        q = np.asarray(xy, dtype=np.float64).reshape(2)
+        i = int(np.argmin(np.hypot(*(self.points - q).T)))
+        if i == 0 or i == len(self.points) - 1:
+            t = self.tangent(np.array([self.arc[i]]))[0]
+            return float(self.arc[i] + np.dot(q - self.points[i], t))
+        return float(self.arc[i])
+
 
 @dataclass(frozen=True)
 class Association:

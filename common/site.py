@@ -20,9 +20,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from vtwin.common.calibration import GroundFrame
 from vtwin.common.collision import CollisionConfig
+from vtwin.common.conflicts import JunctionRules, StopLine, rules_from_hand
 from vtwin.common.geometry import PinholeCamera
+from vtwin.common.paths import PathMap
 from vtwin.common.prediction import PredictionConfig
 from vtwin.common.risk import RiskConfig
+from vtwin.common.rules import RulesError, SiteRules
 from vtwin.common.tracking import TrackerConfig
 
 __all__ = [
@@ -225,6 +228,53 @@ class ZoneConfig:
 
 
 @dataclass(frozen=True)
+class GiveWayConfig:
+    """One path that gives way to others where they meet (cross or merge)."""
+
+    path: str = _f("", "the path that gives way (an id of the path map)")
+    to: list[str] = _f([], "the paths it gives way to")
+
+
+@dataclass(frozen=True)
+class StopLineConfig:
+    """Where a path stops when it must: ``at`` a ground point or ``s`` an arc length; ``tls``
+    and ``link`` name its letter in a signal feed."""
+
+    path: str = _f("", "the path (an id of the path map)")
+    at: list[float] | None = _f(None, "[x, y] of the stop line on the ground, m")
+    s: float | None = _f(None, "or: the stop line's arc length along the path, m", -1e4, 1e4)
+    tls: str = _f("", "traffic light of the signal feed (vtwin/<site>/signal/<tls>)")
+    link: int | None = _f(None, "index of this path's letter in the light's state", 0, 1000)
+
+
+@dataclass(frozen=True)
+class JunctionConfig:
+    """A junction's rules of the road written by hand (a real site has no network to derive
+    them from): conflict points come from the path map's geometry, who gives way from here."""
+
+    id: str = _f("junction", "junction id, unique in the site")
+    give_way: list[GiveWayConfig] = _f([], "who gives way to whom where their paths meet")
+    stop_lines: list[StopLineConfig] = _f([], "stop lines and signal links")
+
+    def rules(self) -> JunctionRules:
+        """The junction as :func:`vtwin.common.conflicts.rules_from_hand` takes it."""
+        yields: dict[str, list[str]] = {}
+        for g in self.give_way:
+            yields.setdefault(g.path, []).extend(g.to)
+        lines = [
+            StopLine(
+                ln.path,
+                (ln.at[0], ln.at[1]) if ln.at is not None else None,
+                ln.s,
+                ln.tls or None,
+                ln.link,
+            )
+            for ln in self.stop_lines
+        ]
+        return JunctionRules(self.id, yields, tuple(lines))
+
+
+@dataclass(frozen=True)
 class SiteConfig:
     """A whole site."""
 
@@ -233,10 +283,16 @@ class SiteConfig:
     cameras: list[CameraConfig] = _f([], "cameras")
     zones: list[ZoneConfig] = _f([], "zones")
     ground: GroundConfig | None = _f(None, "the site frame's place on the Earth (optional)")
+    junctions: list[JunctionConfig] = _f(
+        [],
+        "rules of the road written by hand (instead of those in the path map): who gives way, "
+        "stop lines, signal links",
+    )
     thresholds: Thresholds = field(
         default_factory=Thresholds, metadata={"description": "algorithm thresholds"}
     )
     base_dir: Path = field(default=Path("."), compare=False, metadata={"internal": True})
+    where: str = field(default="<site>", compare=False, metadata={"internal": True})
 
     @property
     def paths_file(self) -> Path:
@@ -249,6 +305,17 @@ class SiteConfig:
             if cam.id == cam_id:
                 return cam
         raise KeyError(cam_id)
+
+    def rules(self, path_map: PathMap) -> SiteRules:
+        """The rules of the road along ``path_map``: the site file's ``junctions`` where it has
+        any (conflict points from the paths' geometry, the map's turn counts kept), else the
+        path map's own (derived from a twin's network, or none)."""
+        if not self.junctions:
+            return path_map.rules
+        try:
+            return rules_from_hand(path_map, [j.rules() for j in self.junctions])
+        except RulesError as exc:
+            raise SiteConfigError(f"{self.where}: junctions: {exc}") from None
 
     def zone_of(self, xy: ArrayLike, default: str = "site") -> str:
         """Id of the first zone containing the point, else ``default``."""
@@ -263,7 +330,7 @@ class SiteConfig:
         site = _parse(cls, doc, where, "")
         for check in _SITE_CHECKS:
             check(site, where)
-        return dataclasses.replace(site, base_dir=base_dir or Path("."))
+        return dataclasses.replace(site, base_dir=base_dir or Path("."), where=where)
 
     @classmethod
     def load(cls, file: str | Path) -> SiteConfig:
@@ -452,6 +519,27 @@ def _ground_valid(site: SiteConfig, where: str) -> None:
         raise _err(where, "ground.origin", f"must be [lat, lon] in degrees, got {g.origin}")
 
 
+def _junctions_valid(site: SiteConfig, where: str) -> None:
+    seen: set[str] = set()
+    for k, jn in enumerate(site.junctions):
+        if not jn.id or jn.id in seen:
+            raise _err(where, f"junctions[{k}].id", f"must be set and unique, got {jn.id!r}")
+        seen.add(jn.id)
+        for i, g in enumerate(jn.give_way):
+            if not g.path or not g.to:
+                raise _err(where, f"junctions[{k}].give_way[{i}]", "needs 'path' and 'to'")
+        for i, ln in enumerate(jn.stop_lines):
+            key = f"junctions[{k}].stop_lines[{i}]"
+            if not ln.path:
+                raise _err(where, f"{key}.path", "must be set")
+            if (ln.at is None) == (ln.s is None):
+                raise _err(where, key, "give either 'at' ([x, y]) or 's' (arc length)")
+            if ln.at is not None and len(ln.at) != 2:
+                raise _err(where, f"{key}.at", "must be [x, y]")
+            if bool(ln.tls) != (ln.link is not None):
+                raise _err(where, key, "'tls' and 'link' go together")
+
+
 def _site_name(site: SiteConfig, where: str) -> None:
     if not site.site or any(c in site.site for c in "/*$?# "):
         raise _err(where, "site", f"must be a non-empty key-safe name, got {site.site!r}")
@@ -463,4 +551,5 @@ _SITE_CHECKS = (
     _camera_calibration,
     _zones_valid,
     _ground_valid,
+    _junctions_valid,
 )

@@ -107,10 +107,11 @@ def replay_videos(
     start: float = 0.0,
 ) -> Iterator[ReplayFrame]:
     """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision,
-    with the path map's rules and, where the scenario has them, its signal states stamped as
-    ``vtwin signals`` stamps them (the collision service gets the same)."""
+    with the site's rules (its own or its path map's) and, where the scenario has them, its
+    signal states stamped as ``vtwin signals`` stamps them (the collision service gets the
+    same)."""
     fusion = FusionStage(site, path_map)
-    collision = CollisionStage.for_site(site, path_map.rules)
+    collision = CollisionStage.for_site(site, site.rules(path_map))
     truth = scenario_dir / "truth.msgpack"
     if truth.is_file():
         for sig in timeline(truth, start):

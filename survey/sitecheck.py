@@ -4,7 +4,9 @@ Every key is checked as the services check it (:class:`vtwin.common.site.SiteCon
 per camera, its source (a file that exists and reads, or a live URL taken as given), its
 calibration (a homography, or intrinsics and pose) and where the image's centre and bottom
 centre land on the ground, its detect model; per zone its area; the path map (present, how
-many paths, rules or not) with the command that makes one when it is missing.
+many paths and their ids, the rules of the road: from the site file's `junctions` or the path
+map, how many conflicts, how many with a path that gives way) with the command that makes one
+when it is missing.
 Exit status 1 when something would stop ``vtwin up``.
 """
 
@@ -81,7 +83,14 @@ def check_site(file: Path) -> dict[str, Any]:
     if site.paths_file.is_file():
         try:
             pm = PathMap.load(site.paths_file)
-            paths.update(paths=len(pm), rules=bool(pm.rules))
+            paths.update(paths=len(pm), ids=list(pm.ids), rules=bool(pm.rules))
+            rules = site.rules(pm)
+            paths.update(
+                rules=bool(rules),
+                rules_from="site file" if site.junctions else "path map",
+                conflicts=len(rules.conflicts),
+                give_way=sum(c.yields is not None for c in rules.conflicts),
+            )
         except (PathMapError, ValueError) as exc:
             problems.append(str(exc))
     else:
@@ -126,7 +135,14 @@ def _print(report: dict[str, Any]) -> None:
         print("  no zones: collision messages go to zone 'site'")
     p = report["paths"]
     if "paths" in p:
-        print(f"  paths {p['file']}: {p['paths']} paths, {'with' if p['rules'] else 'no'} rules")
+        print(f"  paths {p['file']}: {p['paths']} paths ({', '.join(p['ids'])})")
+        if p["rules"]:
+            print(
+                f"    rules of the road from the {p['rules_from']}: {p['conflicts']} conflicts, "
+                f"{p['give_way']} with a path that gives way"
+            )
+        else:
+            print("    no rules of the road: every conflict is judged by the forecast alone")
     if report["ground"]:
         g = report["ground"]
         print(f"  ground frame {g['kind']} {g['zone']} origin {g['origin']}")

@@ -12,23 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from vtwin.common.paths import PathMap, RoutePath
+from vtwin.common.paths import PathMap
 from vtwin.common.rules import PathConflict, PathLink, SiteRules
 from vtwin.twin.scenario import ConflictPair, TwinWorld
 
-__all__ = ["arc_of", "derive_rules"]
-
-
-def arc_of(path: RoutePath, xy: np.ndarray) -> float:
-    """Arc length of the point of ``path`` nearest ``xy`` (extended straight past its ends,
-    so a stop line before the first observed point gets a negative arc length)."""
-    pts = path.points
-    d = np.hypot(*(pts - xy).T)
-    i = int(np.argmin(d))
-    if i == 0 or i == len(pts) - 1:
-        t = path.tangent(np.array([path.arc[i]]))[0]
-        return float(path.arc[i] + np.dot(xy - pts[i], t))
-    return float(path.arc[i])
+__all__ = ["derive_rules"]
 
 
 def _yields(world: TwinWorld, c: ConflictPair) -> str | None:
@@ -55,7 +43,7 @@ def derive_rules(world: TwinWorld, path_map: PathMap, traversals: int = 0) -> Si
         out = []
         for node, link in world._links(m).items():
             lane = world.net.edges[link.from_edge].lanes[link.from_lane]
-            stop = arc_of(built[m.id], lane.shape[-1])
+            stop = built[m.id].arc_of(lane.shape[-1])
             out.append(PathLink(node, stop, link.tl, link.link_index))
         links[m.id] = tuple(out)
     conflicts = []
@@ -69,8 +57,8 @@ def derive_rules(world: TwinWorld, path_map: PathMap, traversals: int = 0) -> Si
                 c.a,
                 c.b,
                 "merging" if c.merging else "crossing",
-                arc_of(built[c.a], pa),
-                arc_of(built[c.b], pb),
+                built[c.a].arc_of(pa),
+                built[c.b].arc_of(pb),
                 c.node,
                 _yields(world, c),
             )

@@ -161,12 +161,16 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     bus_suite: Path, tmp_path: Path
 ) -> None:
     """A site written by hand: one camera given by its homography only, its video as the
-    source, the path map beside it. `vtwin site check` says what it resolves to; `vtwin up`
-    (no --sources: the site's own) runs it to the end and the logger stores its warnings."""
+    source, the path map beside it, the rules of the road written in the site file (one path
+    gives way to another). `vtwin site check` says what it resolves to; `vtwin up` (no
+    --sources: the site's own) runs it to the end and the logger stores its warnings."""
     import shutil
     import sqlite3
 
     import yaml
+
+    from vtwin.common.conflicts import path_conflicts
+    from vtwin.common.paths import PathMap
 
     twin = SiteConfig.load(bus_suite / "site.yaml")
     cam = twin.camera("cam1")
@@ -181,6 +185,15 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
         "zones": [{"id": "junction", "polygon": [[-200, -200], [400, -200], [400, 400],
                                                  [-200, 400]]}],
     }  # fmt: skip
+    meets = path_conflicts(PathMap.load(bus_suite / "paths.json"))
+    first = meets[0]
+    doc["junctions"] = [
+        {
+            "id": "J",
+            "give_way": [{"path": first.a, "to": [first.b]}],
+            "stop_lines": [{"path": first.a, "s": max(0.0, first.s_a - 4.0)}],
+        }
+    ]
     site = tmp_path / "site.yaml"
     site.write_text(yaml.safe_dump(doc))
     res = vtwin("site", "check", str(site), "--json")
@@ -189,6 +202,9 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     assert report["problems"] == []
     assert report["cameras"][0]["calibration"] == "homography"
     assert report["cameras"][0]["source"] == str(tmp_path / "north.mp4")
+    rules = report["paths"]
+    assert rules["rules_from"] == "site file" and rules["conflicts"] == len(meets)
+    assert rules["give_way"] == 1
     db = tmp_path / "log.sqlite"
     res = vtwin(
         "up",

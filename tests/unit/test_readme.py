@@ -11,9 +11,12 @@ from vtwin.common.messages import CollisionMessage
 from vtwin.common.site import (
     CameraConfig,
     CameraPose,
+    GiveWayConfig,
     GroundConfig,
     Intrinsics,
+    JunctionConfig,
     SiteConfig,
+    StopLineConfig,
     Thresholds,
     ZoneConfig,
 )
@@ -29,6 +32,9 @@ def test_every_site_key_is_in_the_reference_table() -> None:
         (Intrinsics, "cameras[].intrinsics."),
         (CameraPose, "cameras[].pose."),
         (ZoneConfig, "zones[]."),
+        (JunctionConfig, "junctions[]."),
+        (GiveWayConfig, "junctions[].give_way[]."),
+        (StopLineConfig, "junctions[].stop_lines[]."),
         (Thresholds, "thresholds."),
     ]
     for cls, prefix in tables:

@@ -133,3 +133,9 @@ def test_association_returns_exactly_the_paths_within_d_path(pts: list, d_path: 
         assert abs(d - d_path) < 1e-9
     for det, k, idx, dist in zip(assoc.det, assoc.path, assoc.index, assoc.dist, strict=True):
         np.testing.assert_allclose(np.hypot(*(PMAP.paths[k].points[idx] - c[det])), dist)
+
+
+def test_arc_of_extends_past_the_ends() -> None:
+    p = RoutePath("x", np.array([[0.0, 0.0], [10.0, 0.0]]))
+    assert p.arc_of(np.array([-3.0, 0.5])) == pytest.approx(-3.0)
+    assert p.arc_of(np.array([12.0, 0.0])) == pytest.approx(12.0)

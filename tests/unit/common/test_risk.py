@@ -11,6 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from vtwin.common.collision import CollisionConfig, CollisionRisk
+from vtwin.common.conflicts import JunctionRules, StopLine, rules_from_hand
 from vtwin.common.messages import TracksMessage, decode_tracks, encode
 from vtwin.common.paths import PathMap, RoutePath
 from vtwin.common.pipeline import CollisionStage, predictions_from_tracks, tracks_message
@@ -81,6 +82,25 @@ def test_driver_braking_to_its_stop_line_is_not_warned() -> None:
     braking = [(1, "ns", 36.0, 12.0, -4.6), CROSSING[1]]
     r = _risk(model, _pred(braking))
     assert r is None or r.p < 0.05
+
+
+def test_rules_written_by_hand_warn_the_runner_and_not_the_driver_braking_to_its_line() -> None:
+    """The same junction as RULES, written as a person would for a real site (who gives way,
+    stop lines as ground points): the conflict point comes from the geometry, the same
+    warnings follow."""
+    lines = (StopLine("ns", at=(0.0, -8.0), tls="T", link=0), StopLine("ew", at=(-8.0, 0.0),
+             tls="T", link=1))  # fmt: skip
+    hand = rules_from_hand(PathMap(list(PATHS.values())), [JunctionRules("J", {"ns": ["ew"]},
+                           lines)])  # fmt: skip
+    (c,) = hand.conflicts
+    assert c.yields == ("a" if c.a == "ns" else "b") and abs(c.s_a - 59.0) < 0.3
+    for junction_rules in (RULES, hand):
+        model = RiskModel(CollisionConfig(), junction_rules)
+        model.set_signal("T", "rG")
+        r = _risk(model, _pred(CROSSING))
+        assert r is not None and r.p >= 0.5 and r.yields == 1
+        r = _risk(model, _pred([(1, "ns", 36.0, 12.0, -4.6), CROSSING[1]]))
+        assert r is None or r.p < 0.05
 
 
 def test_green_for_both_with_priority_to_the_other_and_no_rules_count_as_the_forecast() -> None:

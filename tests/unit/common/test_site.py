@@ -7,6 +7,7 @@ import pytest
 import yaml
 
 from vtwin.common.geometry import apply_homography
+from vtwin.common.paths import PathMap, RoutePath
 from vtwin.common.site import SiteConfig, SiteConfigError
 
 EXAMPLE = Path(__file__).parents[3] / "deploy" / "example-site" / "site.yaml"
@@ -77,6 +78,22 @@ def _bad(doc: dict, tmp_path: Path) -> str:
         (lambda d: d["zones"][0].update(polygon=[[0, 0], [1, 1]]), "zones[0].polygon", ">= 3"),
         (lambda d: d.update(site="a/b"), "site", "key-safe"),
         (lambda d: d.update(cameras={}), "cameras", "must be a list"),
+        (
+            lambda d: d.update(junctions=[{"stop_lines": [{"path": "p1", "at": [0, 1], "s": 3}]}]),
+            "junctions[0].stop_lines[0]",
+            "either 'at'",
+        ),
+        (
+            lambda d: d.update(junctions=[{"stop_lines": [{"path": "p1", "s": 3, "tls": "T"}]}]),
+            "junctions[0].stop_lines[0]",
+            "'tls' and 'link' go together",
+        ),
+        (
+            lambda d: d.update(junctions=[{"give_way": [{"path": "p1"}]}]),
+            "junctions[0].give_way[0]",
+            "needs 'path' and 'to'",
+        ),
+        (lambda d: d.update(junctions=[{"id": "J"}, {"id": "J"}]), "junctions[1].id", "unique"),
     ],
 )
 def test_bad_site_file_names_the_file_and_key(tmp_path: Path, edit, key: str, problem: str) -> None:
@@ -128,3 +145,43 @@ def test_a_camera_names_its_own_detect_model(tmp_path: Path) -> None:
     assert camera_model(site, "b", None) == default_model()
     assert camera_model(site, "a", Path("/x.onnx")) == Path("/x.onnx")  # --model wins
     assert "model" not in site.to_dict()["cameras"][1]  # unset stays out of the file
+
+
+def _crossroads(tmp_path: Path, junctions: list[dict]) -> SiteConfig:
+    PathMap(
+        [
+            RoutePath("north", np.array([[0.0, -30.0], [0.0, 30.0]])),
+            RoutePath("east", np.array([[-30.0, 0.0], [30.0, 0.0]])),
+        ]
+    ).save(tmp_path / "paths.json")
+    doc = _doc()
+    doc["junctions"] = junctions
+    (tmp_path / "site.yaml").write_text(yaml.safe_dump(doc))
+    return SiteConfig.load(tmp_path / "site.yaml")
+
+
+def test_rules_written_in_the_site_file_replace_the_path_maps(tmp_path: Path) -> None:
+    site = _crossroads(
+        tmp_path,
+        [{"id": "J", "give_way": [{"path": "north", "to": ["east"]}],
+          "stop_lines": [{"path": "north", "at": [0.0, -6.0], "tls": "T1", "link": 0}]}],
+    )  # fmt: skip
+    rules = site.rules(PathMap.load(site.paths_file))
+    (c,) = rules.conflicts
+    assert {c.a, c.b} == {"north", "east"} and c.node == "J"
+    assert (c.a if c.yields == "a" else c.b) == "north"
+    link = rules.link("north", "J")
+    assert link is not None and link.tls == "T1" and abs(link.stop_s - 24.0) < 0.3
+    # Without junctions in the site file the path map's rules (here none) stand.
+    bare = SiteConfig.load(EXAMPLE)
+    assert bare.rules(PathMap.load(site.paths_file)) == PathMap.load(site.paths_file).rules
+
+
+def test_site_rules_naming_a_path_the_map_lacks_name_the_site_file(tmp_path: Path) -> None:
+    site = _crossroads(tmp_path, [{"give_way": [{"path": "south", "to": ["east"]}]}])
+    with pytest.raises(SiteConfigError) as err:
+        site.rules(PathMap.load(site.paths_file))
+    assert str(tmp_path / "site.yaml") in str(err.value)
+    assert "names path 'south', which the path map does not have (it has east, north)" in str(
+        err.value
+    )

@@ -3,19 +3,32 @@ signal links along the built paths."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
+from vtwin.common.conflicts import path_conflicts
 from vtwin.common.paths import PathMap
 from vtwin.twin.layout import TwinLayout, default_zones, manoeuvres
 from vtwin.twin.network import Network, build_default_network
-from vtwin.twin.rules import arc_of, derive_rules
+from vtwin.twin.rules import derive_rules
 from vtwin.twin.scenario import TwinWorld
 
 
 @pytest.fixture(scope="module")
 def town(tmp_path_factory: pytest.TempPathFactory) -> Network:
     return Network.load(build_default_network(tmp_path_factory.mktemp("net")))
+
+
+@pytest.fixture(scope="module")
+def world(town: Network) -> TwinWorld:
+    zones = default_zones(town)
+    layout = TwinLayout(
+        net_file=str(town.file),
+        zones=tuple(zones),
+        cameras=(),
+        manoeuvres=tuple(m for z in zones for m in manoeuvres(town, z)),
+    )
+    world = TwinWorld.build(town, layout)
+    return world
 
 
 def test_junction_indices_follow_incoming_lanes_and_match_the_signal_links(town: Network) -> None:
@@ -46,15 +59,7 @@ def test_sumolib_agrees_on_every_junction_index(town: Network) -> None:
                 assert edge.getToNode().getLinkIndex(sc) == c.junction_index
 
 
-def test_rules_name_who_yields_and_lie_along_the_built_paths(town: Network) -> None:
-    zones = default_zones(town)
-    layout = TwinLayout(
-        net_file=str(town.file),
-        zones=tuple(zones),
-        cameras=(),
-        manoeuvres=tuple(m for z in zones for m in manoeuvres(town, z)),
-    )
-    world = TwinWorld.build(town, layout)
+def test_rules_name_who_yields_and_lie_along_the_built_paths(world: TwinWorld) -> None:
     # The true centre lines stand in for built paths here (same ids, same geometry).
     pmap = PathMap(list(world.paths.values()))
     rules = derive_rules(world, pmap, traversals=5)
@@ -74,9 +79,19 @@ def test_rules_name_who_yields_and_lie_along_the_built_paths(town: Network) -> N
     assert lefts
 
 
-def test_arc_of_extends_past_the_ends() -> None:
-    from vtwin.common.paths import RoutePath
-
-    p = RoutePath("x", np.array([[0.0, 0.0], [10.0, 0.0]]))
-    assert arc_of(p, np.array([-3.0, 0.5])) == pytest.approx(-3.0)
-    assert arc_of(p, np.array([12.0, 0.0])) == pytest.approx(12.0)
+def test_conflicts_from_geometry_agree_with_the_network(world: TwinWorld) -> None:
+    """What a real site gets without a network (conflict points from the paths' geometry)
+    against what the twin derives from SUMO's junctions: every conflict found, its points
+    within 2 m on each path, the kind the same on nearly all."""
+    pmap = PathMap(list(world.paths.values()))
+    geo = {frozenset((c.a, c.b)): c for c in path_conflicts(pmap)}
+    derived = derive_rules(world, pmap).conflicts
+    assert len(derived) > 40
+    same_kind = 0
+    for c in derived:
+        g = geo[frozenset((c.a, c.b))]
+        g = g if g.a == c.a else g.swapped()
+        assert abs(g.s_a - c.s_a) <= 2.0 and abs(g.s_b - c.s_b) <= 2.0, (c, g)
+        same_kind += g.kind == c.kind
+    assert same_kind >= 0.95 * len(derived)
+    assert len(geo) <= len(derived) + 2  # little the network does not call a conflict
