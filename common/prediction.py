@@ -23,7 +23,7 @@ paper keeps the speed constant."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -367,6 +367,7 @@ class Predictor:
         self._vcurve: dict[int, FloatArray] = {}
         counts = path_map.rules.turn_counts if path_map.rules is not None else {}
         self.turn_counts = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
+        self.seen = np.zeros(len(path_map))  # of those, the tracks seen finishing on each path
         self._last_t: float | None = None
         self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
         # _continues[x, y]: path y passes by the end of path x (the road on, e.g. the next
@@ -405,6 +406,24 @@ class Predictor:
         drop[e[on]] = True
         return drop
 
+    def seen_counts(self) -> dict[str, float]:
+        """Tracks seen finishing on each path (by this predictor, and those handed to
+        :meth:`add_seen`): what a restarted service keeps, apart from path building's."""
+        return {p: float(n) for p, n in zip(self.path_map.ids, self.seen, strict=True) if n}
+
+    def add_seen(self, counts: Mapping[str, float]) -> list[str]:
+        """Counts seen before (a previous run's :meth:`seen_counts`) join the prior; returns
+        the path ids the map does not have (not counted)."""
+        unknown = []
+        for p, n in counts.items():
+            k = self.path_map.index_of.get(p)
+            if k is None:
+                unknown.append(p)
+                continue
+            self.turn_counts[k] += n
+            self.seen[k] += n
+        return unknown
+
     def _count_finished(
         self, ids: IntArray, owner: IntArray, path: IntArray, w: FloatArray
     ) -> None:
@@ -412,7 +431,9 @@ class Predictor:
         least ``finish_share``; the live ones' current choice is remembered."""
         live = set(ids.tolist())
         for v in [v for v in self._decided if v not in live]:
-            self.turn_counts[self._decided.pop(v)] += 1.0
+            k = self._decided.pop(v)
+            self.turn_counts[k] += 1.0
+            self.seen[k] += 1.0
         settled = w >= self.config.finish_share
         undecided = set(owner[~settled].tolist()) - set(owner[settled].tolist())
         for v in undecided:

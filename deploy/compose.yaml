@@ -71,6 +71,10 @@ services:
     command: ["vtwin", "tracker"]
     environment:
       <<: *env
+      VTWIN_TURN_COUNTS: /data/turn-counts.json   # the route prior it learns, kept across restarts
+    volumes:
+      - ${VTWIN_SITE_DIR:-./twin-site}:/site:ro
+      - vtwin-db:/data
 
   collision:
     <<: *service

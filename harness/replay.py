@@ -105,12 +105,14 @@ def replay_videos(
     detector: Detector,
     fps: float,
     start: float = 0.0,
+    fusion: FusionStage | None = None,
 ) -> Iterator[ReplayFrame]:
     """Every frame of ``scenario_dir/<camera>.mp4`` through detection, fusion and collision,
     with the site's rules (its own or its path map's) and, where the scenario has them, its
     signal states stamped as ``vtwin signals`` stamps them (the collision service gets the
-    same)."""
-    fusion = FusionStage(site, path_map)
+    same). ``fusion``: the stage to run (default: a new one of the site), for a caller that
+    looks into it afterwards."""
+    fusion = fusion or FusionStage(site, path_map)
     collision = CollisionStage.for_site(site, site.rules(path_map))
     truth = scenario_dir / "truth.msgpack"
     if truth.is_file():

@@ -15,15 +15,22 @@ steady offsets are corrected before alignment, so a camera host whose clock is o
 fuses its vehicles with the wrong instant nor goes late for good. A camera whose clock is off by
 more than ``--max-clock-offset-s`` is reported ``clock`` and its frames are not used (counted
 ``clock_off``) until its host's clock is fixed.
+
+The route prior's live part (tracks seen finishing on each path) is kept across restarts with
+``--turn-counts FILE`` (:class:`TurnCountsFile`; ``vtwin up`` keeps it beside the database).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import math
+import os
 import threading
 import time
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -59,6 +66,75 @@ __all__ = ["TrackerOptions", "add_parser", "run", "run_tracker"]
 log = logging.getLogger("vtwin.tracker")
 
 
+TURN_COUNTS_FORMAT = "vtwin-turn-counts"
+SAVE_TURNS_S = 60.0  # how often changed turn counts are written
+
+
+class TurnCountsFile:
+    """The turn counts a tracker saw (tracks finishing on each path: the route prior's live
+    part), kept across restarts in a small JSON file (``--turn-counts``): read at start,
+    written whole and renamed into place when they changed, once a minute and at exit. A file
+    that is not one stops the start, naming it (it is never overwritten); counts for paths the
+    map does not have are kept in the file, unused; a write that fails is logged once, shown in
+    status (``info.turn_counts``) and tried again."""
+
+    def __init__(self, file: Path, site: str) -> None:
+        self.file, self.site = file, site
+        self.unknown: dict[str, float] = {}  # counts of paths the map does not have
+        self.state = "not saved yet"
+        self._written: dict[str, float] | None = None
+
+    def load(self) -> dict[str, float]:
+        """The counts in the file ({} when there is none yet)."""
+        if not self.file.exists():
+            return {}
+        try:
+            doc = json.loads(self.file.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{self.file}: not a turn counts file: {exc}") from None
+        if not isinstance(doc, dict) or doc.get("format") != TURN_COUNTS_FORMAT:
+            raise ValueError(f"{self.file}: not a turn counts file (format {TURN_COUNTS_FORMAT})")
+        if doc.get("site") != self.site:
+            raise ValueError(
+                f"{self.file}: turn counts of site {doc.get('site')!r}, not {self.site!r}"
+            )
+        counts = doc.get("counts")
+        if not isinstance(counts, dict):
+            counts = None
+        ok = counts is not None and all(
+            isinstance(k, str)
+            and isinstance(v, int | float)
+            and not isinstance(v, bool)
+            and math.isfinite(v)
+            and v >= 0
+            for k, v in counts.items()
+        )
+        if not ok or counts is None:
+            raise ValueError(f"{self.file}: counts must map path ids to numbers >= 0")
+        self._written = {k: float(v) for k, v in counts.items()}
+        self.state = "saved"
+        return dict(self._written)
+
+    def save(self, counts: Mapping[str, float]) -> None:
+        """Write ``counts`` (and the unknown paths' counts) if they changed; never raises."""
+        out = {**self.unknown, **counts}
+        if out == self._written:
+            return
+        doc = {"format": TURN_COUNTS_FORMAT, "version": 1, "site": self.site, "counts": out}
+        tmp = self.file.with_name(self.file.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps(doc, sort_keys=True, indent=1))
+            os.replace(tmp, self.file)
+        except OSError as exc:
+            if not self.state.startswith("not saved:"):
+                log.warning("turn counts not saved to %s (%s): tried again", self.file, exc)
+            self.state = f"not saved: {exc.strerror or exc}"
+            return
+        if self.state.startswith("not saved:"):
+            log.info("turn counts saved to %s again", self.file)
+        self._written, self.state = out, "saved"
+
+
 @dataclass(frozen=True)
 class TrackerOptions:
     site: Path
@@ -70,6 +146,7 @@ class TrackerOptions:
     status_period_s: float = 1.0
     stall_s: float = 1.0
     max_clock_offset_s: float = ClockConfig.max_offset_s
+    turn_counts: Path | None = None  # where seen turn counts are kept (None: memory only)
 
 
 def load_site_and_paths(site_file: Path, paths: Path | None) -> tuple[SiteConfig, PathMap]:
@@ -92,6 +169,20 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
     site, path_map = load_site_and_paths(opts.site, opts.paths)
     keys = Keys(site.site)
     stage = FusionStage(site, path_map)
+    predictor = stage.pipeline.predictor
+    turns = None if opts.turn_counts is None else TurnCountsFile(opts.turn_counts, site.site)
+    if turns is not None:
+        before = turns.load()
+        turns.unknown = {p: before[p] for p in predictor.add_seen(before)}
+        log.info(
+            "turn counts from %s: %d tracks on %d paths%s",
+            turns.file,
+            round(sum(n for p, n in before.items() if p not in turns.unknown)),
+            len(before) - len(turns.unknown),
+            f" (kept, unused: {', '.join(sorted(turns.unknown))}, not in the path map)"
+            if turns.unknown
+            else "",
+        )
     known = {c.id for c in site.cameras}
     aligner: FrameAligner[DetectionsMessage] = FrameAligner(
         AlignConfig(period_s=opts.tick_s, max_wait_s=opts.max_wait_s)
@@ -148,7 +239,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             tick_times.add(time.perf_counter() - t0)
 
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
-        published, last_status = 0, 0.0
+        published, last_status, last_turns = 0, 0.0, time.time()
         last_cams: dict[str, str] = {}
         heartbeat = Heartbeat()
         while not stop.is_set():
@@ -217,6 +308,9 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                 else "down"
                 for c in sorted(known)
             }
+            if turns is not None and time.time() - last_turns >= SAVE_TURNS_S:
+                last_turns = time.time()
+                turns.save(predictor.seen_counts())
             # Once a second, and at once when a camera changes state.
             if time.time() - last_status >= opts.status_period_s or cams != last_cams:
                 last_status, last_cams = time.time(), cams
@@ -227,6 +321,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                             service="tracker",
                             instance=instance,
                             cams=cams,
+                            info={} if turns is None else {"turn_counts": turns.state},
                             counts={
                                 "received": inbox.put_count,
                                 "dropped": inbox.dropped,
@@ -237,6 +332,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "timed_out": aligner.timed_out,
                                 "clock_off": clock_off,
                                 "ticks": published,
+                                "turns_seen": round(float(predictor.seen.sum())),
                                 **tick_times.counts(),
                                 "rejected": sum(rejected.values()),
                                 **{f"rejected_{k}": v for k, v in rejected.items()},
@@ -247,6 +343,8 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                 )
         for tick in aligner.flush():
             publish(tick)
+        if turns is not None:
+            turns.save(predictor.seen_counts())
         sub.undeclare()
         alive_sub.undeclare()
         token.undeclare()
@@ -283,6 +381,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="correct a camera host's clock offset up to this; beyond it the camera is "
         "reported 'clock' and its frames are not used",
     )
+    p.add_argument(
+        "--turn-counts",
+        type=Path,
+        default=Path(env) if (env := os.environ.get("VTWIN_TURN_COUNTS")) else None,
+        help="JSON file where the turn counts seen (the route prior) are kept across restarts "
+        "($VTWIN_TURN_COUNTS; default: not kept)",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(run=run)
 
@@ -297,5 +402,6 @@ def run(args: argparse.Namespace) -> int:
         max_wait_s=args.max_wait_ms / 1000.0,
         stall_s=args.stall_s,
         max_clock_offset_s=args.max_clock_offset_s,
+        turn_counts=args.turn_counts,
     )
     return run_tracker(opts, stop)

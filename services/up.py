@@ -121,6 +121,7 @@ class UpOptions:
     queue: int | None = None  # detectors' frame queue (default: the detector's)
     max_wait_ms: float | None = None  # the tracker's wait for a slow camera (default: its own)
     stall_s: float | None = None  # the tracker stops waiting for a camera silent this long
+    turn_counts: Path | None = None  # the tracker keeps its seen turn counts here
 
 
 def resolve_sources(
@@ -192,6 +193,8 @@ def start_services(group: ProcessGroup, opts: UpOptions) -> None:
         tracker += ["--max-wait-ms", str(opts.max_wait_ms)]
     if opts.stall_s is not None:
         tracker += ["--stall-s", str(opts.stall_s)]
+    if opts.turn_counts is not None:
+        tracker += ["--turn-counts", str(opts.turn_counts)]
     group.start("tracker", tracker)
 
 
@@ -342,6 +345,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=d.stall_s,
         help="the tracker stops waiting for a camera silent this long (default: the tracker's)",
     )
+    p.add_argument(
+        "--turn-counts",
+        type=Path,
+        default=d.turn_counts,
+        help="JSON file where the tracker keeps the turn counts it saw across restarts "
+        "(default: not kept, so a replay runs the same each time)",
+    )
     p.set_defaults(run=run)
 
 
@@ -363,5 +373,6 @@ def run(args: argparse.Namespace) -> int:
         queue=args.queue,
         max_wait_ms=args.max_wait_ms,
         stall_s=args.stall_s,
+        turn_counts=args.turn_counts,
     )
     return run_up(opts, stop)

@@ -64,9 +64,12 @@ def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @contextmanager
-def router_and_tracker(site: Path, log: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
-    """A router on a free loopback port and a tracker of ``site`` on it (its log to ``log``):
-    yields the endpoint and the tracker's process; stops both by PID."""
+def router_and_tracker(
+    site: Path, log: Path, *tracker_args: str
+) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """A router on a free loopback port and a tracker of ``site`` on it (its log to ``log``,
+    ``tracker_args`` added to its command): yields the endpoint and the tracker's process;
+    stops both by PID."""
     from vtwin.services.router import wait_for_endpoint
 
     repo = Path(__file__).resolve().parents[2]
@@ -78,7 +81,7 @@ def router_and_tracker(site: Path, log: Path) -> Iterator[tuple[str, subprocess.
         assert wait_for_endpoint(endpoint, 15)
         with open(log, "wb") as log_file:
             tracker = subprocess.Popen(
-                [*cli, "tracker", "--site", str(site), "--connect", endpoint],
+                [*cli, "tracker", "--site", str(site), "--connect", endpoint, *tracker_args],
                 cwd=repo,
                 stderr=log_file,
             )
@@ -90,22 +93,30 @@ def router_and_tracker(site: Path, log: Path) -> Iterator[tuple[str, subprocess.
                 p.wait(timeout=10)
 
 
-def in_process_collisions(suite: Path, info: dict[str, Any], start: float) -> list[Any]:
+def in_process_collisions(
+    suite: Path, info: dict[str, Any], start: float, turns: dict[str, float] | None = None
+) -> list[Any]:
     """The collision messages of one scenario's videos through every stage in one process
-    (the committed model), frame 0 captured at ``start``."""
+    (the committed model), frame 0 captured at ``start``; ``turns`` is filled with the turn
+    counts the tracker stage saw."""
     from vtwin.common.detection import Detector
     from vtwin.common.paths import PathMap
+    from vtwin.common.pipeline import FusionStage
     from vtwin.common.site import SiteConfig
     from vtwin.harness.replay import replay_videos
     from vtwin.models import default_model
 
     site = SiteConfig.load(suite / "site.yaml")
+    path_map = PathMap.load(suite / "paths.json")
+    fusion = FusionStage(site, path_map)
     out = []
     for fr in replay_videos(
-        site, PathMap.load(suite / "paths.json"), suite / info["id"],
-        Detector(default_model()), info["fps"], start=start,
+        site, path_map, suite / info["id"], Detector(default_model()), info["fps"],
+        start=start, fusion=fusion,
     ):  # fmt: skip
         out.extend(fr.collisions)
+    if turns is not None:
+        turns.update(fusion.pipeline.predictor.seen_counts())
     return out
 
 

@@ -4,13 +4,14 @@ camera given only by a homography working where a twin camera does."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.helpers import straight_path, vtwin
-from tests.integration.conftest import free_endpoint
+from tests.integration.conftest import free_endpoint, router_and_tracker
 from vtwin.common.geometry import PinholeCamera, apply_homography
 from vtwin.common.messages import DetectionsMessage
 from vtwin.common.paths import PathMap
@@ -170,7 +171,6 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     import yaml
 
     from vtwin.common.conflicts import path_conflicts
-    from vtwin.common.paths import PathMap
 
     twin = SiteConfig.load(bus_suite / "site.yaml")
     cam = twin.camera("cam1")
@@ -206,6 +206,9 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     assert rules["rules_from"] == "site file" and rules["conflicts"] == len(meets)
     assert rules["give_way"] == 1
     db = tmp_path / "log.sqlite"
+    turns = tmp_path / "turns.json"
+    turns.write_text(json.dumps({"format": "vtwin-turn-counts", "version": 1, "site": "mysite",
+                                 "counts": {first.a: 5.0, "gone": 2.0}}))  # fmt: skip
     res = vtwin(
         "up",
         "--site",
@@ -216,6 +219,8 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
         "--quiet",
         "--listen",
         free_endpoint(),
+        "--turn-counts",
+        str(turns),
         timeout=180,
     )
     assert res.returncode == 0, res.stderr
@@ -224,3 +229,19 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     print(f"hand-written one-camera site: {len(zones)} collision messages stored")
     assert zones and set(zones) == {"junction"}
     assert "site mysite, 1 camera(s)" in res.stdout
+    # The tracker read the turns seen before (one path it no longer has), added what it saw
+    # (one camera's 12 s may finish none) and kept both; a tracker started again reads them.
+    seen = json.loads(turns.read_text())["counts"]
+    assert seen["gone"] == 2.0 and seen[first.a] >= 5.0
+    log = tmp_path / "tracker.log"
+    with router_and_tracker(site, log, "--turn-counts", str(turns)) as (_, tracker):
+        n = round(sum(v for p, v in seen.items() if p != "gone"))
+        want = (
+            f"turn counts from {turns}: {n} tracks on {len(seen) - 1} paths "
+            "(kept, unused: gone, not in the path map)"
+        )
+        deadline = time.time() + 30
+        while want not in log.read_text() and time.time() < deadline and tracker.poll() is None:
+            time.sleep(0.2)
+        assert want in log.read_text(), log.read_text()[-2000:]
+    assert json.loads(turns.read_text())["counts"] == seen  # nothing new seen, nothing lost

@@ -193,6 +193,7 @@ def _distributed_run(
         # A detector that falls behind (this VM's speed moves by half from hour to hour) keeps
         # its frames, and the tracker waits for them, instead of either dropping any.
         "--queue", "60", "--max-wait-ms", "5000", "--stall-s", "5",
+        "--turn-counts", str(tmp_path / "turns.json"),
     ]  # fmt: skip
     starts: list[float] = []
     # The router first: a client session waits until it reaches one.
@@ -218,7 +219,8 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     bus_suite: Path, tmp_path: Path
 ) -> None:
     """Same scenario, same model, same code: the services over Zenoh and the in-process replay
-    give the same collision messages when no frame was dropped, late or waited out. Replayed
+    give the same collision messages when no frame was dropped, late or waited out (and the
+    tracker keeps the same turn counts as the in-process tracker stage saw). Replayed
     at half speed (capture times stay the video's), each detector keeping 3 s of frames and
     the tracker waiting up to 5 s for a slow or silent camera, so a detector that falls behind
     on a busy 2-core machine loses nothing. A run where the tracker still had to close a slot
@@ -237,13 +239,16 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     else:
         pytest.fail(f"frames dropped ({dropped}) or slots incomplete ({counts}) twice")
     assert counts.get("ticks") == int(info["duration_s"] * info["fps"]), counts
-    local = in_process_collisions(bus_suite, info, start)
+    turns: dict[str, float] = {}
+    local = in_process_collisions(bus_suite, info, start, turns)
     dist = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for _, m in cols)
     here = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for m in local)
     assert dist == here, counts
     warned_dist = {m.ids for _, m in cols if m.p >= 0.5}
     warned_here = {m.ids for m in local if m.p >= 0.5}
     assert warned_dist == warned_here and warned_here
+    kept = json.loads((tmp_path / f"{attempt}" / "turns.json").read_text())["counts"]
+    assert kept == turns and sum(turns.values()) >= 1
 
 
 def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:

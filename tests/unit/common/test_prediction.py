@@ -332,6 +332,23 @@ def test_a_track_that_finishes_on_a_route_counts_for_it_and_an_undecided_one_for
     assert _share(p, pm, "off") == pytest.approx(1 / 1.05, rel=1e-3)
     pred.predict(130 / FPS, [], np.zeros((0, 2)))
     assert dict(zip(pm.ids, pred.turn_counts.tolist(), strict=True)) == {"on": 0.0, "off": 1.0}
+    assert pred.seen_counts() == {"off": 1.0}
+
+
+def test_counts_seen_by_a_previous_run_join_the_prior_and_unknown_paths_are_named() -> None:
+    """What a restarted tracker reads back: the previous run's seen counts add to path
+    building's, weigh the routes as if seen now, and are kept apart from path building's."""
+    from vtwin.common.rules import SiteRules
+
+    pm = PathMap(_fork().paths, rules=SiteRules(turn_counts={"on": 1.0, "off": 1.0}))
+    on = pm.paths[pm.ids.index("on")]
+    pred = Predictor(pm, PredictionConfig())
+    assert pred.add_seen({"on": 8.0, "gone": 3.0}) == ["gone"]
+    assert pred.seen_counts() == {"on": 8.0}
+    assert dict(zip(pm.ids, pred.turn_counts.tolist(), strict=True)) == {"on": 9.0, "off": 1.0}
+    for k in range(40):  # on the shared approach
+        p = pred.predict(k / FPS, [1], on.at(10.0 * k / FPS)[None, :])
+    assert _share(p, pm, "off") == pytest.approx(0.1, rel=0.02)
 
 
 def test_a_path_that_ends_hands_the_vehicle_to_the_path_that_goes_on() -> None:
