@@ -2,7 +2,10 @@
 videos at 20 fps in real time, tracker, collision service, logger) for ``--duration`` seconds
 (default 300). Prints per process the resident memory (VmRSS) after a warm-up and at the end,
 its growth (over the whole measured time and over its second half, which tells memory that
-levels off from memory that keeps growing), samples between, its CPU over the measured time,
+levels off from memory that keeps growing), the growth of its private memory alone (shared
+memory, such as the Zenoh segments a router maps from the processes it forwards for, is
+bounded by their size and grows as their pages are first touched), samples between, its CPU
+over the measured time,
 every queue's high-water mark, frames dropped and late, and collision messages published
 against stored (the logger's file); the target is < 5% growth and nothing lost.
 `vtwin bench soak --minutes 60` is the hour-long run."""
@@ -21,15 +24,27 @@ from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.benchmarks.live import live_pipeline
 from vtwin.common.progress import bar_disabled
 
-__all__ = ["add_parser", "measure", "rss_kib", "run"]
+__all__ = ["add_parser", "measure", "memory_kib", "rss_kib", "run"]
+
+
+def memory_kib(pid: int) -> dict[str, int]:
+    """A process's resident memory, KiB (Linux /proc): ``rss`` in all, of it ``private``
+    (anonymous: heap, stacks, what a leak grows), ``file`` (code and mapped files) and
+    ``shared`` (shared memory, e.g. Zenoh's segments of the processes it talks to)."""
+    fields = {"VmRSS:": "rss", "RssAnon:": "private", "RssFile:": "file", "RssShmem:": "shared"}
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key = line.split(maxsplit=1)[0] if line else ""
+        if key in fields:
+            out[fields[key]] = int(line.split()[1])
+    if "rss" not in out:
+        raise RuntimeError(f"no VmRSS for pid {pid}")
+    return out
 
 
 def rss_kib(pid: int) -> int:
     """Resident set size of a process, KiB (Linux /proc)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    raise RuntimeError(f"no VmRSS for pid {pid}")
+    return memory_kib(pid)["rss"]
 
 
 LISTEN = "tcp/127.0.0.1:7461"  # its own router, away from a running `vtwin up`
@@ -49,7 +64,8 @@ def measure(
     with live_pipeline("bench-soak", listen, cache, loop=True, lead_s=2.0) as live:
         group = live.group
         time.sleep(2.0 + warmup_s)
-        start = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+        start_mem = {c.name: memory_kib(c.proc.pid) for c in group.running()}
+        start = {n: m["rss"] for n, m in start_mem.items()}
         meter = live.cpu_meter()
         meter.begin()
         t0 = time.time()
@@ -61,13 +77,21 @@ def measure(
         ) as bar:
             while (left := t0 + duration_s - time.time()) > 0:
                 if (now := time.time() - t0) >= next_sample:
-                    rss = {c.name: rss_kib(c.proc.pid) for c in group.running()}
-                    series.append({"t_s": round(now, 1), "rss_kib": rss})
+                    mem = {c.name: memory_kib(c.proc.pid) for c in group.running()}
+                    series.append(
+                        {
+                            "t_s": round(now, 1),
+                            "rss_kib": {n: m["rss"] for n, m in mem.items()},
+                            "private_kib": {n: m.get("private", 0) for n, m in mem.items()},
+                            "shared_kib": {n: m.get("shared", 0) for n, m in mem.items()},
+                        }
+                    )
                     next_sample += every
                 time.sleep(min(1.0, left))
                 bar.n = int(time.time() - t0)
                 bar.refresh()
-        end = {c.name: rss_kib(c.proc.pid) for c in group.running()}
+        end_mem = {c.name: memory_kib(c.proc.pid) for c in group.running()}
+        end = {n: m["rss"] for n, m in end_mem.items()}
         cpu = meter.end()
         group.stop(("detector",))
         time.sleep(3.0)  # the last ticks through, then the final status counts
@@ -78,6 +102,11 @@ def measure(
     growth = {n: round((end[n] - start[n]) / start[n], 4) for n in start if n in end}
     mid = next((s["rss_kib"] for s in series if s["t_s"] >= duration_s / 2), start)
     growth_half = {n: round((end[n] - mid[n]) / mid[n], 4) for n in mid if n in end}
+    private = {
+        n: round((end_mem[n]["private"] - m["private"]) / max(m["private"], 1), 4)
+        for n, m in start_mem.items()
+        if n in end_mem and "private" in m and "private" in end_mem[n]
+    }
     with sqlite3.connect(db) as con:
         stored = con.execute("SELECT COUNT(*) FROM collision").fetchone()[0]
     dets = [s for s in statuses if s.service == "detector"]
@@ -94,6 +123,9 @@ def measure(
         "rss_growth": growth,
         "max_rss_growth": max(growth.values()) if growth else None,
         "rss_growth_second_half": growth_half,
+        "private_growth": private,
+        "kib_start": start_mem,
+        "kib_end": end_mem,
         "rss_kib_series": series,
         "target_growth": TARGET_GROWTH,
         "cpu_cores": {n: round(v / cpu["window_s"], 3) for n, v in cpu["cpu_s"].items()},

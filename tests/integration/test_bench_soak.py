@@ -24,7 +24,9 @@ def test_bench_soak_short_reports_memory_cpu_queues_and_nothing_lost() -> None:
     # Memory sampled between start and end (every 5 s at least), and growth over the second half.
     assert len(out["rss_kib_series"]) >= 2 and out["rss_kib_series"][0]["t_s"] < 1
     assert set(out["rss_kib_series"][-1]["rss_kib"]) == names
-    assert set(out["rss_growth_second_half"]) == names
+    assert set(out["rss_growth_second_half"]) == names and set(out["private_growth"]) == names
+    for name, mem in out["kib_end"].items():  # private, files and shared make up the whole
+        assert mem["private"] + mem["file"] + mem["shared"] == mem["rss"], name
     assert all(v >= 1 for k, v in out["queue_high"].items() if k.startswith("tracker/"))
     assert out["collision_published"] > 0
     assert out["collision_published"] == out["collision_stored"], out
