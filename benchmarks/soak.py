@@ -24,7 +24,7 @@ from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.benchmarks.live import live_pipeline
 from vtwin.common.progress import bar_disabled
 
-__all__ = ["add_parser", "measure", "memory_kib", "rss_kib", "run"]
+__all__ = ["add_parser", "measure", "memory_kib", "run"]
 
 
 def memory_kib(pid: int) -> dict[str, int]:
@@ -40,11 +40,6 @@ def memory_kib(pid: int) -> dict[str, int]:
     if "rss" not in out:
         raise RuntimeError(f"no VmRSS for pid {pid}")
     return out
-
-
-def rss_kib(pid: int) -> int:
-    """Resident set size of a process, KiB (Linux /proc)."""
-    return memory_kib(pid)["rss"]
 
 
 LISTEN = "tcp/127.0.0.1:7461"  # its own router, away from a running `vtwin up`

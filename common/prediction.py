@@ -366,8 +366,8 @@ class Predictor:
         self._times = self.config.future_times()
         self._vcurve: dict[int, FloatArray] = {}
         counts = path_map.rules.turn_counts if path_map.rules is not None else {}
-        self.turn_counts = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
-        self.seen = np.zeros(len(path_map))  # of those, the tracks seen finishing on each path
+        self.built = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
+        self.seen = np.zeros(len(path_map))  # tracks seen finishing on each path
         self._last_t: float | None = None
         self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
         # _continues[x, y]: path y passes by the end of path x (the road on, e.g. the next
@@ -406,6 +406,12 @@ class Predictor:
         drop[e[on]] = True
         return drop
 
+    @property
+    def turn_counts(self) -> FloatArray:
+        """The route prior's counts per path: path building's (the map's ``turn_counts``) plus
+        the tracks seen finishing on each."""
+        return self.built + self.seen
+
     def seen_counts(self) -> dict[str, float]:
         """Tracks seen finishing on each path (by this predictor, and those handed to
         :meth:`add_seen`): what a restarted service keeps, apart from path building's."""
@@ -420,7 +426,6 @@ class Predictor:
             if k is None:
                 unknown.append(p)
                 continue
-            self.turn_counts[k] += n
             self.seen[k] += n
         return unknown
 
@@ -431,9 +436,7 @@ class Predictor:
         least ``finish_share``; the live ones' current choice is remembered."""
         live = set(ids.tolist())
         for v in [v for v in self._decided if v not in live]:
-            k = self._decided.pop(v)
-            self.turn_counts[k] += 1.0
-            self.seen[k] += 1.0
+            self.seen[self._decided.pop(v)] += 1.0
         settled = w >= self.config.finish_share
         undecided = set(owner[~settled].tolist()) - set(owner[settled].tolist())
         for v in undecided:

@@ -497,12 +497,16 @@ def _is_3x3(h: Any) -> bool:
     )
 
 
+def _ids_set_and_unique(ids: list[str], key: str, where: str) -> None:
+    """Each of ``ids`` (of the list at ``key``) non-empty and used once."""
+    for k, i in enumerate(ids):
+        if not i or i in ids[:k]:
+            raise _err(where, f"{key}[{k}].id", f"must be set and unique, got {i!r}")
+
+
 def _zones_valid(site: SiteConfig, where: str) -> None:
-    seen: set[str] = set()
+    _ids_set_and_unique([z.id for z in site.zones], "zones", where)
     for k, z in enumerate(site.zones):
-        if not z.id or z.id in seen:
-            raise _err(where, f"zones[{k}].id", f"must be set and unique, got {z.id!r}")
-        seen.add(z.id)
         if len(z.polygon) < 3 or any(len(p) != 2 for p in z.polygon):
             raise _err(where, f"zones[{k}].polygon", "must hold >= 3 [x, y] vertices")
 
@@ -520,11 +524,8 @@ def _ground_valid(site: SiteConfig, where: str) -> None:
 
 
 def _junctions_valid(site: SiteConfig, where: str) -> None:
-    seen: set[str] = set()
+    _ids_set_and_unique([jn.id for jn in site.junctions], "junctions", where)
     for k, jn in enumerate(site.junctions):
-        if not jn.id or jn.id in seen:
-            raise _err(where, f"junctions[{k}].id", f"must be set and unique, got {jn.id!r}")
-        seen.add(jn.id)
         for i, g in enumerate(jn.give_way):
             if not g.path or not g.to:
                 raise _err(where, f"junctions[{k}].give_way[{i}]", "needs 'path' and 'to'")
