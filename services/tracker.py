@@ -329,6 +329,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "queue_high": inbox.high_water,
                                 "late": aligner.late,
                                 "stale": aligner.stale,
+                                "replaced": aligner.replaced,
                                 "timed_out": aligner.timed_out,
                                 "clock_off": clock_off,
                                 "ticks": published,

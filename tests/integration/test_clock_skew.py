@@ -4,6 +4,7 @@ steady offsets and flags one too far off (real processes, real Zenoh on 127.0.0.
 from __future__ import annotations
 
 import json
+import math
 import re
 import time
 from dataclasses import replace
@@ -27,7 +28,16 @@ SKEWS = {"cam2": (0.5, 0.0), "cam3": (-0.5, 0.0), "cam4": (0.1, 0.01)}
 
 def _skewed_run(bus_suite: Path, info: dict[str, Any], tmp_path: Path) -> dict[str, Any]:
     """The collision scenario through every service, cameras 2-4 stamping with skewed clocks;
-    half speed, queues deep and the tracker patient, so a slow moment loses no frame."""
+    half speed, queues deep and the tracker patient, so a slow moment loses no frame.
+
+    Frame 0 is captured at the centre of a tracker slot, so every frame sits mid-slot and a
+    corrected capture time puts it in the same slot as the in-process replay whenever the
+    correction is right to within half a slot (25 ms). Started anywhere else, a frame a few
+    milliseconds short of a slot's edge would go to the next slot when its camera's
+    correction leaves it that much late (the measured offset is short by the transit, up to
+    about 15 ms for the first frames), and the fused tracks would differ from the in-process
+    replay's for a reason that is not the clocks' (this test failed that way about one run in
+    three before frame 0 was put mid-slot)."""
     from vtwin.common.messages import decode_detections
     from vtwin.services.up import ProcessGroup, UpOptions, child_env, start_services
     from vtwin.services.watch import Recorder
@@ -50,7 +60,7 @@ def _skewed_run(bus_suite: Path, info: dict[str, Any], tmp_path: Path) -> dict[s
                     (m := decode_detections(s.payload.to_bytes())).cam, []
                 ).append(m.t),
             )
-            start_at = time.time() + 5.0
+            start_at = math.ceil((time.time() + 5.0) / TICK_S) * TICK_S
             group.start(
                 "signals",
                 ["signals", "--site", str(site), "--truth", str(bus_suite / info["id"] /
@@ -125,6 +135,8 @@ def test_skewed_camera_clocks_are_measured_corrected_and_give_the_same_warnings(
         assert 0.1 + 0.01 * since - 0.02 < o["cam4"] < 0.1 + 0.01 * (since + 5.0) + 0.02, o
     assert counts.get("ticks") == int(info["duration_s"] * info["fps"]), counts
     assert counts.get("clock_off") == 0, counts
+    # Every corrected frame went to its own slot: none after its slot, none two to a slot.
+    assert counts.get("late") == 0 and counts.get("replaced") == 0, counts
 
     local = in_process_collisions(bus_suite, info, start)
     dist = _first_warnings([m for _, m in run["cols"]], start)
