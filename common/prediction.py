@@ -81,6 +81,12 @@ class PredictionConfig:
             harder than it does by more than ``turn_slack`` m/s^2 is unlikely: its weight is
             multiplied by ``exp(-(excess / turn_sigma)^2 / 2)``, floored at ``weight_floor``
             (a car at 16 m/s ten metres before a junction is not turning left).
+        brake_slack, brake_sigma: the same cue the other way round. A vehicle braking harder
+            than its path's curves ahead ask, by more than ``brake_slack`` m/s^2, is less
+            likely on that path than on one whose curves explain it: the weight is multiplied
+            by ``exp(-(unexplained / brake_sigma)^2 / 2)`` (a car slowing hard before a
+            junction is turning, or stopping; every path of a car braking for a queue is
+            alike unexplained, which changes nothing once normalised). None turns it off.
         weight_floor: no hypothesis weighs less than this share of its best one before
             normalising (a rare manoeuvre keeps some weight).
         evidence_s: the route posterior's memory. Not None: each hypothesis's lateral-offset
@@ -127,6 +133,8 @@ class PredictionConfig:
     turn_lateral: float | None = 4.5
     turn_slack: float = 3.0
     turn_sigma: float = 1.0
+    brake_slack: float | None = 1.0
+    brake_sigma: float = 1.0
     weight_floor: float = 0.05
     evidence_s: float | None = None
     evidence_tol: float = 0.5
@@ -530,15 +538,12 @@ class Predictor:
         self._vcurve[p] = v
         return v
 
-    def _curve_excess(
-        self, paths: IntArray, s_now: FloatArray, speed: FloatArray, accel: FloatArray
-    ) -> FloatArray:
-        """Per hypothesis, how much harder than it does (beyond ``turn_slack``) the vehicle
-        would have to brake to take its path's curves ahead within the horizon, m/s^2."""
+    def _curve_need(self, paths: IntArray, s_now: FloatArray, speed: FloatArray) -> FloatArray:
+        """Per hypothesis, the deceleration (m/s^2, at least 0) its path's curves ahead within
+        the horizon ask of the vehicle at its speed to take them at their curve speed."""
         cfg = self.config
         out = np.zeros(len(paths))
         ahead = np.arange(1.0, 1.0 + max(float(speed.max(initial=0.0)) * cfg.horizon_s, 10.0))
-        shown = np.maximum(-accel, 0.0)
         for p in np.unique(paths):
             sel = np.flatnonzero(paths == p)
             vc = self._curve_speeds(int(p))
@@ -547,7 +552,7 @@ class Predictor:
             v = speed[sel][:, None]
             within = dist <= np.maximum(v * cfg.horizon_s, 10.0)
             need = np.where(within, (v**2 - vc[j.astype(np.int64)] ** 2) / (2.0 * dist), 0.0)
-            out[sel] = np.maximum(need.max(axis=1) - shown[sel] - cfg.turn_slack, 0.0)
+            out[sel] = np.maximum(need.max(axis=1), 0.0)
         return out
 
     def predict(
@@ -642,8 +647,15 @@ class Predictor:
                 logw = logw + life - best[rows]
             weight = np.maximum(np.exp(logw), 1e-12)
         if cfg.turn_lateral is not None and len(rows):
-            excess = self._curve_excess(paths, s_now, speed, np.nan_to_num(accel))
-            weight = np.maximum(weight * np.exp(-0.5 * (excess / cfg.turn_sigma) ** 2), 1e-12)
+            need = self._curve_need(paths, s_now, speed)
+            shown = np.maximum(-np.nan_to_num(accel), 0.0)
+            # A path whose curves ask for more braking than the vehicle shows is unlikely...
+            excess = np.maximum(need - shown - cfg.turn_slack, 0.0)
+            z = excess / cfg.turn_sigma
+            if cfg.brake_slack is not None:
+                # ... and so, the other way round, is one that leaves its braking unexplained.
+                z = np.hypot(z, np.maximum(shown - need - cfg.brake_slack, 0.0) / cfg.brake_sigma)
+            weight = np.maximum(weight * np.exp(-0.5 * z**2), 1e-12)
         # What the track showed, without the prior, decides what a finished track counts for
         # (with it, the counts would feed themselves).
         shown = weight / np.bincount(rows, weights=weight, minlength=len(ids))[rows]

@@ -252,6 +252,38 @@ def test_a_fast_car_close_to_a_turn_is_not_weighted_as_turning() -> None:
     assert np.ptp(p.weight) < 0.05
 
 
+def _braking_to(pred: Predictor, route: RoutePath, v0: float, a: float, n: int, s_end: float):
+    """A car braking at ``a`` from ``v0`` for ``n`` ticks, ending at arc length ``s_end``."""
+    t_end = (n - 1) / FPS
+    s_start = s_end - (v0 * t_end + 0.5 * a * t_end**2)
+    out = None
+    for k in range(n):
+        t = k / FPS
+        out = pred.predict(t, [5], route.at(s_start + v0 * t + 0.5 * a * t**2)[None, :])
+    return out
+
+
+def test_braking_before_a_junction_that_only_a_turn_explains_weights_the_turn() -> None:
+    """The speed-profile cue the other way round: slowing at 3.5 m/s^2 from 12 m/s to about
+    7 m/s, 15 m before the junction, is what a right turn (curve speed about 6 m/s) asks and
+    what going straight does not: the right turn takes more weight than the straight route.
+    Without the cue, and for a car that does not brake, the two weigh alike."""
+    routes = {r.id: r for r in CROSS.paths}
+    w = {}
+    for name, cfg, a in (
+        ("cue", PredictionConfig(d_path=1.0), -3.5),
+        ("off", PredictionConfig(d_path=1.0, brake_slack=None), -3.5),
+        ("steady", PredictionConfig(d_path=1.0), 0.0),
+    ):
+        p = _braking_to(
+            Predictor(CROSS, cfg), routes["S_straight"], 12.0 if a else 7.0, a, 30, 35.0
+        )
+        w[name] = {CROSS.ids[i]: float(x) for i, x in zip(p.path, p.weight, strict=True)}
+    assert w["cue"]["S_right"] > 1.5 * w["cue"]["S_straight"], w["cue"]
+    for name in ("off", "steady"):
+        assert w[name]["S_right"] == pytest.approx(w[name]["S_straight"], rel=0.05), w[name]
+
+
 def _share(p, path_map: PathMap, path: str) -> float:
     """The weight of ``path`` among the track's hypotheses (0 if it is not one)."""
     i = path_map.ids.index(path)
