@@ -309,6 +309,27 @@ class CollisionStage:
         pending.sort(key=lambda x: x[0])
         del pending[:-64]  # a feed far ahead of the tracks: keep the latest states only
 
+    def _unseen_hold(self, msg: TracksMessage, risks: list[CollisionRisk]) -> list[CollisionRisk]:
+        """A track no camera saw this tick (coasting on its forecast: occluded, or gone from
+        view) raises no risk: a pair with one holds at most the ``p`` it had when last
+        published, and a pair not already published does not start. (From truth boxes, the
+        tracks of vehicles that had just left the network, coasting on, were one cause of the
+        held-out suite's false alarms.)"""
+        unseen = {tr.id for tr in msg.tracks if not tr.cams}
+        if not unseen:
+            return risks
+        out = []
+        for r in risks:
+            if r.ids[0] not in unseen and r.ids[1] not in unseen:
+                out.append(r)
+                continue
+            last = self._active.get(r.ids)
+            if last is None:
+                continue
+            p = min(r.p, last.p)
+            out.append(replace(r, p=p, level=min(r.alarm_level, p)))
+        return out
+
     def _apply_signals(self, t: float) -> None:
         assert self.model is not None
         for tls, pending in self._signals.items():
@@ -322,7 +343,7 @@ class CollisionStage:
         pred = predictions_from_tracks(msg)
         if self.model is not None:
             self._apply_signals(msg.t)
-            risks = self.model.assess(pred)
+            risks = self._unseen_hold(msg, self.model.assess(pred))
         else:
             risks = assess_collisions(pred, self.config)
         out: list[CollisionMessage] = []

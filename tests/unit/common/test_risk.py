@@ -190,7 +190,9 @@ def test_collision_stage_applies_a_signal_from_its_capture_time_on() -> None:
     assert risks[0].p < 1.0 and risks[0].yields == 1
 
 
-def _as_message(pred: Predictions, t: float) -> TracksMessage:
+def _as_message(pred: Predictions, t: float, unseen: tuple[int, ...] = ()) -> TracksMessage:
+    """``pred`` as the tracker publishes it, every track seen by a camera this tick but those
+    in ``unseen`` (coasting on their forecasts)."""
     from vtwin.common.pipeline import TickResult
     from vtwin.common.tracking import TrackSnapshot
 
@@ -200,11 +202,34 @@ def _as_message(pred: Predictions, t: float) -> TracksMessage:
         xy=pred.future[:, 0].copy(),
         velocity=np.zeros((n, 2)),
         confirmed=np.ones(n, dtype=bool),
-        det=np.full(n, -1),
+        det=np.array([-1 if i in unseen else k for k, i in enumerate(pred.owner.tolist())]),
         last_hit=np.full(n, t),
     )
-    msg = tracks_message(0, TickResult(t, snap, pred), [], 3.0)
+    msg = tracks_message(0, TickResult(t, snap, pred), [("c1",)] * n, 3.0)
     return decode_tracks(encode(msg))
+
+
+def test_a_track_no_camera_sees_raises_no_risk_and_holds_what_it_had() -> None:
+    """A coasting track (occluded, or gone from view) cannot start a warning; a pair already
+    warned keeps at most the ``p`` it had while the track coasts, and is judged afresh once
+    the track is seen again."""
+    stage = CollisionStage(CollisionConfig(), lambda xy: "J", RiskModel(CollisionConfig(), RULES))
+    crossing = _pred(CROSSING)
+    out, risks = stage.step(_as_message(crossing, 1.0, unseen=(2,)))
+    assert out == [] and risks == []
+    _, seen = stage.step(_as_message(crossing, 1.05))
+    assert seen and seen[0].p > 0
+    # Coasting now, on a forecast that would raise p: held at what was last published.
+    runner = _pred([(1, "ns", 40.0, 14.0, 0.0), (2, "ew", 44.0, 12.0, 0.0)])
+    _, fresh = CollisionStage(
+        CollisionConfig(), lambda xy: "J", RiskModel(CollisionConfig(), RULES)
+    ).step(_as_message(runner, 1.1))
+    out, held = stage.step(_as_message(runner, 1.1, unseen=(2,)))
+    assert fresh[0].p > seen[0].p
+    assert held[0].p == pytest.approx(seen[0].p) and held[0].alarm_level <= seen[0].p + 1e-12
+    assert [m.p for m in out] == [held[0].p]
+    _, again = stage.step(_as_message(runner, 1.15))
+    assert again[0].p == pytest.approx(fresh[0].p)
 
 
 def test_hypothesis_kinematics_survive_the_wire() -> None:
