@@ -83,7 +83,7 @@ def check_site(file: Path) -> dict[str, Any]:
     if site.paths_file.is_file():
         try:
             pm = PathMap.load(site.paths_file)
-            paths.update(paths=len(pm), ids=list(pm.ids), rules=bool(pm.rules))
+            paths.update(paths=len(pm), ids=list(pm.ids))
             rules = site.rules(pm)
             paths.update(
                 rules=bool(rules),
@@ -136,7 +136,9 @@ def _print(report: dict[str, Any]) -> None:
     p = report["paths"]
     if "paths" in p:
         print(f"  paths {p['file']}: {p['paths']} paths ({', '.join(p['ids'])})")
-        if p["rules"]:
+        if "rules" not in p:
+            pass  # the site's rules of the road did not resolve: the problem says why, below
+        elif p["rules"]:
             print(
                 f"    rules of the road from the {p['rules_from']}: {p['conflicts']} conflicts, "
                 f"{p['give_way']} with a path that gives way"

@@ -185,3 +185,19 @@ def test_site_rules_naming_a_path_the_map_lacks_name_the_site_file(tmp_path: Pat
     assert "names path 'south', which the path map does not have (it has east, north)" in str(
         err.value
     )
+
+
+def test_site_check_reports_rules_that_do_not_resolve_as_a_problem(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Regression: `vtwin site check` on a site whose junctions name a path the map lacks
+    failed with a KeyError while printing; it prints the site and the problem, exit 1."""
+    import argparse
+
+    from vtwin.survey.sitecheck import run
+
+    _crossroads(tmp_path, [{"give_way": [{"path": "south", "to": ["east"]}]}])
+    assert run(argparse.Namespace(site=tmp_path / "site.yaml", json=False)) == 1
+    out, err = capsys.readouterr()
+    assert "paths" in out and "rules of the road" not in out
+    assert "problem:" in err and "names path 'south'" in err
