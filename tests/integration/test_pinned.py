@@ -47,6 +47,7 @@ def _changed(pinned: Any, now: Any, where: str = "eval") -> list[str]:
         pairs = enumerate(zip(pinned, now, strict=True))
         return [d for i, (a, b) in pairs for d in _changed(a, b, f"{where}[{i}]")]
     if isinstance(pinned, float) and isinstance(now, float):
-        same = math.isclose(pinned, now, rel_tol=REL_TOL, abs_tol=1e-12)
+        both_nan = math.isnan(pinned) and math.isnan(now)  # a figure with nothing to measure
+        same = both_nan or math.isclose(pinned, now, rel_tol=REL_TOL, abs_tol=1e-12)
         return [] if same else [f"{where}: {pinned!r} -> {now!r}"]
     return [] if pinned == now else [f"{where}: {pinned!r} -> {now!r}"]
