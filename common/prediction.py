@@ -85,8 +85,8 @@ class PredictionConfig:
             than its path's curves ahead ask, by more than ``brake_slack`` m/s^2, is less
             likely on that path than on one whose curves explain it: the weight is multiplied
             by ``exp(-(unexplained / brake_sigma)^2 / 2)`` (a car slowing hard before a
-            junction is turning, or stopping; every path of a car braking for a queue is
-            alike unexplained, which changes nothing once normalised). None turns it off.
+            junction is turning, or stopping; a stop leaves every path unexplained, so the
+            weight moves only by what each path's curves explain). None turns it off.
         weight_floor: no hypothesis weighs less than this share of its best one before
             normalising (a rare manoeuvre keeps some weight).
         evidence_s: the route posterior's memory. Not None: each hypothesis's lateral-offset
@@ -648,13 +648,13 @@ class Predictor:
             weight = np.maximum(np.exp(logw), 1e-12)
         if cfg.turn_lateral is not None and len(rows):
             need = self._curve_need(paths, s_now, speed)
-            shown = np.maximum(-np.nan_to_num(accel), 0.0)
+            braking = np.maximum(-np.nan_to_num(accel), 0.0)
             # A path whose curves ask for more braking than the vehicle shows is unlikely...
-            excess = np.maximum(need - shown - cfg.turn_slack, 0.0)
-            z = excess / cfg.turn_sigma
+            z = np.maximum(need - braking - cfg.turn_slack, 0.0) / cfg.turn_sigma
             if cfg.brake_slack is not None:
                 # ... and so, the other way round, is one that leaves its braking unexplained.
-                z = np.hypot(z, np.maximum(shown - need - cfg.brake_slack, 0.0) / cfg.brake_sigma)
+                unexplained = np.maximum(braking - need - cfg.brake_slack, 0.0)
+                z = np.hypot(z, unexplained / cfg.brake_sigma)
             weight = np.maximum(weight * np.exp(-0.5 * z**2), 1e-12)
         # What the track showed, without the prior, decides what a finished track counts for
         # (with it, the counts would feed themselves).

@@ -136,14 +136,13 @@ def _print(report: dict[str, Any]) -> None:
     p = report["paths"]
     if "paths" in p:
         print(f"  paths {p['file']}: {p['paths']} paths ({', '.join(p['ids'])})")
-        if "rules" not in p:
-            pass  # the site's rules of the road did not resolve: the problem says why, below
-        elif p["rules"]:
+        # No "rules": the site's rules of the road did not resolve (the problem says why).
+        if p.get("rules"):
             print(
                 f"    rules of the road from the {p['rules_from']}: {p['conflicts']} conflicts, "
                 f"{p['give_way']} with a path that gives way"
             )
-        else:
+        elif "rules" in p:
             print("    no rules of the road: every conflict is judged by the forecast alone")
     if report["ground"]:
         g = report["ground"]

@@ -167,13 +167,16 @@ def test_a_coasting_track_is_not_predicted_by_the_pipeline() -> None:
     assert len(tick.tracks) == 1 and len(tick.predictions) == 0
 
 
-def _run_braking(pred: Predictor, route: RoutePath, v0: float, a: float, n_ticks: int):
-    """A vehicle slowing at ``a`` m/s^2 from ``v0`` (stopping where its speed reaches 0)."""
+def _run_braking(
+    pred: Predictor, route: RoutePath, v0: float, a: float, n_ticks: int, s0: float = 5.0
+):
+    """A vehicle slowing at ``a`` m/s^2 from ``v0`` at arc length ``s0`` (stopping where its
+    speed reaches 0)."""
     out = None
     for k in range(n_ticks):
         t = k / FPS
         tb = min(t, v0 / -a) if a < 0 else t
-        s = 5.0 + v0 * tb + 0.5 * a * tb**2
+        s = s0 + v0 * tb + 0.5 * a * tb**2
         out = pred.predict(t, [3], route.at(s)[None, :])
     return out, (n_ticks - 1) / FPS
 
@@ -252,17 +255,6 @@ def test_a_fast_car_close_to_a_turn_is_not_weighted_as_turning() -> None:
     assert np.ptp(p.weight) < 0.05
 
 
-def _braking_to(pred: Predictor, route: RoutePath, v0: float, a: float, n: int, s_end: float):
-    """A car braking at ``a`` from ``v0`` for ``n`` ticks, ending at arc length ``s_end``."""
-    t_end = (n - 1) / FPS
-    s_start = s_end - (v0 * t_end + 0.5 * a * t_end**2)
-    out = None
-    for k in range(n):
-        t = k / FPS
-        out = pred.predict(t, [5], route.at(s_start + v0 * t + 0.5 * a * t**2)[None, :])
-    return out
-
-
 def test_braking_before_a_junction_that_only_a_turn_explains_weights_the_turn() -> None:
     """The speed-profile cue the other way round: slowing at 3.5 m/s^2 from 12 m/s to about
     7 m/s, 15 m before the junction, is what a right turn (curve speed about 6 m/s) asks and
@@ -275,9 +267,9 @@ def test_braking_before_a_junction_that_only_a_turn_explains_weights_the_turn() 
         ("off", PredictionConfig(d_path=1.0, brake_slack=None), -3.5),
         ("steady", PredictionConfig(d_path=1.0), 0.0),
     ):
-        p = _braking_to(
-            Predictor(CROSS, cfg), routes["S_straight"], 12.0 if a else 7.0, a, 30, 35.0
-        )
+        v0, t_end = (12.0 if a else 7.0), 29 / FPS
+        s0 = 35.0 - (v0 * t_end + 0.5 * a * t_end**2)  # every run ends at s = 35
+        p, _ = _run_braking(Predictor(CROSS, cfg), routes["S_straight"], v0, a, 30, s0)
         w[name] = {CROSS.ids[i]: float(x) for i, x in zip(p.path, p.weight, strict=True)}
     assert w["cue"]["S_right"] > 1.5 * w["cue"]["S_straight"], w["cue"]
     for name in ("off", "steady"):
