@@ -27,6 +27,7 @@ __all__ = [
     "bench_suite",
     "cpu_seconds",
     "live_pipeline",
+    "memory_kib",
 ]
 
 TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -36,6 +37,21 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process so far, all its threads, seconds (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICKS
+
+
+def memory_kib(pid: int) -> dict[str, int]:
+    """A process's resident memory, KiB (Linux /proc): ``rss`` in all, of it ``private``
+    (anonymous: heap, stacks, what a leak grows), ``file`` (code and mapped files) and
+    ``shared`` (shared memory, e.g. Zenoh's segments of the processes it talks to)."""
+    fields = {"VmRSS:": "rss", "RssAnon:": "private", "RssFile:": "file", "RssShmem:": "shared"}
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key = line.split(maxsplit=1)[0] if line else ""
+        if key in fields:
+            out[fields[key]] = int(line.split()[1])
+    if "rss" not in out:
+        raise RuntimeError(f"no VmRSS for pid {pid}")
+    return out
 
 
 def _machine_busy_s() -> tuple[float, float]:
@@ -83,17 +99,22 @@ def busy_core() -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
 
 
+SUBSTREAM = (640, 360)  # the bench scenario's sub-streams, as an IP camera's second stream
+
+
 def bench_suite(cache: Path) -> Path:
-    """The one-scenario, 12 s collision suite the live benchmarks replay (made once)."""
+    """The one-scenario, 12 s collision suite the live benchmarks replay, with 640x360
+    sub-streams beside its videos (made once)."""
     from vtwin.twin.pathbuild import suite_paths
     from vtwin.twin.suite import SuiteOptions, generate_suite
 
     out = cache / "bench-pipeline-suite"
-    if not (out / "manifest.json").is_file():
+    manifest = out / "manifest.json"
+    if not manifest.is_file() or "substream" not in json.loads(manifest.read_text()):
         generate_suite(
             SuiteOptions(out=out, scenarios=1, seed=7, duration=12.0, fps=20.0,
                          collision_share=1.0, progress=False, mix=(("scripted", 1.0),),
-                         drivers="perfect")
+                         drivers="perfect", substream=SUBSTREAM)
         )  # fmt: skip
     suite_paths(out, progress=False)
     return out
@@ -124,9 +145,12 @@ def live_pipeline(
     loop: bool = False,
     lead_s: float = 4.0,
     model: Path | None = None,
+    stream: str = "main",
+    detectors: int | None = None,
 ) -> Iterator[LivePipeline]:
     """Start everything (database and logs under ``cache`` named ``name``), the detectors
-    starting their replay ``lead_s`` seconds from now; stop every process on exit."""
+    (``detectors`` processes, default one per camera) starting their replay of the cameras'
+    ``stream`` (``main`` or ``sub``) ``lead_s`` seconds from now; stop every process on exit."""
     from vtwin.services.up import (
         ProcessGroup,
         UpOptions,
@@ -134,6 +158,7 @@ def live_pipeline(
         start_detectors,
         start_services,
     )
+    from vtwin.twin.truth import SUBSTREAM_DIR
 
     suite = bench_suite(cache)
     info = json.loads((suite / "manifest.json").read_text())["scenarios"][0]
@@ -143,10 +168,12 @@ def live_pipeline(
     for f in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
         f.unlink(missing_ok=True)
     logs = cache / f"{name}-logs"
-    opts = UpOptions(site=site_file, listen=listen, db=db, loop=loop, log_dir=logs, model=model)
+    opts = UpOptions(site=site_file, listen=listen, db=db, loop=loop, log_dir=logs, model=model,
+                     detectors=detectors)  # fmt: skip
     group = ProcessGroup(child_env(listen), opts.log_dir)
     store = StatusStore(site.site)
-    pairs = [(c.id, str(suite / info["id"] / f"{c.id}.mp4")) for c in site.cameras]
+    videos = suite / info["id"] / (SUBSTREAM_DIR if stream == "sub" else "")
+    pairs = [(c.id, str(videos / f"{c.id}.mp4")) for c in site.cameras]
     try:
         start_services(group, opts)
         with open_session(ZenohOptions("client", (listen,))) as session:

@@ -1,10 +1,12 @@
 """``vtwin bench pipeline``: a 4-camera twin scenario replayed at 20 fps in real time through the
-whole distributed pipeline (router, four detector processes running the committed ONNX model,
-tracker, collision service, logger), measuring capture-to-collision-publish latency per tick
-(the collision service's own measurement), frames dropped by the detectors, frames too late
-for the tracker, and each process's CPU time over the replay (``cpu_share``: the pipeline's
-share of all the machine's cores). Then the same again with one core kept busy by a competing
-process (``loaded``), as on an edge box that runs something else. Linux (/proc)."""
+whole distributed pipeline (router, detector processes running the committed ONNX model, one
+per camera unless ``--detectors`` says fewer, tracker, collision service, logger), measuring
+capture-to-collision-publish latency per tick (the collision service's own measurement),
+frames dropped by the detectors, frames too late for the tracker, each process's CPU time over
+the replay (``cpu_share``: the pipeline's share of all the machine's cores) and its memory.
+Then the same again with one core kept busy by a competing process (``loaded``), as on an edge
+box that runs something else. ``--stream sub`` replays the cameras' 640x360 sub-streams instead
+of their 1280x720 videos, ``main,sub`` both in one run. Linux (/proc)."""
 
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from vtwin.benchmarks import add_json_argument, print_result
-from vtwin.benchmarks.live import TICKS, busy_core, cpu_seconds, live_pipeline
+from vtwin.benchmarks.live import TICKS, busy_core, cpu_seconds, live_pipeline, memory_kib
 
 __all__ = ["add_parser", "measure", "run"]
 
@@ -27,8 +29,13 @@ TARGET_P99_MS = 200.0  # capture to collision publish, with a core kept busy too
 TARGET_CPU_SHARE = 0.5  # of every core, idle machine
 
 
-def _run_once(listen: str, cache: Path, model: Path | None) -> dict[str, Any]:
-    with live_pipeline("bench-pipeline", listen, cache, lead_s=4.0, model=model) as live:
+def _run_once(
+    listen: str, cache: Path, model: Path | None, stream: str, detectors: int | None
+) -> dict[str, Any]:
+    with live_pipeline(
+        "bench-pipeline", listen, cache, lead_s=4.0, model=model, stream=stream,
+        detectors=detectors,
+    ) as live:  # fmt: skip
         meter = live.cpu_meter()
         duration = float(live.info["duration_s"])
         # CPU over the replay itself (start-up, model loading and the tail left out).
@@ -36,6 +43,7 @@ def _run_once(listen: str, cache: Path, model: Path | None) -> dict[str, Any]:
         meter.begin()
         time.sleep(max(0.0, live.start_at + duration - 0.5 - time.time()))
         cpu = meter.end()
+        memory = {c.name: memory_kib(c.proc.pid) for c in live.group.running()}
         while live.group.running("detector"):
             time.sleep(0.2)
         time.sleep(2.5)  # two status periods: the final counts
@@ -54,6 +62,13 @@ def _run_once(listen: str, cache: Path, model: Path | None) -> dict[str, Any]:
     for name, used in cpu["cpu_s"].items():
         role = name.split("-", 1)[0]
         by_role[role] = by_role.get(role, 0.0) + used
+    # Resident memory at the replay's end, each role's processes together (MiB): in all, and
+    # of it private (heap and stacks; the libraries' pages are shared between processes).
+    mem_by_role: dict[str, dict[str, float]] = {}
+    for name, m in memory.items():
+        r = mem_by_role.setdefault(name.split("-", 1)[0], {"rss": 0.0, "private": 0.0})
+        r["rss"] += m["rss"] / 1024
+        r["private"] += m.get("private", 0) / 1024
     return {
         "keeps_up": dropped + late == 0 and p99 <= TARGET_P99_MS,
         "dropped_frames": dropped,
@@ -73,29 +88,53 @@ def _run_once(listen: str, cache: Path, model: Path | None) -> dict[str, Any]:
         },
         "cpu_s": cpu["cpu_s"],
         "window_s": cpu["window_s"],
+        "memory_mib_by_service": {
+            r: {k: round(v, 1) for k, v in m.items()} for r, m in sorted(mem_by_role.items())
+        },
     }
 
 
 def measure(
-    listen: str = LISTEN, cache: Path | None = None, model: Path | None = None, loaded: bool = True
+    listen: str = LISTEN,
+    cache: Path | None = None,
+    model: Path | None = None,
+    loaded: bool = True,
+    streams: tuple[str, ...] = ("main",),
+    detectors: int | None = None,
 ) -> dict[str, Any]:
     """The pipeline on an idle machine, then (``loaded``) again with one core kept busy by a
-    competing process; the same figures for both, the second under ``loaded``."""
+    competing process; the same figures for both, the second under ``loaded``. With several
+    ``streams`` (``main``, ``sub``: the cameras' 640x360 sub-streams), the first one's figures
+    are at the top and each other's under ``streams``, all from this run."""
     from vtwin.models import default_model
 
     cache = cache or Path.home() / ".cache" / "vtwin"
-    idle = _run_once(listen, cache, model)
+    runs = {s: _stream_runs(listen, cache, model, s, detectors, loaded) for s in streams}
+    first = runs[streams[0]]
     out: dict[str, Any] = {
         "cameras": 4,
         "fps": 20.0,
         "model": (model or default_model()).name,
         "cores": os.cpu_count(),
-        **idle,
+        "stream": streams[0],
+        "detector_processes": detectors or 4,
+        **first,
     }
+    if len(streams) > 1:
+        out["streams"] = {s: runs[s] for s in streams[1:]}
+    out["targets"] = {"latency_ms_p99": TARGET_P99_MS, "dropped": 0, "cpu_share": TARGET_CPU_SHARE}
+    return out
+
+
+def _stream_runs(
+    listen: str, cache: Path, model: Path | None, stream: str, detectors: int | None, loaded: bool
+) -> dict[str, Any]:
+    idle = _run_once(listen, cache, model, stream, detectors)
+    out: dict[str, Any] = dict(idle)
     if loaded:
         hog = busy_core()
         try:
-            out["loaded"] = _run_once(listen, cache, model)
+            out["loaded"] = _run_once(listen, cache, model, stream, detectors)
             out["loaded"]["competitor_cpu_cores"] = round(
                 cpu_seconds(hog.pid) / max(1e-9, time.time() - _started(hog.pid)), 2
             )
@@ -107,7 +146,6 @@ def measure(
         and idle["cpu_share"] <= TARGET_CPU_SHARE
         and (not loaded or out["loaded"]["keeps_up"])
     )
-    out["targets"] = {"latency_ms_p99": TARGET_P99_MS, "dropped": 0, "cpu_share": TARGET_CPU_SHARE}
     return out
 
 
@@ -135,9 +173,38 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--no-loaded", action="store_true", help="skip the second run with a core kept busy"
     )
+    p.add_argument(
+        "--stream",
+        type=_streams,
+        default=("main",),
+        help="the cameras' main 1280x720 videos, their 640x360 sub-streams, or both in one "
+        "run: main, sub, main,sub",
+    )
+    p.add_argument(
+        "--detectors",
+        type=int,
+        default=None,
+        help="detector processes, the four cameras shared out (default: one per camera)",
+    )
     p.set_defaults(run=run)
 
 
+def _streams(text: str) -> tuple[str, ...]:
+    got = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not got or any(s not in ("main", "sub") for s in got) or len(set(got)) != len(got):
+        raise argparse.ArgumentTypeError(f"must be main, sub or main,sub; got {text!r}")
+    return got
+
+
 def run(args: argparse.Namespace) -> int:
-    print_result(measure(args.listen, model=args.model, loaded=not args.no_loaded), args.json)
+    if args.detectors is not None and not 1 <= args.detectors <= 4:
+        raise ValueError(f"--detectors must be 1 to 4 processes, got {args.detectors}")
+    result = measure(
+        args.listen,
+        model=args.model,
+        loaded=not args.no_loaded,
+        streams=args.stream,
+        detectors=args.detectors,
+    )
+    print_result(result, args.json)
     return 0

@@ -21,25 +21,10 @@ from typing import Any
 from tqdm import tqdm
 
 from vtwin.benchmarks import add_json_argument, print_result
-from vtwin.benchmarks.live import live_pipeline
+from vtwin.benchmarks.live import live_pipeline, memory_kib
 from vtwin.common.progress import bar_disabled
 
-__all__ = ["add_parser", "measure", "memory_kib", "run"]
-
-
-def memory_kib(pid: int) -> dict[str, int]:
-    """A process's resident memory, KiB (Linux /proc): ``rss`` in all, of it ``private``
-    (anonymous: heap, stacks, what a leak grows), ``file`` (code and mapped files) and
-    ``shared`` (shared memory, e.g. Zenoh's segments of the processes it talks to)."""
-    fields = {"VmRSS:": "rss", "RssAnon:": "private", "RssFile:": "file", "RssShmem:": "shared"}
-    out = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        key = line.split(maxsplit=1)[0] if line else ""
-        if key in fields:
-            out[fields[key]] = int(line.split()[1])
-    if "rss" not in out:
-        raise RuntimeError(f"no VmRSS for pid {pid}")
-    return out
+__all__ = ["add_parser", "measure", "run"]
 
 
 LISTEN = "tcp/127.0.0.1:7461"  # its own router, away from a running `vtwin up`

@@ -97,6 +97,12 @@ def letterbox(image: Image, height: int, width: int) -> tuple[Image, Letterbox]:
         # size and then an exact 2:1 area step gives the same image to 0.3 grey levels in ~1 ms.
         mid = cv2.resize(image, (2 * nw, 2 * nh), interpolation=cv2.INTER_LINEAR)
         out[py : py + nh, px : px + nw] = cv2.resize(mid, (nw, nh), interpolation=cv2.INTER_AREA)
+    elif 0.5 < scale < 1.0:
+        # A sub-stream (640x360 into 416 wide): area averaging at this ratio costs ~1.6 ms,
+        # bilinear 0.23 ms, and our detector scores the same on either (mAP@0.5 0.835 vs 0.836).
+        out[py : py + nh, px : px + nw] = cv2.resize(
+            image, (nw, nh), interpolation=cv2.INTER_LINEAR
+        )
     else:
         out[py : py + nh, px : px + nw] = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
     return out, Letterbox(scale, float(px), float(py))
@@ -209,6 +215,8 @@ class Detector:
             raise DetectorError(
                 f"{self.path}: expected a fixed-size input [1, 3, H, W], got {shape}"
             )
+        # A batch axis left free at export (a name, not 1) takes several frames in one run.
+        self.batches = not isinstance(shape[0], int)
         self.input_name = inputs[0].name
         self.height, self.width = int(shape[2]), int(shape[3])
         oshape = outputs[0].shape
@@ -260,6 +268,23 @@ class Detector:
 
     def __call__(self, image: Image) -> Detections:
         out, lb = self.raw(image)
+        return self._detections(out, lb, image)
+
+    def detect_many(self, images: Sequence[Image]) -> list[Detections]:
+        """Several frames (of one camera or several): one run of the model for all where its
+        batch axis is free (:attr:`batches`), else one run each; the same detections either
+        way."""
+        if not self.batches or len(images) < 2:
+            return [self(im) for im in images]
+        prepared = [self.preprocess(im) for im in images]
+        x = np.concatenate([p[0] for p in prepared])
+        out = np.asarray(self.session.run(None, {self.input_name: x})[0], dtype=np.float32)
+        return [
+            self._detections(out[k : k + 1], lb, im)
+            for k, ((_, lb), im) in enumerate(zip(prepared, images, strict=True))
+        ]
+
+    def _detections(self, out: NDArray[np.float32], lb: Letterbox, image: Image) -> Detections:
         c = self.config
         boxes, scores, classes = decode(
             out,

@@ -145,7 +145,9 @@ class CameraConfig:
     when they agree (the twin writes all three)."""
 
     id: str = _f("", "camera id, unique in the site")
-    source: str = _f("", "video file, RTSP URL or device index")
+    source: str = _f(
+        "", "video file, RTSP URL or device index (a camera's sub-stream is cheapest: see Headroom)"
+    )
     image_size: list[int] = _f([1280, 720], "[width, height] in pixels")
     homography: list[list[float]] | None = _f(None, "3x3 image->ground homography")
     intrinsics: Intrinsics | None = _f(None, "pinhole intrinsics")

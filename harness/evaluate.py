@@ -24,7 +24,7 @@ from vtwin.common.paths import PathMap
 from vtwin.common.progress import bar_disabled
 from vtwin.common.site import SiteConfig
 from vtwin.harness.methods import METHODS
-from vtwin.harness.observations import ObservationSource, observations
+from vtwin.harness.observations import STREAMS, ObservationSource, observations
 from vtwin.harness.scoring import (
     BRIEF,
     SWEEP,
@@ -77,6 +77,8 @@ class EvalOptions:
             parts += ["--noise-px", str(src.noise_px)]
         if src.det_cache is not None:
             parts += ["--det-cache", str(src.det_cache)]
+        if src.stream != "main":
+            parts += ["--stream", src.stream]
         return " ".join(parts + ["--out", str(self.out)])
 
 
@@ -134,6 +136,12 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     check_suite(suite)
     path_map = suite_paths(suite, opts.paths, opts.progress)
     manifest = json.loads((suite / "manifest.json").read_text())
+    src = opts.observing
+    if src.source == "video" and src.stream == "sub" and "substream" not in manifest:
+        raise ValueError(
+            f"{suite}: --stream sub, but this suite has no sub-streams (make it with "
+            "`vtwin twin suite --substream 640x360`)"
+        )
     det_scorer = DetectionScorer(class_agnostic=True)
     per_camera = {c.id: DetectionScorer(class_agnostic=True) for c in site.cameras}
     totals = {m: MethodTotals() for m in opts.methods}
@@ -271,6 +279,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "read it back on the next run (compare trackers or thresholds without re-detecting)",
     )
     p.add_argument(
+        "--stream",
+        choices=STREAMS,
+        default=src.stream,
+        help="--from video: the cameras' main videos, or the sub-streams a suite made with "
+        "--substream keeps under <id>/sub/",
+    )
+    p.add_argument(
         "--out",
         type=Path,
         default=d.out,
@@ -290,7 +305,11 @@ def run(args: argparse.Namespace) -> int:
     opts = EvalOptions(
         suite=args.dir,
         observing=ObservationSource(
-            source=args.source, noise_px=args.noise_px, model=args.model, det_cache=args.det_cache
+            source=args.source,
+            noise_px=args.noise_px,
+            model=args.model,
+            det_cache=args.det_cache,
+            stream=args.stream,
         ),
         paths=args.paths,
         alarm_p=args.alarm_p,

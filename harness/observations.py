@@ -2,8 +2,10 @@
 
 From ``truth``: each camera's ground-truth boxes of vehicles at least ``min_visible`` visible,
 plus Gaussian pixel noise. From ``video``: the committed ONNX detector (or ``model``) on the
-scenario's videos, optionally kept in a cache (``--det-cache``), and scored against the truth
-boxes (vehicles at least half visible and ``min_box_px`` tall count; the others are ignored).
+scenario's videos (``stream`` ``sub``: the lower-resolution ones under ``<id>/sub/``, boxes
+scaled back to the camera's calibrated size), optionally kept in a cache (``--det-cache``), and
+scored against the truth boxes (vehicles at least half visible and ``min_box_px`` tall count;
+the others are ignored).
 """
 
 from __future__ import annotations
@@ -28,9 +30,11 @@ from vtwin.common.pipeline import FusionStage, camera_views
 from vtwin.common.site import SiteConfig
 from vtwin.harness.replay import DetectedFrame, detect_videos
 from vtwin.models import default_model
-from vtwin.twin.truth import BOX_NOISE_PX, MIN_VISIBLE, SOURCES, ScenarioTruth
+from vtwin.twin.truth import BOX_NOISE_PX, MIN_VISIBLE, SOURCES, SUBSTREAM_DIR, ScenarioTruth
 
-__all__ = ["Observation", "ObservationSource", "cached_detections", "observations"]
+__all__ = ["STREAMS", "Observation", "ObservationSource", "cached_detections", "observations"]
+
+STREAMS = ("main", "sub")  # a scenario's videos: <id>/<camera>.mp4, or <id>/sub/<camera>.mp4
 
 
 @dataclass(frozen=True)
@@ -44,10 +48,17 @@ class ObservationSource:
     seed: int = 0
     model: Path | None = None  # video: the ONNX detector (default: ours)
     det_cache: Path | None = None  # video: detector output kept per video and model
+    stream: str = "main"  # video: the cameras' main streams, or their sub-streams
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"source must be 'truth' or 'video', got {self.source!r}")
+        if self.stream not in STREAMS:
+            raise ValueError(f"stream must be 'main' or 'sub', got {self.stream!r}")
+
+    def videos(self, scenario_dir: Path) -> Path:
+        """The folder of a scenario's videos for this stream."""
+        return scenario_dir / SUBSTREAM_DIR if self.stream == "sub" else scenario_dir
 
 
 @dataclass(frozen=True)
@@ -65,26 +76,34 @@ class Observation:
 CACHE_FORMAT = 1
 
 
-def _cache_key(site: SiteConfig, scenario_dir: Path, model: Path, fps: float) -> str:
+def _cache_key(site: SiteConfig, videos: Path, model: Path, fps: float) -> str:
     """Changes when the model's bytes, any camera's video (size, mtime) or the frame rate do."""
     h = hashlib.sha256(f"{CACHE_FORMAT}|{fps}".encode())
     h.update(hashlib.sha256(model.read_bytes()).digest())
     for c in site.cameras:
-        st = (scenario_dir / f"{c.id}.mp4").stat()
+        st = (videos / f"{c.id}.mp4").stat()
         h.update(f"|{c.id}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:16]
 
 
 def cached_detections(
-    site: SiteConfig, scenario_dir: Path, model: Path, fps: float, cache: Path, frames: int
+    site: SiteConfig,
+    scenario_dir: Path,
+    model: Path,
+    fps: float,
+    cache: Path,
+    frames: int,
+    stream: str = "main",
 ) -> Iterator[DetectedFrame]:
     """:func:`vtwin.harness.replay.detect_videos`, kept in ``cache`` per scenario, model and video
     (``--det-cache``): a second evaluation of the same videos with the same model (to compare
     trackers or thresholds) reads the detector's messages back instead of running it again.
     The first ``frames`` frames are detected and kept; the detection time reported is the one
     measured when the entry was made."""
-    key = _cache_key(site, scenario_dir, model, fps)
-    f = cache / f"{scenario_dir.name}-{frames}-{key}.msgpack"
+    videos = ObservationSource("video", stream=stream).videos(scenario_dir)
+    key = _cache_key(site, videos, model, fps)
+    name = scenario_dir.name + ("" if stream == "main" else f"-{stream}")
+    f = cache / f"{name}-{frames}-{key}.msgpack"
     if f.is_file():
         try:
             for k, t, ms, msgs in msgpack.unpackb(f.read_bytes()):
@@ -95,7 +114,7 @@ def cached_detections(
             raise ValueError(f"{f}: unreadable detection cache entry ({e}); delete it") from e
     det = Detector(model, DetectorConfig(threads=1))
     rows = []
-    for fr in detect_videos(site, scenario_dir, det, fps):
+    for fr in detect_videos(site, videos, det, fps):
         if fr.k >= frames:
             break
         rows.append([fr.k, fr.t, fr.detection_ms, {c: encode(m) for c, m in fr.detections.items()}])
@@ -125,10 +144,12 @@ def observations(
         frames: Iterator[DetectedFrame]
         if src.det_cache is not None:
             n = len(truth.frame_times)
-            frames = cached_detections(site, scenario_dir, model, truth.fps, src.det_cache, n)
+            frames = cached_detections(
+                site, scenario_dir, model, truth.fps, src.det_cache, n, src.stream
+            )
         else:
             det = Detector(model, DetectorConfig(threads=1))
-            frames = detect_videos(site, scenario_dir, det, truth.fps)
+            frames = detect_videos(site, src.videos(scenario_dir), det, truth.fps)
         observer = FusionStage(site, path_map)
         for fr in frames:
             if fr.k >= len(truth.frame_times):
@@ -143,6 +164,10 @@ def observations(
                 if msg is not None and chosen:
                     _, tb = truth.boxes(fr.k, ci)
                     b = msg.boxes
+                    if msg.size != tuple(cam.image_size) and len(b):  # a sub-stream's boxes
+                        b = b.copy()
+                        b[:, [0, 2]] *= cam.image_size[0] / msg.size[0]
+                        b[:, [1, 3]] *= cam.image_size[1] / msg.size[1]
                     for scorer in chosen:
                         scorer.add(
                             b[:, :4], b[:, 4], b[:, 5], tb[:, :4], np.zeros(len(tb)), tb[:, 4] < 0.5

@@ -1,4 +1,9 @@
-"""``vtwin detector``: one camera -> ONNX detector -> ``vtwin/<site>/cam/<cam>/detections``.
+"""``vtwin detector``: a camera -> ONNX detector -> ``vtwin/<site>/cam/<cam>/detections``.
+
+One process serves one camera, or several (``--camera cam1,cam2`` or ``all``) with one model
+session for all: each camera has its own reader thread and queue, and the inference loop takes
+the oldest waiting frame of each camera in turn (as one batch, where the model's batch axis is
+free). Fewer processes, less memory; the CPU per frame is the same (docs/pipeline.md).
 
 A reader thread opens the source with OpenCV (a file, an RTSP URL or a device number; never a
 shell) and puts frames into a queue of ``--queue`` frames that drops the *oldest* when
@@ -67,8 +72,10 @@ log = logging.getLogger("vtwin.detector")
 @dataclass(frozen=True)
 class DetectorOptions:
     site: Path
-    camera: str  # a camera id of the site, or "auto"
-    source: str | None  # may hold "{camera}"; None: the camera's ``source`` in the site file
+    camera: str  # a camera id of the site, several separated by commas, "all", or "auto"
+    # One per camera, or one that may hold "{camera}"; none: each camera's ``source`` in the
+    # site file.
+    sources: tuple[str, ...]
     model: Path | None  # None: the camera's ``model`` in the site file, else ours
     zenoh: ZenohOptions
     realtime: bool = True
@@ -316,8 +323,192 @@ def _cam_of(key: str) -> str:
     return parts[4] if len(parts) >= 6 else ""
 
 
+class CameraFeed:
+    """One camera of a detector process: its source, read by a thread of its own into a queue
+    of ``queue`` frames that drops the oldest, its publishers and liveliness token, its
+    counts. The process's inference loop takes frames from every feed it serves."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        cam: str,
+        source: str,
+        cap: cv2.VideoCapture | None,
+        is_file: bool,
+        token: zenoh.LivelinessToken,
+        opts: DetectorOptions,
+        stop: StopFlag,
+        arrived: threading.Event,
+    ) -> None:
+        self.cam, self.source, self.cap, self.is_file, self.token = cam, source, cap, is_file, token
+        self.pub = session.declare_publisher(
+            keys.detections(cam),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.status_pub = session.declare_publisher(keys.status_of("detector", cam))
+        self.frames: BoundedQueue[tuple[int, float, np.ndarray]] = BoundedQueue(opts.queue)
+        self.live = None if cap is not None else LiveSource(source, stop, name=cam)
+        self.fps = opts.fps or (float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if cap else 0.0) or 10.0
+        self.start, self.first = (
+            replay_start(opts.start_at, self.fps, cap, time.time()) if is_file else (time.time(), 0)
+        )
+        self.clock = HostClock(opts.clock_offset_s, opts.clock_drift, time.time())
+        self.ended = threading.Event()
+        self.read_error: list[str] = []
+        self.published = 0
+        self.infer_ms = 0.0
+        self._opts, self._stop, self._arrived = opts, stop, arrived
+        self.thread = threading.Thread(target=self._read, name=f"read-{cam}", daemon=True)
+
+    def _put(self, item: tuple[int, float, np.ndarray]) -> None:
+        self.frames.put(item)
+        self._arrived.set()
+
+    def _read(self) -> None:
+        try:
+            if self.live is not None:
+                seq = 0
+                while (got := self.live.read()) is not None:
+                    self._put((seq, got[0] + self.clock.skew(got[0]), got[1]))
+                    seq += 1
+            else:
+                self._read_file()
+        except Exception as e:  # a broken decoder or stream: report it, end this camera only
+            self.read_error.append(f"{type(e).__name__}: {e}")
+        finally:
+            if self.live is not None:
+                self.live.release()
+            self.ended.set()
+            self._arrived.set()
+
+    def _read_file(self) -> None:
+        cap, opts, stop, is_file = self.cap, self._opts, self._stop, self.is_file
+        assert cap is not None
+        seq, fps = self.first, self.fps
+        while not stop.is_set():
+            if is_file and opts.realtime:
+                wait = self.start + seq / (fps * opts.replay_speed) - time.time()
+                if wait > 0 and stop.wait(wait):
+                    break
+            ok, frame = cap.read()
+            if not ok and is_file and opts.loop and seq > self.first:
+                cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                ok, frame = cap.read()
+            if not ok:
+                break
+            # The video's time; a drill's skewed clock shifts it as it would a live camera's
+            # stamps (the replay itself stays paced by the wall clock).
+            now = time.time()
+            t = (self.start + seq / fps if is_file else now) + self.clock.skew(now)
+            self._put((seq, t, frame))
+            seq += 1
+            if is_file and not opts.realtime:
+                # Evaluation replay: never drop, wait for inference to catch up.
+                while len(self.frames) >= opts.queue and not stop.is_set():
+                    time.sleep(0.001)
+
+    @property
+    def done(self) -> bool:
+        return self.ended.is_set() and not len(self.frames)
+
+    def publish(self, seq: int, t: float, frame: np.ndarray, boxes: np.ndarray, ms: float) -> None:
+        """One frame's detections; ``ms`` what its inference cost (smoothed for status)."""
+        self.infer_ms = 0.9 * self.infer_ms + 0.1 * ms if self.published else ms
+        h, w = frame.shape[:2]
+        msg = DetectionsMessage(
+            cam=self.cam, seq=seq, t=t, size=(w, h), boxes=boxes, sent=self.clock.now()
+        )
+        self.pub.put(encode(msg))
+        self.published += 1
+
+    def put_status(self, instance: str, serving: int) -> None:
+        f = self.frames
+        self.status_pub.put(
+            encode(
+                StatusMessage(
+                    t=time.time(),
+                    service="detector",
+                    instance=instance,
+                    cams={self.cam: "up" if self.live is None else self.live.state},
+                    counts={
+                        "reconnects": 0 if self.live is None else self.live.reconnects,
+                        "frames": f.put_count,
+                        "dropped": f.dropped,
+                        "queued": len(f),
+                        "queue_high": f.high_water,
+                        "published": self.published,
+                        "infer_us": int(self.infer_ms * 1000),
+                        "cameras_in_process": serving,
+                    },
+                )
+            )
+        )
+
+    def close(self, instance: str, serving: int) -> None:
+        """After the inference loop: the final counts, then the camera released."""
+        self.thread.join(timeout=2.0)
+        self.put_status(instance, serving)
+        if self.cap is not None:
+            self.cap.release()
+        if self.read_error:
+            log.error("camera %s: source %s failed: %s", self.cam, self.source, self.read_error[0])
+        log.info(
+            "camera %s: %d frames read, %d published, %d dropped (inference behind)",
+            self.cam,
+            self.frames.put_count,
+            self.published,
+            self.frames.dropped,
+        )
+        self.token.undeclare()
+
+
+def _cameras(opts: DetectorOptions, site: SiteConfig) -> list[str]:
+    """The cameras ``--camera`` names (one, several separated by commas, ``all``), or
+    ``["auto"]``; ValueError for one the site lacks, a repeat, or sources that do not fit."""
+    cams = [c.id for c in site.cameras]
+    if opts.camera == "auto":
+        wanted = ["auto"]
+    elif opts.camera == "all":
+        wanted = cams
+    else:
+        wanted = [c.strip() for c in opts.camera.split(",") if c.strip()]
+    unknown = [c for c in wanted if c not in cams and c != "auto"]
+    if unknown or not wanted:
+        raise ValueError(
+            f"{opts.site}: no camera {', '.join(map(repr, unknown)) or repr(opts.camera)}; "
+            f"the site has {', '.join(cams)}"
+        )
+    if len(set(wanted)) != len(wanted) or ("auto" in wanted and len(wanted) > 1):
+        raise ValueError(f"--camera {opts.camera!r}: each camera once, and auto alone")
+    n = len(opts.sources)
+    if n > 1 and n != len(wanted):
+        raise ValueError(
+            f"{n} --source for {len(wanted)} camera(s) ({', '.join(wanted)}): give one per "
+            "camera, or one holding {camera}"
+        )
+    if n == 1 and len(wanted) > 1 and "{camera}" not in opts.sources[0]:
+        raise ValueError(
+            f"one --source for {len(wanted)} cameras: it must hold {{camera}}, or give one "
+            "per camera"
+        )
+    return wanted
+
+
+def _source_of(opts: DetectorOptions, site: SiteConfig, wanted: list[str], cam: str) -> str:
+    pattern = (
+        opts.sources[wanted.index(cam) if len(opts.sources) > 1 else 0] if opts.sources else None
+    )
+    return camera_source(site, cam, pattern)
+
+
 def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
-    """Run until the source ends or ``stop``; returns the exit status."""
+    """Run until every source ends or ``stop``; returns the exit status (1 if a source failed).
+
+    One process serves one camera or several (``--camera cam1,cam2``): a reader thread per
+    camera and one inference loop that takes the oldest waiting frame of each, run together
+    as one batch where the model takes a batch (:meth:`Detector.detect_many`)."""
     stop = stop or StopFlag()
     # One thread for OpenCV's resizing, as for onnxruntime: several detectors share the cores.
     cv2.setNumThreads(1)
@@ -332,181 +523,102 @@ def run_detector(opts: DetectorOptions, stop: StopFlag | None = None) -> int:
             "--start-at clock plays in real time: no --replay-speed or "
             "--as-fast-as-possible with it"
         )
-    if opts.camera != "auto" and opts.camera not in cams:
-        raise ValueError(f"{opts.site}: no camera {opts.camera!r}; the site has {', '.join(cams)}")
+    wanted = _cameras(opts, site)
+    auto = wanted == ["auto"]
     config = DetectorConfig(threads=opts.threads, score_threshold=opts.score)
     # Every model this detector may run (whichever camera it claims), loaded once, before it
     # joins the network: a bad model fails first.
-    wanted = [opts.camera] if opts.camera != "auto" else cams
-    loaded = {m: Detector(m, config) for m in {camera_model(site, c, opts.model) for c in wanted}}
-    if opts.camera != "auto":
-        model = camera_model(site, opts.camera, opts.model)
-        det = loaded[model]
-        source = camera_source(site, opts.camera, opts.source)
-        cap, is_file = _open_source(source)  # a bad source fails before joining the network
+    models = {c: camera_model(site, c, opts.model) for c in (cams if auto else wanted)}
+    loaded = {m: Detector(m, config) for m in set(models.values())}
+    opened: dict[str, tuple[str, cv2.VideoCapture | None, bool]] = {}
+    for cam in [] if auto else wanted:
+        source = _source_of(opts, site, wanted, cam)
+        opened[cam] = (source, *_open_source(source))  # a bad source fails before joining
     instance = opts.instance or instance_id()
     keys = Keys(site.site)
+    arrived = threading.Event()
+    feeds: list[CameraFeed] = []
     with open_session(opts.zenoh) as session:
-        if opts.camera == "auto":
+        if auto:
             cam, token = claim_camera(session, keys, cams, instance)
             try:
-                model = camera_model(site, cam, opts.model)
-                det = loaded[model]
-                source = camera_source(site, cam, opts.source)
-                cap, is_file = _open_source(source)
+                source = _source_of(opts, site, [cam], cam)
+                opened[cam] = (source, *_open_source(source))
             except ValueError:
                 token.undeclare()
                 raise
+            tokens = {cam: token}
         else:
-            cam = opts.camera
-            token = session.liveliness().declare_token(keys.alive("detector", f"{cam}/{instance}"))
-        log.info("camera %s: source %s, model %s", cam, source, model.name)
-        pub = session.declare_publisher(
-            keys.detections(cam),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
-        status_pub = session.declare_publisher(keys.status_of("detector", cam))
-        frames: BoundedQueue[tuple[int, float, np.ndarray]] = BoundedQueue(opts.queue)
-        live = None if cap is not None else LiveSource(source, stop, name=cam)
-        fps = opts.fps or (float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if cap else 0.0) or 10.0
-        start, first = (
-            replay_start(opts.start_at, fps, cap, time.time()) if is_file else (time.time(), 0)
-        )
-        clock = HostClock(opts.clock_offset_s, opts.clock_drift, time.time())
-        ended = threading.Event()
-        read_error: list[str] = []
-
-        def live_reader(src: LiveSource) -> None:
-            seq = 0
-            try:
-                while (got := src.read()) is not None:
-                    frames.put((seq, got[0] + clock.skew(got[0]), got[1]))
-                    seq += 1
-            except Exception as e:  # a broken decoder: report it, end this camera only
-                read_error.append(f"{type(e).__name__}: {e}")
-            finally:
-                src.release()
-                ended.set()
-
-        def reader() -> None:
-            assert cap is not None
-            seq = first
-            try:
-                while not stop.is_set():
-                    if is_file and opts.realtime:
-                        wait = start + seq / (fps * opts.replay_speed) - time.time()
-                        if wait > 0 and stop.wait(wait):
-                            break
-                    ok, frame = cap.read()
-                    if not ok and is_file and opts.loop and seq > first:
-                        cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
-                        ok, frame = cap.read()
-                    if not ok:
-                        break
-                    # The video's time; a drill's skewed clock shifts it as it would a live
-                    # camera's stamps (the replay itself stays paced by the wall clock).
-                    now = time.time()
-                    t = (start + seq / fps if is_file else now) + clock.skew(now)
-                    frames.put((seq, t, frame))
-                    seq += 1
-                    if is_file and not opts.realtime:
-                        # Evaluation replay: never drop, wait for inference to catch up.
-                        while len(frames) >= opts.queue and not stop.is_set():
-                            time.sleep(0.001)
-            except Exception as e:  # a broken stream: report it, end this camera only
-                read_error.append(f"{type(e).__name__}: {e}")
-            finally:
-                ended.set()
-
-        th = threading.Thread(
-            target=reader if live is None else live_reader,
-            args=() if live is None else (live,),
-            name=f"read-{cam}",
-            daemon=True,
-        )
-        th.start()
-        published, infer_ms, last_status = 0, 0.0, 0.0
-
-        def status() -> StatusMessage:
-            return StatusMessage(
-                t=time.time(),
-                service="detector",
-                instance=instance,
-                cams={cam: "up" if live is None else live.state},
-                counts={
-                    "reconnects": 0 if live is None else live.reconnects,
-                    "frames": frames.put_count,
-                    "dropped": frames.dropped,
-                    "queued": len(frames),
-                    "queue_high": frames.high_water,
-                    "published": published,
-                    "infer_us": int(infer_ms * 1000),
-                },
+            tokens = {
+                c: session.liveliness().declare_token(keys.alive("detector", f"{c}/{instance}"))
+                for c in wanted
+            }
+        for cam, (source, cap, is_file) in opened.items():
+            log.info("camera %s: source %s, model %s", cam, source, models[cam].name)
+            feed = CameraFeed(
+                session, keys, cam, source, cap, is_file, tokens[cam], opts, stop, arrived
             )
-
+            feeds.append(feed)
+        for feed in feeds:
+            feed.thread.start()
+        last_status = 0.0
         heartbeat = Heartbeat()
         while not stop.is_set():
             heartbeat.beat()
-            item = frames.get(timeout=0.1)
-            if item is None:
-                if ended.is_set() and not len(frames):
-                    break
-                if time.time() - last_status >= opts.status_period_s:
-                    last_status = time.time()  # a live camera waiting for its stream says so
-                    status_pub.put(encode(status()))
-                continue
-            seq, t, frame = item
-            t0 = time.perf_counter()
-            d = det(frame)
-            ms = (time.perf_counter() - t0) * 1e3
-            infer_ms = 0.9 * infer_ms + 0.1 * ms if published else ms  # smoothed for status
-            h, w = frame.shape[:2]
-            msg = DetectionsMessage(
-                cam=cam,
-                seq=seq,
-                t=t,
-                size=(w, h),
-                boxes=d.rows(),
-                sent=clock.now(),
-            )
-            pub.put(encode(msg))
-            published += 1
+            arrived.clear()
+            batch = [(f, item) for f in feeds if (item := f.frames.get(timeout=0)) is not None]
+            if batch:
+                _detect(batch, {f.cam: loaded[models[f.cam]] for f, _ in batch})
+            elif all(f.done for f in feeds):
+                break
+            else:
+                arrived.wait(0.1)
             if time.time() - last_status >= opts.status_period_s:
-                last_status = time.time()
-                status_pub.put(encode(status()))
+                last_status = time.time()  # a live camera waiting for its stream says so too
+                for f in feeds:
+                    f.put_status(instance, len(feeds))
         stop.set()
-        th.join(timeout=2.0)
-        status_pub.put(encode(status()))  # the final counts
-        if cap is not None:
-            cap.release()
-        if read_error:
-            log.error("camera %s: source %s failed: %s", cam, source, read_error[0])
-        log.info(
-            "camera %s: %d frames read, %d published, %d dropped (inference behind)",
-            cam,
-            frames.put_count,
-            published,
-            frames.dropped,
-        )
-        token.undeclare()
-        return 1 if read_error else 0
+        for f in feeds:
+            f.close(instance, len(feeds))
+        return 1 if any(f.read_error for f in feeds) else 0
+
+
+def _detect(
+    batch: list[tuple[CameraFeed, tuple[int, float, np.ndarray]]], det_of: dict[str, Detector]
+) -> None:
+    """One frame from each of several cameras: detected (together, per model, where the model
+    takes a batch) and published."""
+    by_model: dict[int, list[tuple[CameraFeed, tuple[int, float, np.ndarray]]]] = {}
+    for f, item in batch:
+        by_model.setdefault(id(det_of[f.cam]), []).append((f, item))
+    for group in by_model.values():
+        det = det_of[group[0][0].cam]
+        t0 = time.perf_counter()
+        found = det.detect_many([item[2] for _, item in group])
+        ms = (time.perf_counter() - t0) * 1e3 / len(group)
+        for (f, (seq, t, frame)), d in zip(group, found, strict=True):
+            f.publish(seq, t, frame, d.rows(), ms)
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("detector", help="one camera: frames -> detections on the bus")
+    p = sub.add_parser(
+        "detector", help="one camera (or several in one process): frames -> detections on the bus"
+    )
     d = DetectorOptions
     add_site_argument(p)
     p.add_argument(
         "--camera",
         default=os.environ.get("VTWIN_CAMERA", "auto"),
-        help="camera id of the site, or 'auto' to claim a free one ($VTWIN_CAMERA)",
+        help="camera id of the site, several separated by commas or 'all' (one process serves "
+        "them, one model session), or 'auto' to claim a free one ($VTWIN_CAMERA)",
     )
     p.add_argument(
         "--source",
-        default=os.environ.get("VTWIN_SOURCE") or None,
-        help="video file, RTSP URL or device number; '{camera}' is replaced by the camera id "
-        "($VTWIN_SOURCE; default: the camera's source in the site file)",
+        action="append",
+        default=None,
+        help="video file, RTSP URL or device number; '{camera}' is replaced by the camera id; "
+        "repeat it to give each of several cameras its own, in --camera's order "
+        "($VTWIN_SOURCE; default: each camera's source in the site file)",
     )
     p.add_argument(
         "--model",
@@ -568,7 +680,9 @@ def run(args: argparse.Namespace) -> int:
     opts = DetectorOptions(
         site=args.site,
         camera=args.camera,
-        source=args.source,
+        sources=tuple(
+            args.source or ([os.environ["VTWIN_SOURCE"]] if os.environ.get("VTWIN_SOURCE") else [])
+        ),
         model=args.model,
         zenoh=ZenohOptions.from_args(args),
         realtime=not args.as_fast_as_possible,

@@ -122,6 +122,7 @@ class UpOptions:
     max_wait_ms: float | None = None  # the tracker's wait for a slow camera (default: its own)
     stall_s: float | None = None  # the tracker stops waiting for a camera silent this long
     turn_counts: Path | None = None  # the tracker keeps its seen turn counts here
+    detectors: int | None = None  # detector processes, the cameras shared out (None: one each)
 
 
 def resolve_sources(
@@ -201,8 +202,14 @@ def start_services(group: ProcessGroup, opts: UpOptions) -> None:
 def start_detectors(
     group: ProcessGroup, opts: UpOptions, pairs: Sequence[tuple[str, str]], start_at: float
 ) -> None:
-    for cam, src in pairs:
-        args = ["detector", "--site", str(opts.site), "--camera", cam, "--source", src]
+    n = min(opts.detectors or len(pairs), len(pairs))
+    # Cameras shared out in site order: the first process takes the first ceil(K / n), ...
+    groups = [list(pairs[k * len(pairs) // n : (k + 1) * len(pairs) // n]) for k in range(n)]
+    for group_pairs in groups:
+        cams = [cam for cam, _ in group_pairs]
+        args = ["detector", "--site", str(opts.site), "--camera", ",".join(cams)]
+        for _, src in group_pairs:
+            args += ["--source", src]
         args += ["--start-at", f"{start_at:.3f}"]
         if opts.model is not None:
             args += ["--model", str(opts.model)]
@@ -214,7 +221,7 @@ def start_detectors(
             args.append("--loop")
         if opts.queue is not None:
             args += ["--queue", str(opts.queue)]
-        group.start(f"detector-{cam}", args, role="detector")
+        group.start(f"detector-{'+'.join(cams)}", args, role="detector")
 
 
 def signal_truth(sources: Sequence[str]) -> Path | None:
@@ -235,6 +242,8 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
         raise ValueError(f"--max-wait-ms must be >= 0, got {opts.max_wait_ms}")
     if opts.stall_s is not None and not opts.stall_s > 0:
         raise ValueError(f"--stall-s must be > 0, got {opts.stall_s}")
+    if opts.detectors is not None and opts.detectors < 1:
+        raise ValueError(f"--detectors must be at least 1 process, got {opts.detectors}")
     site = SiteConfig.load(opts.site)
     if not site.paths_file.is_file():
         raise ValueError(
@@ -310,6 +319,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "camera's source in the site file)",
     )
     p.add_argument("--cameras", type=int, default=d.cameras, help="use the first N cameras")
+    p.add_argument(
+        "--detectors",
+        type=int,
+        default=d.detectors,
+        help="detector processes, the cameras shared out among them (default: one per camera)",
+    )
     p.add_argument("--listen", default=d.listen, help="router endpoint")
     p.add_argument("--db", type=Path, default=d.db, help="SQLite file of the logger")
     p.add_argument("--model", type=Path, default=d.model, help="ONNX detect model")
@@ -374,5 +389,6 @@ def run(args: argparse.Namespace) -> int:
         max_wait_ms=args.max_wait_ms,
         stall_s=args.stall_s,
         turn_counts=args.turn_counts,
+        detectors=args.detectors,
     )
     return run_up(opts, stop)

@@ -46,11 +46,13 @@ __all__ = [
 
 
 class StatusStore:
-    """The latest status of every service instance of a site (fed by a status subscriber)."""
+    """The latest status of every service instance of a site on each of its status keys (fed
+    by a status subscriber): a detector process serving several cameras publishes one status
+    per camera."""
 
     def __init__(self, site: str) -> None:
         self.site = site
-        self._latest: dict[tuple[str, str], StatusMessage] = {}
+        self._latest: dict[tuple[str, str, str], StatusMessage] = {}
         self._lock = threading.Lock()
 
     @property
@@ -62,12 +64,13 @@ class StatusStore:
             st = decode_status(sample.payload.to_bytes())
         except MessageError:
             return
+        key = str(getattr(sample, "key_expr", ""))
         with self._lock:
-            self._latest[(st.service, st.instance)] = st
+            self._latest[(st.service, st.instance, key)] = st
 
     def statuses(self) -> list[StatusMessage]:
         with self._lock:
-            return sorted(self._latest.values(), key=lambda s: (s.service, s.instance))
+            return [self._latest[k] for k in sorted(self._latest)]
 
     def counts(self, service: str) -> dict[str, int]:
         """Counters summed over the instances of a service (latest status of each)."""

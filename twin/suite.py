@@ -7,6 +7,8 @@ Layout of ``DIR``::
     net/             the SUMO network (our town, or a copy of --net)
     manifest.json    {"scenarios": [{"id", "label", "duration_s", "fps", "collisions", ...}]}
     <id>/cam<k>.mp4  one video per camera (unless --no-video)
+    <id>/sub/cam<k>.mp4  with --substream: each camera's low-resolution second stream, as an IP
+                     camera offers one for analytics (``vtwin up --sources DIR/<id>/sub``)
     <id>/truth.msgpack  poses, footprints, routes, per-camera boxes and visibility, collisions
 """
 
@@ -52,7 +54,7 @@ from vtwin.twin.scenario import (
     describe_conflict,
     simulate_scenario,
 )
-from vtwin.twin.truth import CollisionEvent, ScenarioTruth
+from vtwin.twin.truth import SUBSTREAM_DIR, CollisionEvent, ScenarioTruth
 
 __all__ = [
     "add_parser",
@@ -93,6 +95,8 @@ class SuiteOptions:
     mix: tuple[tuple[str, float], ...] | None = None
     drivers: str = "varied"  # background drivers: "varied" (imperfect) or SUMO's "perfect"
     min_px_per_m: float | None = None  # aim cameras so the top image row has this resolution
+    # Also write each camera's sub-stream of this size (width, height) under <id>/sub/.
+    substream: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if self.drivers not in DRIVERS:
@@ -116,6 +120,15 @@ class SuiteOptions:
             raise ValueError(f"collision_share must be in [0, 1], got {self.collision_share!r}")
         if min(self.width, self.height) < 16 or max(self.width, self.height) > 4096:
             raise ValueError(f"image size must be 16..4096 px, got {self.width}x{self.height}")
+        if self.substream is not None:
+            sw, sh = self.substream
+            if not (16 <= sw <= self.width and 16 <= sh <= self.height):
+                raise ValueError(
+                    f"substream must be 16 px to the image size ({self.width}x{self.height}), "
+                    f"got {sw}x{sh}"
+                )
+            if not self.video:
+                raise ValueError("substream needs the videos (not with no video)")
 
 
 def cameras_from_file(file: Path, net: Network) -> tuple[str, list[Zone], list[CameraSpec]]:
@@ -257,8 +270,10 @@ def render_scenario(
     lighting: str,
     video: bool,
     renderers: dict[tuple[str, str], CameraRenderer],
+    substream: tuple[int, int] | None = None,
 ) -> None:
-    """Fill the truth's per-camera boxes; write one video per camera when ``video``.
+    """Fill the truth's per-camera boxes; write one video per camera when ``video``, and its
+    ``substream`` (width, height) under ``sub/`` when given.
 
     Renderers are cached per camera and lighting; each is seeded by those alone and restarted
     per scenario, so a video does not depend on which scenarios a worker process ran before.
@@ -274,29 +289,36 @@ def render_scenario(
             )
         r = renderers[key]
         r.restart()
-        writer = None
+        writer = sub = None
         if video and out_dir is not None:
-            writer = cv2.VideoWriter(
-                str(out_dir / f"{cam.id}.mp4"),
-                cv2.VideoWriter.fourcc(*"mp4v"),
-                truth.fps,
-                (cam.model.width, cam.model.height),
-            )
+            writer = _video_writer(out_dir / f"{cam.id}.mp4", truth.fps, cam.model.width,
+                                   cam.model.height)  # fmt: skip
+            if substream is not None:
+                (out_dir / SUBSTREAM_DIR).mkdir(exist_ok=True)
+                sub = _video_writer(out_dir / SUBSTREAM_DIR / f"{cam.id}.mp4", truth.fps,
+                                    *substream)  # fmt: skip
         for k in range(len(truth.frame_times)):
             rows = truth.render_rows(k)
             fr = r.render(rows, draw=writer is not None)
             if writer is not None:
                 writer.write(fr.image)
+            if sub is not None:
+                sub.write(cv2.resize(fr.image, substream, interpolation=cv2.INTER_AREA))
             bf.append(np.full(len(fr.vehicle), k, dtype=np.int32))
             bv.append(fr.vehicle)
             bc.append(np.full(len(fr.vehicle), ci, dtype=np.int32))
             bb.append(fr.boxes)
-        if writer is not None:
-            writer.release()
+        for w in (writer, sub):
+            if w is not None:
+                w.release()
     truth.box_frame = np.concatenate(bf).astype(np.int32)
     truth.box_vehicle = np.concatenate(bv).astype(np.int32)
     truth.box_camera = np.concatenate(bc).astype(np.int32)
     truth.box = np.asarray(np.round(np.vstack(bb), 3), dtype=np.float64)
+
+
+def _video_writer(path: Path, fps: float, width: int, height: int) -> cv2.VideoWriter:
+    return cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (width, height))
 
 
 # ---- worker processes (spawned: libsumo is one simulation per process) --------------------------
@@ -320,8 +342,11 @@ def _init_worker(out: str) -> None:
     _RENDERERS.clear()
 
 
-def _one(job: tuple[str, str, int, float, float, bool, str, str, str]) -> dict[str, Any]:
-    sid, label, seed, duration, fps, video, out, kind, drivers = job
+Job = tuple[str, str, int, float, float, bool, str, str, str, tuple[int, int] | None]
+
+
+def _one(job: Job) -> dict[str, Any]:
+    sid, label, seed, duration, fps, video, out, kind, drivers, substream = job
     assert _WORLD is not None and _SCENE is not None
     plan, truth = simulate_scenario(
         _WORLD, sid, label, seed, duration, fps, kind=kind, drivers=drivers
@@ -329,7 +354,7 @@ def _one(job: tuple[str, str, int, float, float, bool, str, str, str]) -> dict[s
     lighting = sorted(LIGHTINGS)[seed % len(LIGHTINGS)]
     sdir = Path(out) / sid
     sdir.mkdir(parents=True, exist_ok=True)
-    render_scenario(_WORLD, _SCENE, truth, sdir, lighting, video, _RENDERERS)
+    render_scenario(_WORLD, _SCENE, truth, sdir, lighting, video, _RENDERERS, substream)
     truth.save(sdir / "truth.msgpack")
     return {
         "id": sid,
@@ -402,6 +427,7 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
             str(out),
             kinds[k],
             opts.drivers,
+            opts.substream,
         )
         for k in range(opts.scenarios)
     ]
@@ -435,6 +461,7 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
         "seed": opts.seed,
         "cameras": opts.cameras,
         "image_size": [opts.width, opts.height],
+        **({"substream": list(opts.substream)} if opts.substream else {}),
         "drivers": opts.drivers,
         "mix": dict(opts.mix or DEFAULT_MIX),
         "scenarios": results,
@@ -481,6 +508,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         type=image_size,
         default=(d.width, d.height),
         help=f"image size WxH (default {d.width}x{d.height}; e.g. 2048x2048)",
+    )
+    p.add_argument(
+        "--substream",
+        type=image_size,
+        default=d.substream,
+        help="also write each camera's low-resolution stream WxH (e.g. 640x360) under "
+        "DIR/<id>/sub/, as an IP camera's sub-stream for detection: a quarter of the decoding",
     )
     p.add_argument("--workers", type=int, default=d.workers, help="parallel processes")
     p.add_argument(
@@ -536,6 +570,7 @@ def run(args: argparse.Namespace) -> int:
         mix=args.mix,
         drivers=args.drivers,
         min_px_per_m=args.min_px_per_m,
+        substream=args.substream,
     )
     manifest = generate_suite(opts)
     n_col = sum(len(s["collisions"]) for s in manifest["scenarios"])

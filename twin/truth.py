@@ -19,6 +19,7 @@ __all__ = [
     "BOX_NOISE_PX",
     "MIN_VISIBLE",
     "SOURCES",
+    "SUBSTREAM_DIR",
     "CollisionEvent",
     "ScenarioTruth",
     "VehicleInfo",
@@ -37,6 +38,8 @@ MIN_VISIBLE = 0.3
 # What the twin's tools observe a scenario from: truth boxes with noise, or the detector on
 # the rendered video.
 SOURCES = ("truth", "video")
+# Where a suite made with --substream keeps each scenario's sub-streams: <id>/sub/<camera>.mp4.
+SUBSTREAM_DIR = "sub"
 
 
 @dataclass(frozen=True)

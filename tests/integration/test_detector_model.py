@@ -39,6 +39,31 @@ def test_the_committed_model_finds_every_vehicle_of_a_held_out_render(name: str)
     assert len(set(iou.argmax(axis=1).tolist())) == len(boxes)
 
 
+def test_a_model_with_a_free_batch_axis_detects_several_frames_in_one_run_alike(
+    tmp_path: Path,
+) -> None:
+    """detect_many: our float model re-declared with a named batch axis (as a YOLO export with
+    dynamic=True has it) runs several frames together and finds what it finds one by one; the
+    committed model (batch 1) runs them one by one."""
+    import onnx
+
+    m = onnx.load(str(default_model()))
+    for value in (m.graph.input[0], m.graph.output[0]):
+        value.type.tensor_type.shape.dim[0].dim_param = "batch"
+    del m.graph.value_info[:]
+    onnx.save(m, str(tmp_path / "batched.onnx"))
+    batched, single = Detector(tmp_path / "batched.onnx"), Detector(default_model())
+    assert batched.batches and not single.batches
+    img = cv2.imread(str(DATA / "render_rand7.jpg"))
+    frames = [img, cv2.flip(img, 1), np.zeros_like(img), cv2.resize(img, (640, 360))]
+    one_by_one = [single(f) for f in frames]
+    for got in (batched.detect_many(frames), single.detect_many(frames)):
+        assert [len(d) for d in got] == [len(d) for d in one_by_one] and len(got[0]) == 8
+        for d, ref in zip(got, one_by_one, strict=True):
+            np.testing.assert_allclose(d.boxes, ref.boxes, atol=1e-3)
+            np.testing.assert_allclose(d.scores, ref.scores, atol=1e-5)
+
+
 def test_the_model_is_small_and_has_the_yolo_layout() -> None:
     model = default_model()
     assert model.stat().st_size <= 10 * 1024 * 1024

@@ -252,8 +252,9 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 
 
 def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
-    """An 8-camera site: eight detector processes, every camera reported up by the tracker,
-    tracks published; quarter-speed replay so eight detectors fit on a 2-core machine."""
+    """An 8-camera site served by two detector processes of four cameras each (--detectors 2):
+    every camera reported up by the tracker, each by its own status, tracks published;
+    quarter-speed replay so eight cameras fit on a 2-core machine."""
     from vtwin.services.watch import Recorder
     from vtwin.twin.pathbuild import PathBuildOptions, build_paths
     from vtwin.twin.suite import SuiteOptions, generate_suite
@@ -272,10 +273,11 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
         "--cameras", "8", "--sources", str(suite / "s000"), "--listen", endpoint,
         "--db", str(tmp_path / "log.sqlite"), "--log-dir", str(tmp_path / "logs"), "--quiet",
         "--exit-when-done", "--start-delay", "6", "--replay-speed", "0.25",
-        "--queue", "40", "--max-wait-ms", "5000",
+        "--queue", "40", "--max-wait-ms", "5000", "--detectors", "2",
     ]  # fmt: skip
     up = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     seen_up: set[str] = set()
+    serving: dict[str, int] = {}
     try:
         with Recorder("twin", endpoint) as rec:
             deadline = time.time() + 90
@@ -283,6 +285,9 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
                 for st in rec.status.statuses():
                     if st.service == "tracker":
                         seen_up |= {c for c, v in st.cams.items() if v == "up"}
+                    if st.service == "detector":
+                        for c in st.cams:
+                            serving[c] = st.counts.get("cameras_in_process", 0)
                 time.sleep(0.2)
             tracks, _ = rec.take()
         assert up.wait(timeout=30) == 0
@@ -292,4 +297,6 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
             up.wait(timeout=20)
     assert seen_up == {f"cam{k}" for k in range(1, 9)}
     assert len(tracks) >= 30
-    assert len(list((tmp_path / "logs").glob("detector-*.log"))) == 8
+    assert serving == {f"cam{k}": 4 for k in range(1, 9)}
+    logs = sorted(p.name for p in (tmp_path / "logs").glob("detector-*.log"))
+    assert logs == ["detector-cam1+cam2+cam3+cam4.log", "detector-cam5+cam6+cam7+cam8.log"]

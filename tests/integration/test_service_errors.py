@@ -44,6 +44,18 @@ SITE = REPO / "deploy" / "example-site" / "site.yaml"
         (["up", "--site", str(SITE), "--max-wait-ms", "-5"], "--max-wait-ms must be >= 0"),
         (["collision", "--site", str(SITE), "--cache", "0"],
          "--cache must be at least 1 message per zone, got 0"),
+        (["up", "--site", str(SITE), "--detectors", "0"],
+         "--detectors must be at least 1 process, got 0"),
+        (["detector", "--site", str(SITE), "--camera", "cam1,cam9", "--source", "{camera}.mp4"],
+         "no camera 'cam9'; the site has cam1, cam2"),
+        (["detector", "--site", str(SITE), "--camera", "cam1,cam1", "--source", "{camera}.mp4"],
+         "each camera once, and auto alone"),
+        (["detector", "--site", str(SITE), "--camera", "all", "--source", "x.mp4"],
+         "one --source for 2 cameras: it must hold {camera}"),
+        (["detector", "--site", str(SITE), "--camera", "cam1,cam2", "--source", "a.mp4",
+          "--source", "b.mp4", "--source", "c.mp4"], "3 --source for 2 camera(s) (cam1, cam2)"),
+        (["detector", "--site", str(SITE), "--camera", "cam1,cam2", "--source", "x.mp4",
+          "--source", "nope.mp4"], "source 'x.mp4': file not found"),
     ],
 )  # fmt: skip
 def test_bad_arguments_and_files_give_one_clear_line(args: list[str], message: str) -> None:

@@ -380,6 +380,45 @@ def test_eval_det_cache_gives_the_same_figures_without_the_detector(
     assert entry.name in bad.stderr and "detection cache" in bad.stderr
 
 
+def test_sub_streams_are_rendered_beside_the_videos_and_eval_scores_them(
+    small_suite: Path, tmp_path: Path
+) -> None:
+    """--substream: each camera's lower-resolution stream under <id>/sub/, of the asked size
+    and length; `vtwin eval --stream sub` detects on it, its boxes scaled back to the
+    calibrated size (unscaled, they would match no truth box), and scores close to the main
+    videos; a suite without sub-streams, or a bad size, is one clear line."""
+    out = tmp_path / "sub"
+    manifest = generate_suite(
+        SuiteOptions(out=out, **{**SMALL_SUITE, "scenarios": 1, "substream": (480, 270)})
+    )
+    assert manifest["substream"] == [480, 270]
+    sid = manifest["scenarios"][0]["id"]
+    for k in range(1, 5):
+        cap = cv2.VideoCapture(str(out / sid / "sub" / f"cam{k}.mp4"))
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 80
+        assert (
+            int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+        ) == (
+            480,
+            270,
+        )
+        cap.release()
+    scores = {}
+    for stream in ("main", "sub"):
+        res = vtwin("eval", str(out), "--from", "video", "--stream", stream, "--json", timeout=600)
+        assert res.returncode == 0, res.stderr
+        scores[stream] = json.loads(res.stdout)
+    assert scores["sub"]["det_map50"] > 0.5
+    assert scores["sub"]["det_map50"] >= scores["main"]["det_map50"] - 0.1, scores
+    assert scores["sub"]["mota"] >= scores["main"]["mota"] - 0.1
+    res = vtwin("eval", str(small_suite), "--from", "video", "--stream", "sub")
+    assert res.returncode == 1 and "this suite has no sub-streams" in res.stderr
+    assert "Traceback" not in res.stderr
+    with pytest.raises(ValueError, match="substream must be 16 px to the image size"):
+        SuiteOptions(out=tmp_path / "x", **{**SMALL_SUITE, "substream": (1280, 720)})
+
+
 def test_paths_from_video_follow_the_paths_from_truth(small_suite: Path, tmp_path: Path) -> None:
     """Alg. 1 through the cameras: one rendered drive per route, the committed detector on
     every other frame, fused ground points labelled by the drive. Every route the truth

@@ -1,0 +1,50 @@
+"""``vtwin bench pipeline`` on the cameras' sub-streams with the four cameras shared by two
+detector processes: the whole pipeline really run, every frame of the replay accounted for,
+and the documented JSON."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.helpers import vtwin
+from tests.integration.conftest import free_endpoint
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def test_bench_pipeline_replays_the_sub_streams_through_two_detector_processes() -> None:
+    res = vtwin(
+        "bench", "pipeline", "--json", "--no-loaded", "--stream", "sub", "--detectors", "2",
+        "--model", "vtwin-int8", "--listen", free_endpoint(), timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert (out["stream"], out["detector_processes"], out["model"]) == ("sub", 2, "vtwin-int8")
+    assert "loaded" not in out and "streams" not in out
+    # Two detector processes of two cameras each, named by their cameras.
+    assert sorted(n for n in out["cpu_s"] if n.startswith("detector")) == [
+        "detector-cam1+cam2",
+        "detector-cam3+cam4",
+    ]
+    # Every frame of the 4 x 12 s x 20 fps replay read, published or counted as dropped.
+    assert out["expected_frames"] == 960
+    assert out["frames"] == 960
+    assert 0 < out["ticks"] <= 240 and out["collision_messages"] > 0
+    assert 0 < out["cpu_share"] <= 1
+    for role in ("detector", "tracker", "collision", "logger", "router"):
+        assert out["cpu_cores_by_service"][role] > 0
+        assert out["memory_mib_by_service"][role]["rss"] > 0
+    assert out["keeps_up"] == (
+        out["dropped_frames"] + out["late_frames"] == 0
+        and out["latency_ms_p99"] <= out["targets"]["latency_ms_p99"]
+    )
+
+
+def test_bench_pipeline_names_a_bad_stream_or_process_count() -> None:
+    res = vtwin("bench", "pipeline", "--stream", "hd")
+    assert res.returncode != 0 and "must be main, sub or main,sub" in res.stderr
+    res = vtwin("bench", "pipeline", "--detectors", "5")
+    assert res.returncode == 1 and "--detectors must be 1 to 4 processes, got 5" in res.stderr
+    assert "Traceback" not in res.stderr
