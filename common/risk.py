@@ -43,7 +43,7 @@ from vtwin.common.collision import (
     risks_of,
 )
 from vtwin.common.prediction import Predictions
-from vtwin.common.rules import PathConflict, SiteRules
+from vtwin.common.rules import STOP_LETTERS, PathConflict, SiteRules
 
 __all__ = ["AlarmRule", "RiskConfig", "RiskModel", "p_goes", "rear_end_risks"]
 
@@ -83,6 +83,17 @@ class RiskConfig:
             Intelligence's pPET), even where the two forecasts do not meet within ``d`` and
             ``dt``: a driver who must stop and will not is a danger before the forecasts
             agree to the tenth of a second. None: the forecasts alone.
+        merge_follow: at a merge of two paths into one lane where one vehicle must yield,
+            whichever reaches the merge point second follows the other into the lane. If
+            the yielder is second, complying is fitting in behind (reaching the point a car
+            length after the other) or stopping, whichever asks less deceleration, and its
+            ``P(goes)`` ramps on that. If it is first, its ``P(goes)`` (stopping) is
+            multiplied by the ramp, ``comply_decel`` to ``hard_decel``, of the deceleration
+            the other would need to stay behind it (closing speed squared over twice the
+            gap when the yielder reaches the point, less what it shows): a merge into a gap
+            the other driver closes by braking gently is ordinary driving, one that forces
+            it to brake hard is the danger. False (the default): a merge counts like a
+            crossing. Measured in docs/risk.md: fewer false alarms, fewer and later warnings.
         unruled: factor for a combination of two paths that both have rules but do not
             conflict by them (their forecasts met all the same: paths of two zones that
             overlap on the road between them, an opposite lane, a forecast extrapolated past
@@ -102,6 +113,7 @@ class RiskConfig:
     unknown_decel: float = 3.0
     ppet_s: float | None = 0.5
     ppet_horizon_s: float = 4.0
+    merge_follow: bool = False
     unruled: float = 0.0
 
     def __post_init__(self) -> None:
@@ -353,6 +365,11 @@ class RiskModel:
                 info.append(("crossing", -1))
                 continue
             conflict, ya, yb = entry
+            if cfg.merge_follow and conflict.kind == "merging" and ya != yb:
+                y, q = (i, j) if ya else (j, i)
+                f[c] = self._merge(pred, y, q, conflict, ya)
+                info.append((conflict.kind, y))
+                continue
             yielder = -1
             for yes, row, other, path, s_c in (
                 (ya, i, ib, conflict.a, conflict.s_a),
@@ -378,6 +395,46 @@ class RiskModel:
                 yielder = row
             info.append((conflict.kind, yielder))
         return f, info
+
+    def _merge(
+        self, pred: Predictions, y: int, q: int, conflict: PathConflict, a_yields: bool
+    ) -> float:
+        """``merge_follow``'s factor for the yielder ``y`` and the other vehicle ``q``."""
+        cfg, rules = self.config, self.rules
+        assert pred.accel is not None
+        if not (np.isfinite(pred.s[y]) and np.isfinite(pred.s[q])):
+            return 1.0
+        s_y, s_q = (conflict.s_a, conflict.s_b) if a_yields else (conflict.s_b, conflict.s_a)
+        path = conflict.a if a_yields else conflict.b
+        stop = _stop_target(rules, path, conflict.node, float(pred.s[y]), s_y, cfg.clear_m)
+        goes = float(p_goes(pred.s[y : y + 1], pred.speed[y : y + 1], pred.accel[y : y + 1],
+                            np.array([stop]), cfg)[0])  # fmt: skip
+        light = rules.signal(path, conflict.node, self.signals)
+        if light is not None and light != "" and light in STOP_LETTERS:
+            return goes  # a red or yellow light: stopping is what complying is
+        d = np.array([s_y - pred.s[y], s_q - pred.s[q]])
+        v = np.array([pred.speed[y], pred.speed[q]])
+        a = np.array([pred.accel[y], pred.accel[q]])
+        t_y, t_q = _arrival(d, v, a)
+        if np.isfinite(t_y) and t_y < t_q:
+            # The yielder first: its P(goes), times how hard the other must brake behind it.
+            v_y = max(float(v[0] + np.nan_to_num(a[0]) * t_y), 0.0)
+            gap = float(d[1] - v[1] * t_y) - FOLLOW_LENGTH_M
+            if gap <= MIN_GAP_M:
+                return goes
+            need = max(float(v[1]) - v_y, 0.0) ** 2 / (2.0 * gap)
+            shown = cfg.unknown_decel if np.isnan(a[1]) else max(-float(a[1]), 0.0)
+            return goes * float(_ramp(need - shown, cfg.comply_decel, cfg.hard_decel))
+        if not np.isfinite(t_q) or d[0] <= 0 or v[0] < cfg.stopped_v:
+            return goes
+        # The other first: the yielder complies by reaching the point a car length after it,
+        # or by stopping, whichever is gentler.
+        t_req = float(t_q) + FOLLOW_LENGTH_M / max(float(v[1]), cfg.stopped_v)
+        fit = max(-2.0 * (float(d[0]) - float(v[0]) * t_req) / t_req**2, 0.0)
+        halt = float(v[0]) ** 2 / (2.0 * max(stop - float(pred.s[y]), 0.25))
+        shown = cfg.unknown_decel if np.isnan(a[0]) else max(-float(a[0]), 0.0)
+        ramp = float(_ramp(min(fit, halt) - shown, cfg.comply_decel, cfg.hard_decel))
+        return cfg.floor + (1.0 - cfg.floor) * ramp
 
     def _ppet_combinations(
         self, pred: Predictions, comb: Combinations, table: dict[tuple[int, int], YieldAt]

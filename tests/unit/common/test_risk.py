@@ -316,3 +316,81 @@ def test_every_message_the_stage_publishes_decodes() -> None:
     cleared, _ = stage.step(_as_message(_pred([(3, "ew", 0.0, 5.0, 0.0)]), 1.05))
     assert [(m.p, m.kind) for m in cleared] == [(0.0, "rear-end")]
     assert decode_collision(encode(cleared[0])) == cleared[0]
+
+
+# A slip road joining a main road: "ramp" merges into "main" at (0, 0), arc length 60 on main
+# and 50 on ramp; the ramp gives way.
+MERGE_PATHS = {
+    "main": RoutePath("main", np.array([[-60.0, 0.0], [60.0, 0.0]])),
+    "ramp": RoutePath("ramp", np.array([[-30.0, -40.0], [0.0, 0.0], [60.0, 0.0]])),
+}
+MERGE_RULES = SiteRules((PathConflict("ramp", "main", "merging", 50.0, 60.0, "M", yields="a"),))
+
+
+def _merge_pred(vehicles: list[tuple[int, str, float, float, float]]) -> Predictions:
+    """One hypothesis per vehicle ``(id, path, s, v, a)`` on the slip road's paths, each
+    forecast with its acceleration."""
+    order = ("main", "ramp")
+    futures = [
+        MERGE_PATHS[p].at(s0 + travel(np.array([v0]), np.array([a0]), TIMES, 1.5)[0])
+        for _, p, s0, v0, a0 in vehicles
+    ]
+    return Predictions(
+        owner=np.array([k for k, *_ in vehicles], dtype=np.int64),
+        path=np.array([order.index(p) for _, p, *_ in vehicles], dtype=np.int64),
+        index=np.zeros(len(vehicles), dtype=np.int64),
+        s=np.array([s for *_, s, _, _ in vehicles]),
+        speed=np.array([v for *_, v, _ in vehicles]),
+        future=np.stack(futures),
+        times=TIMES,
+        path_ids=order,
+        accel=np.array([a for *_, a in vehicles]),
+    )
+
+
+@pytest.mark.parametrize(
+    ("vehicles", "old_at_least", "new_at_most", "new_at_least"),
+    [
+        # The main-road car (14 m/s, 12 m out) passes first; the merging one (7.7 m/s, 9.5 m
+        # out, speeding up at 2 m/s^2) only has to ease off to slot in a car length behind.
+        ([(1, "main", 48.0, 14.0, 0.0), (2, "ramp", 40.5, 7.7, 2.0)], 0.5, 0.05, 0.0),
+        # The merging car (14 m/s, 3 m out) goes first, 3 m ahead of a main-road car (16 m/s,
+        # 11 m out) that need only brake at 0.65 m/s^2 to stay behind: ordinary driving.
+        ([(1, "main", 49.0, 16.0, 0.0), (2, "ramp", 47.0, 14.0, 0.0)], 0.5, 0.05, 0.0),
+        # The merging car (6 m/s, 3 m out) pulls out in front of a main-road car at 16 m/s
+        # 15 m out, which would have to brake at 20 m/s^2: warned, as before.
+        ([(1, "main", 45.0, 16.0, 0.0), (2, "ramp", 47.0, 6.0, 0.0)], 0.5, 1.0, 0.9),
+    ],
+)
+def test_a_merge_counts_how_hard_the_second_one_must_brake_to_follow_the_first(
+    vehicles: list[tuple[int, str, float, float, float]],
+    old_at_least: float,
+    new_at_most: float,
+    new_at_least: float,
+) -> None:
+    """merge_follow (an option, off by default): whoever reaches the merge point second follows
+    the first into the lane;
+    the merge is a danger when that takes hard braking, not when the two merely arrive close
+    together (which the crossing test, the previous rule, counted as a collision)."""
+    pred = _merge_pred(vehicles)
+    old = _risk(RiskModel(CollisionConfig(), MERGE_RULES, RiskConfig(merge_follow=False)), pred)
+    assert old is not None and old.p >= old_at_least and old.kind == "merging"
+    new = _risk(RiskModel(CollisionConfig(), MERGE_RULES, RiskConfig(merge_follow=True)), pred)
+    p = 0.0 if new is None else new.p
+    assert new_at_least <= p <= new_at_most
+    if new is not None:
+        assert new.yields == 2
+
+
+def test_a_merge_on_red_is_judged_by_stopping() -> None:
+    """On a red light the one that must stop complies by stopping, not by fitting in: the
+    easy merge above is warned as before when its light is red."""
+    rules = SiteRules(MERGE_RULES.conflicts, {"ramp": (PathLink("M", 45.0, "T", 0),)})
+    model = RiskModel(CollisionConfig(), rules, RiskConfig(merge_follow=True))
+    pred = _merge_pred([(1, "main", 48.0, 14.0, 0.0), (2, "ramp", 40.5, 7.7, 2.0)])
+    model.set_signal("T", "r")
+    r = _risk(model, pred)
+    assert r is not None and r.p >= 0.5
+    model.set_signal("T", "G")
+    r = _risk(model, pred)
+    assert r is None or r.p <= 0.05
