@@ -8,12 +8,18 @@ last ``window_s`` is ``o`` less the window's shortest transit (a millisecond or 
 That is the camera's measured offset. Unlike a comparison of capture and arrival times, it does
 not mistake a slow detector (inference, a queue) for a clock that runs behind.
 
+The window is five seconds: on a busy host every message of a second can wait tens of
+milliseconds for the tracker's thread, which a one-second window takes for a camera clock that
+far behind (and moves its frames between slots); one quick message in five seconds is enough.
+
 A frame's capture time on the tracker's clock is then ``t - offset``. Offsets within
-``deadband_s`` are left alone (NTP-synchronised hosts, transit jitter: a frame lands in the
-same 50 ms slot either way), so a site whose clocks agree sees its capture times unchanged.
+``deadband_s`` are left alone (NTP-synchronised hosts, transit jitter), so a site whose clocks
+agree sees its capture times unchanged.
 Offsets beyond ``max_offset_s`` are not corrected: such a camera is *flagged* and its frames
-should not be used until its host's clock is fixed. A clock that drifts is followed within the
-window; one that is set right again is forgotten within it.
+should not be used until its host's clock is fixed. A clock that drifts ahead is followed at
+once, one that drifts behind within the window. A clock set back (by more than ``setback_s``
+for every message of ``setback_window_s``: far more than a message waits) is measured afresh
+from those messages, so a host whose clock is set right is used again within a second.
 """
 
 from __future__ import annotations
@@ -28,13 +34,20 @@ __all__ = ["CameraClocks", "ClockConfig"]
 class ClockConfig:
     """How a camera's clock offset is measured and when it is corrected or flagged."""
 
-    window_s: float = 1.0  # the offset is measured over the messages of the last second
+    window_s: float = 5.0  # the offset is measured over the messages of the last 5 s
     deadband_s: float = 0.02  # offsets within this are left alone
     max_offset_s: float = 1.0  # beyond this a camera is flagged, not corrected
+    setback_s: float = 0.25  # a whole setback_window_s this far below: the clock was set back
+    setback_window_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.window_s > 0:
             raise ValueError(f"window_s must be > 0, got {self.window_s!r}")
+        if not 0 < self.setback_window_s <= self.window_s or not self.setback_s > 0:
+            raise ValueError(
+                "need setback_s > 0 and 0 < setback_window_s <= window_s, got "
+                f"{self.setback_s!r} and {self.setback_window_s!r}"
+            )
         if not 0 <= self.deadband_s < self.max_offset_s:
             raise ValueError(
                 f"need 0 <= deadband_s < max_offset_s, got {self.deadband_s!r} and "
@@ -50,19 +63,29 @@ class CameraClocks:
         # Per camera, (arrived, sent - arrived) of the window, sent - arrived decreasing from
         # the left: the window's largest is the first (a sliding-window maximum).
         self._window: dict[str, deque[tuple[float, float]]] = {}
+        self._recent: dict[str, deque[tuple[float, float]]] = {}  # the same, setback_window_s
+
+    @staticmethod
+    def _push(q: deque[tuple[float, float]], arrived: float, d: float, window_s: float) -> None:
+        while q and q[-1][1] <= d:
+            q.pop()
+        q.append((arrived, d))
+        while q[0][0] < arrived - window_s:
+            q.popleft()
 
     def observe(self, cam: str, sent: float, arrived: float) -> bool:
         """A message of ``cam`` sent at ``sent`` (its clock) arrived at ``arrived`` (ours);
         messages are observed in the order they arrived. True when this message flagged the
         camera or took its flag away."""
-        was = self.flagged(cam)
+        was, cfg = self.flagged(cam), self.config
         q = self._window.setdefault(cam, deque())
+        recent = self._recent.setdefault(cam, deque())
         d = sent - arrived
-        while q and q[-1][1] <= d:
-            q.pop()
-        q.append((arrived, d))
-        while q[0][0] < arrived - self.config.window_s:
-            q.popleft()
+        self._push(q, arrived, d, cfg.window_s)
+        self._push(recent, arrived, d, cfg.setback_window_s)
+        # Set back: every message of the short window far below the long window's largest.
+        if recent[0][1] < q[0][1] - cfg.setback_s:
+            self._window[cam] = deque(recent)
         return self.flagged(cam) != was
 
     def offset(self, cam: str) -> float | None:

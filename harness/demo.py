@@ -20,6 +20,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,14 @@ from vtwin.harness.scoring import ScenarioRun
 from vtwin.services.bus import DEFAULT_ROUTER, Keys, ZenohOptions
 from vtwin.services.history import query_history
 from vtwin.services.signals import send, timeline
-from vtwin.services.up import ProcessGroup, UpOptions, child_env, start_detectors, start_services
+from vtwin.services.up import (
+    ProcessGroup,
+    UpOptions,
+    child_env,
+    mid_slot_start,
+    start_detectors,
+    start_services,
+)
 from vtwin.services.watch import Recorder
 from vtwin.twin.pathbuild import suite_paths
 from vtwin.twin.suite import SuiteOptions, generate_suite
@@ -78,6 +86,21 @@ def _suite(out: Path, seed: int, quiet: bool) -> Path:
     return suite
 
 
+@dataclass
+class LiveRun:
+    """What one scenario's live run got: its start (epoch), the tracks and collision messages
+    as received (arrival time, message), and the frames that did not reach the tracker's
+    ticks as in a replay: dropped by a detector, late at the tracker, or moved by a clock
+    correction (the tracker measured a camera's clock off ours)."""
+
+    start_at: float
+    tracks: list[Any]
+    collisions: list[Any]
+    dropped: int
+    late: int
+    clock_corrected: int
+
+
 def _bus_run(
     out: Path,
     suite: Path,
@@ -86,7 +109,7 @@ def _bus_run(
     model: Path | None,
     quiet: bool,
     alarm_p: float,
-) -> tuple[dict[str, tuple[float, list[Any], list[Any], int, int]], list[dict[str, Any]]]:
+) -> tuple[dict[str, LiveRun], list[dict[str, Any]]]:
     """Run every scenario through the services; the messages each got, and the history."""
     site = SiteConfig.load(suite / "site.yaml")
     db = out / "collisions.sqlite"
@@ -94,17 +117,17 @@ def _bus_run(
         f.unlink(missing_ok=True)
     opts = UpOptions(site=suite / "site.yaml", listen=listen, db=db, model=model)
     group = ProcessGroup(child_env(listen), out / "logs")
-    recorded: dict[str, tuple[float, list[Any], list[Any], int, int]] = {}
+    recorded: dict[str, LiveRun] = {}
     first_start = time.time()
     try:
         start_services(group, opts)
         with Recorder(site.site, listen) as rec:
             rec.wait_for_services(("tracker", "collision", "logger"))
-            late_before = 0
+            before = {"late": 0, "clock_corrected": 0}
             for info in manifest["scenarios"]:
                 sid, label = info["id"], info["label"]
                 pairs = [(c.id, str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
-                start_at = time.time() + 3.0  # detectors load the model meanwhile
+                start_at = mid_slot_start(3.0)  # detectors load the model meanwhile
                 first_start = min(first_start, start_at)
                 start_detectors(group, opts, pairs, start_at)
                 # The scenario's signal states, stamped like its frames (as `vtwin up` does).
@@ -146,9 +169,17 @@ def _bus_run(
                 tracks, cols = rec.take()
                 det = rec.status.counts("detector")
                 rec.status.forget("detector")
-                late = rec.status.counts("tracker").get("late", 0)
-                recorded[sid] = (start_at, tracks, cols, det.get("dropped", 0), late - late_before)
-                late_before = late
+                tracker = rec.status.counts("tracker")
+                now = {k: tracker.get(k, 0) for k in before}
+                recorded[sid] = LiveRun(
+                    start_at,
+                    tracks,
+                    cols,
+                    det.get("dropped", 0),
+                    now["late"] - before["late"],
+                    now["clock_corrected"] - before["clock_corrected"],
+                )
+                before = now
             time.sleep(0.5)  # the logger commits every 100 ms
             history = query_history(
                 site.site, ZenohOptions("client", (listen,)), {"since": f"{first_start - 1:.3f}"}
@@ -231,7 +262,8 @@ def run_demo(
         sid, label = info["id"], info["label"]
         truth = ScenarioTruth.load(suite / sid / "truth.msgpack")
         run = ScenarioRun(site, path_map, info, truth, alarm)
-        start_at, tracks, cols, dropped, late = recorded[sid]
+        live = recorded[sid]
+        start_at, tracks, cols = live.start_at, live.tracks, live.collisions
         by_t: dict[float, list[CollisionMessage]] = {}
         for _, m in cols:
             by_t.setdefault(m.t, []).append(m)
@@ -285,8 +317,9 @@ def run_demo(
                 "video": str(video),
                 "picture": str(picture),
                 "ticks": len(tracks),
-                "dropped_frames": dropped,
-                "late_frames": late,
+                "dropped_frames": live.dropped,
+                "late_frames": live.late,
+                "clock_corrected_frames": live.clock_corrected,
                 "frames": len(truth.frame_times),
                 "collision_messages": len(cols),
                 "stored_in_logger": stored,

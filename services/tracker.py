@@ -190,6 +190,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
     inbox: BoundedQueue[tuple[float, bytes]] = BoundedQueue(opts.queue)
     clocks = CameraClocks(ClockConfig(max_offset_s=opts.max_clock_offset_s))
     clock_off = 0  # frames not used: their camera's clock too far off to correct
+    clock_corrected = 0  # frames whose capture time was put on our clock
     rejected: Counter[str] = Counter()
     live: dict[str, set[str]] = {}  # camera -> instances holding its token
     live_lock = threading.Lock()
@@ -278,6 +279,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                     clock_off += 1
                     continue
                 if t != msg.t:
+                    clock_corrected += 1
                     msg = replace(msg, t=t)
                 aligner.add(msg.cam, t, msg, arrived)
                 last_frame[msg.cam] = arrived
@@ -332,6 +334,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "replaced": aligner.replaced,
                                 "timed_out": aligner.timed_out,
                                 "clock_off": clock_off,
+                                "clock_corrected": clock_corrected,
                                 "ticks": published,
                                 "turns_seen": round(float(predictor.seen.sum())),
                                 **tick_times.counts(),

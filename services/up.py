@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -20,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vtwin.common.alignment import AlignConfig
 from vtwin.common.site import SiteConfig
 from vtwin.services.bus import DEFAULT_ROUTER, Keys, StopFlag, add_site_argument
 from vtwin.services.logger import DEFAULT_DB
@@ -199,6 +201,14 @@ def start_services(group: ProcessGroup, opts: UpOptions) -> None:
     group.start("tracker", tracker)
 
 
+def mid_slot_start(delay_s: float, period_s: float = AlignConfig.period_s) -> float:
+    """A replay's start ``delay_s`` from now, at the centre of one of the tracker's slots: a
+    frame of a replay at the tick rate then sits mid-slot, as in the in-process replay (frame
+    ``k`` at ``k / fps``), and a capture time a few milliseconds off (transit, a camera clock
+    correction) stays in the same slot."""
+    return math.ceil((time.time() + delay_s) / period_s) * period_s
+
+
 def start_detectors(
     group: ProcessGroup, opts: UpOptions, pairs: Sequence[tuple[str, str]], start_at: float
 ) -> None:
@@ -265,7 +275,7 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     group = ProcessGroup(child_env(opts.listen), opts.log_dir)
     try:
         start_services(group, opts)
-        start_at = time.time() + opts.start_delay_s
+        start_at = mid_slot_start(opts.start_delay_s)
         truth = signal_truth(opts.sources)
         # The scenario's signal feed, stamped like its frames (sent again every 2 s for a
         # collision service that restarts); from this process: no interpreter more to start

@@ -4,7 +4,6 @@ steady offsets and flags one too far off (real processes, real Zenoh on 127.0.0.
 from __future__ import annotations
 
 import json
-import math
 import re
 import time
 from dataclasses import replace
@@ -39,7 +38,13 @@ def _skewed_run(bus_suite: Path, info: dict[str, Any], tmp_path: Path) -> dict[s
     replay's for a reason that is not the clocks' (this test failed that way about one run in
     three before frame 0 was put mid-slot)."""
     from vtwin.common.messages import decode_detections
-    from vtwin.services.up import ProcessGroup, UpOptions, child_env, start_services
+    from vtwin.services.up import (
+        ProcessGroup,
+        UpOptions,
+        child_env,
+        mid_slot_start,
+        start_services,
+    )
     from vtwin.services.watch import Recorder
 
     endpoint = free_endpoint()
@@ -60,7 +65,7 @@ def _skewed_run(bus_suite: Path, info: dict[str, Any], tmp_path: Path) -> dict[s
                     (m := decode_detections(s.payload.to_bytes())).cam, []
                 ).append(m.t),
             )
-            start_at = math.ceil((time.time() + 5.0) / TICK_S) * TICK_S
+            start_at = mid_slot_start(5.0)
             group.start(
                 "signals",
                 ["signals", "--site", str(site), "--truth", str(bus_suite / info["id"] /

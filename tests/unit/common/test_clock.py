@@ -58,9 +58,33 @@ def test_a_clock_too_far_off_is_flagged_until_it_is_fixed() -> None:
     assert not clocks.observe("cam4", 999.05 - 3.0, 999.051)  # still flagged: no change
     last = _feed(clocks, "cam4", -3.0, [0.002] * 20)
     assert clocks.flagged("cam4") and clocks.correct("cam4", 10.0) is None
-    # The host's clock is set right: within a window the old offset is forgotten.
-    _feed(clocks, "cam4", 0.0, [0.002] * 30, t0=last + 0.05)
+    # The host's clock is set right (forward): its first message says so.
+    _feed(clocks, "cam4", 0.0, [0.002], t0=last + 0.05)
     assert not clocks.flagged("cam4") and clocks.correct("cam4", 10.0) == 10.0
+
+
+def test_a_clock_set_back_is_measured_afresh_within_a_second() -> None:
+    clocks = CameraClocks(ClockConfig(max_offset_s=1.0))
+    last = _feed(clocks, "cam4", 3.0, [0.002] * 40)
+    assert clocks.flagged("cam4")
+    last = _feed(clocks, "cam4", 0.0, [0.002] * 15, t0=last + 0.05)
+    assert clocks.flagged("cam4")  # 0.75 s: every message could still be held up on the way
+    _feed(clocks, "cam4", 0.0, [0.002] * 6, t0=last + 0.05)
+    assert not clocks.flagged("cam4") and clocks.correct("cam4", 10.0) == 10.0
+    assert clocks.offset("cam4") == pytest.approx(-0.002)
+
+
+def test_a_busy_second_is_not_taken_for_a_clock_behind() -> None:
+    """Every message of a second held up 30 ms (a busy host): the measure keeps the quick
+    messages of the seconds before, and the capture times stay as they are."""
+    clocks = CameraClocks()
+    last = _feed(clocks, "cam1", 0.0, [0.002] * 60)
+    last = _feed(clocks, "cam1", 0.0, [0.03] * 30, t0=last + 0.05)
+    assert clocks.offset("cam1") == pytest.approx(-0.002)
+    assert clocks.correct("cam1", 5.0) == 5.0
+    # Held up for longer than the window, it is measured behind, as it must be then.
+    _feed(clocks, "cam1", 0.0, [0.03] * 120, t0=last + 0.05)
+    assert clocks.offset("cam1") == pytest.approx(-0.03)
 
 
 def test_a_drifting_clock_is_followed_within_the_window() -> None:
@@ -88,8 +112,8 @@ def test_the_measured_offset_is_the_true_one_less_the_windows_shortest_transit(
     offset: float, transits: list[float]
 ) -> None:
     """Transit only delays: the measure is never ahead of the true offset, and behind it by
-    the shortest transit of the messages that arrived in the last second."""
-    clocks = CameraClocks()
+    the shortest transit of the messages that arrived in the window (here a second)."""
+    clocks = CameraClocks(ClockConfig(window_s=1.0, setback_s=0.25))
     last = _feed(clocks, "c", offset, transits)
     arrivals = [1000.0 + k * 0.05 + tr for k, tr in enumerate(transits)]
     window = [tr for a, tr in zip(arrivals, transits, strict=True) if a >= last - 1.0]
@@ -101,5 +125,7 @@ def test_the_measured_offset_is_the_true_one_less_the_windows_shortest_transit(
 def test_settings_are_checked() -> None:
     with pytest.raises(ValueError, match="window_s"):
         ClockConfig(window_s=0)
+    with pytest.raises(ValueError, match="setback_window_s"):
+        ClockConfig(window_s=0.5)
     with pytest.raises(ValueError, match="deadband_s < max_offset_s"):
         ClockConfig(max_offset_s=0.01)
