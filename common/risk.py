@@ -83,6 +83,15 @@ class RiskConfig:
             Intelligence's pPET), even where the two forecasts do not meet within ``d`` and
             ``dt``: a driver who must stop and will not is a danger before the forecasts
             agree to the tenth of a second. None: the forecasts alone.
+        ppet_hold: in the pPET test, a vehicle that brakes is taken to hold its speed
+            (its acceleration counts only when it speeds up). A yielder's braking already
+            counts through ``P(goes)``; the other vehicle's braking is its answer to the
+            danger, not a sign that there is none. Found from the tuning suite's collisions:
+            1.5 s before contact, 19 of 41 crossing and merging pairs had their true paths
+            judged apart, 10 of them because one of the two, braking, was forecast to stop
+            short of the conflict point (at constant speed, the 25 measured 2 s before
+            contact arrived within 0.52 s of each other). False: both at their fitted
+            acceleration.
         merge_follow: at a merge of two paths into one lane where one vehicle must yield,
             whichever reaches the merge point second follows the other into the lane. If
             the yielder is second, complying is fitting in behind (reaching the point a car
@@ -113,6 +122,7 @@ class RiskConfig:
     unknown_decel: float = 3.0
     ppet_s: float | None = 0.5
     ppet_horizon_s: float = 4.0
+    ppet_hold: bool = True
     merge_follow: bool = False
     unruled: float = 0.0
 
@@ -458,12 +468,9 @@ class RiskModel:
         if not len(h1):
             return comb
         assert pred.accel is not None
-        t1 = _arrival(
-            s_at[pred.path[h1], pred.path[h2]] - pred.s[h1], pred.speed[h1], pred.accel[h1]
-        )
-        t2 = _arrival(
-            s_at[pred.path[h2], pred.path[h1]] - pred.s[h2], pred.speed[h2], pred.accel[h2]
-        )
+        accel = np.maximum(np.nan_to_num(pred.accel), 0.0) if cfg.ppet_hold else pred.accel
+        t1 = _arrival(s_at[pred.path[h1], pred.path[h2]] - pred.s[h1], pred.speed[h1], accel[h1])
+        t2 = _arrival(s_at[pred.path[h2], pred.path[h1]] - pred.s[h2], pred.speed[h2], accel[h2])
         first = np.minimum(t1, t2)
         with np.errstate(invalid="ignore"):  # inf - inf: neither arrives
             near = (first <= cfg.ppet_horizon_s) & (np.abs(t1 - t2) <= cfg.ppet_s)

@@ -33,6 +33,7 @@ from vtwin.harness.scoring import (
     by_kind,
     detection_summary,
     false_alarm_causes,
+    seen_in_time,
 )
 from vtwin.twin.pathbuild import suite_paths
 from vtwin.twin.truth import SOURCES, ScenarioTruth
@@ -194,6 +195,7 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             "sweep": sweep_thresholds(tot.outcomes, SWEEP),
             "by_kind": by_kind(tot),
             "false_alarm_causes": false_alarm_causes(tot.per_scenario),
+            "seen_3s": seen_in_time(tot.per_scenario),
             "leads_s": sorted(
                 lead
                 for o in tot.outcomes

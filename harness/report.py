@@ -256,6 +256,13 @@ def write_report(
         f"| p10 lead (s) | | {_fmt(first['p10_lead_s'])} | |",
         f"| MOTA / HOTA | | {_fmt(first['mota'])} / {_fmt(first['hota'])} | |",
     ]
+    seen = first.get("seen_3s")
+    if seen and seen["of"]:
+        lines.append(
+            f"| of which both in view {seen['seen_s']:g} s before contact: "
+            f"{seen['collisions']} of {seen['of']}, detection rate / median lead (s) | | "
+            f"{_fmt(seen['collision_recall'])} / {_fmt(seen['median_lead_s'])} | |"
+        )
     if "det_map50" in first:
         lines.append(
             f"| detection mAP@0.5 / recall | | {_fmt(first['det_map50'], 3)} / "

@@ -38,6 +38,7 @@ __all__ = [
     "ScenarioRun",
     "by_kind",
     "false_alarm_causes",
+    "seen_in_time",
     "detection_summary",
 ]
 
@@ -71,6 +72,8 @@ class ScenarioRun:
     ticks: dict[int, TickResult] = field(default_factory=dict)
     # The conflict kind the method gave each pair when first warned.
     warn_kind: dict[tuple[int, int], str] = field(default_factory=dict)
+    # Per truth vehicle, the first time a camera saw it (``min_visible``).
+    first_seen: dict[int, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         vindex = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
@@ -123,6 +126,8 @@ class ScenarioRun:
         """Score one tick against frame ``k`` of the truth; returns track id -> truth index."""
         truth, out, alarm = self.truth, self.outcome, self.alarm_p
         observable = self.observable(k)
+        for v in observable:
+            self.first_seen.setdefault(v, float(t))
         vi, pose = truth.frame(k)
         obs = np.array([int(v) in observable for v in vi], dtype=bool)
         g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
@@ -190,6 +195,8 @@ class ScenarioRun:
                     "lead_s": out.warned_before((a, b)),
                     "lead_any_p_s": out.warned_before((a, b), any_p=True),
                     "max_p": out.max_p.get((a, b), 0.0),
+                    # How long before contact both were in view: no method warns earlier.
+                    "seen_s": t - max(self.first_seen.get(a, t), self.first_seen.get(b, t)),
                 }
                 for (a, b), t in sorted(out.contacts.items())
             ],
@@ -274,6 +281,27 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
         / n
     )
     return out
+
+
+SEEN_S = 3.0  # collisions whose pair was in view this long before contact
+
+
+def seen_in_time(per_scenario: list[dict[str, Any]], seen_s: float = SEEN_S) -> dict[str, Any]:
+    """Detection rate and median lead over the collisions whose two vehicles were both in a
+    camera's view at least ``seen_s`` before contact. A vehicle that comes into view a second
+    before it crashes cannot be warned 1.5 s ahead by any method: this says how much of the
+    lead the others leave. The targets count every collision."""
+    cols = [c for s in per_scenario for c in s["collisions"]]
+    kept = [c for c in cols if c["seen_s"] >= seen_s]
+    leads = [c["lead_s"] for c in kept if c["lead_s"] is not None]
+    return {
+        "seen_s": seen_s,
+        "collisions": len(kept),
+        "of": len(cols),
+        "collision_recall": len(leads) / len(kept) if kept else None,
+        "median_lead_s": float(np.median(leads)) if leads else None,
+        "p10_lead_s": float(np.percentile(leads, 10)) if leads else None,
+    }
 
 
 def detection_summary(scorer: DetectionScorer) -> dict[str, float]:

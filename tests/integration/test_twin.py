@@ -325,6 +325,9 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
     assert all(0.0 <= r <= 1.0 for r in per_cam.values())
     assert min(per_cam.values()) <= got["det_recall"] <= max(per_cam.values())
     assert set(got["by_kind"]) == {"scripted"}
+    cols = [c for sc in got["per_scenario"] for c in sc["collisions"]]
+    assert cols and all(0.0 <= c["seen_s"] <= c["t"] for c in cols)
+    assert got["seen_3s"]["of"] == len(cols)
     report = (out / "REPORT.md").read_text()
     assert "| ByteTrack + our prediction |" in report and "| collision_recall | >= 0.95 |" in report
     for png in ("detection_vs_lead", "detection_vs_false_alarms", "latency_per_stage"):

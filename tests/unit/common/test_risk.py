@@ -286,6 +286,24 @@ def test_predicted_pet_warns_a_runner_before_the_forecasts_meet() -> None:
     assert _risk(on, _pred(apart)) is None
 
 
+def test_a_priority_driver_braking_for_a_runner_does_not_take_the_warning_away() -> None:
+    # ns runs the red at 12 m/s, 2 s from the crossing; ew, with green, brakes at 3 m/s^2
+    # 20 m before it (10 m/s): at that rate it would stop at 16.7 m, short of the point, but
+    # braking is its answer to the runner. Held at its speed it arrives 0 s after ns.
+    runner = [(1, "ns", 36.0, 12.0, 0.0), (2, "ew", 40.0, 10.0, -3.0)]
+    for hold, warned in ((False, False), (True, True)):
+        model = RiskModel(CollisionConfig(), RULES, RiskConfig(ppet_hold=hold))
+        model.set_signal("T", "rG")
+        r = _risk(model, _pred(runner, braking_forecast=True))
+        assert (r is not None and r.p >= 0.5) is warned, (hold, r)
+    # The runner's own braking still counts, through P(goes): braking to its line, it is not.
+    model = RiskModel(CollisionConfig(), RULES)
+    model.set_signal("T", "rG")
+    stopping = [(1, "ns", 36.0, 12.0, -4.6), (2, "ew", 40.0, 10.0, 0.0)]
+    r = _risk(model, _pred(stopping, braking_forecast=True))
+    assert r is None or r.p < 0.1
+
+
 def test_arrival_times_brake_stop_and_pass() -> None:
     from vtwin.common.risk import _arrival
 
