@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from vtwin.common.collision import (
     FOLLOW_LENGTH_M,
@@ -43,7 +43,7 @@ from vtwin.common.collision import (
     risks_of,
 )
 from vtwin.common.prediction import Predictions
-from vtwin.common.rules import STOP_LETTERS, PathConflict, SiteRules
+from vtwin.common.rules import PathConflict, SiteRules
 
 __all__ = ["AlarmRule", "RiskConfig", "RiskModel", "p_goes", "rear_end_risks"]
 
@@ -78,20 +78,22 @@ class RiskConfig:
             alarms without it).
         ppet_s: where one of two vehicles must yield at a conflict of the rules, their
             combination also counts when each one's arrival at the conflict point (at its
-            current speed and acceleration) is within ``ppet_horizon_s`` and the two arrivals
+            current speed, see ``ppet_hold``) is within ``ppet_horizon_s`` and the two arrivals
             are at most ``ppet_s`` apart (a predicted post-encroachment time, as Traffic
             Intelligence's pPET), even where the two forecasts do not meet within ``d`` and
             ``dt``: a driver who must stop and will not is a danger before the forecasts
             agree to the tenth of a second. None: the forecasts alone.
-        ppet_hold: in the pPET test, a vehicle that brakes is taken to hold its speed
-            (its acceleration counts only when it speeds up). A yielder's braking already
-            counts through ``P(goes)``; the other vehicle's braking is its answer to the
-            danger, not a sign that there is none. Found from the tuning suite's collisions:
+        ppet_hold: in the pPET test, each vehicle arrives at its current speed, its fitted
+            acceleration left out. A yielder's braking already counts through ``P(goes)``;
+            the other vehicle's braking is its answer to the danger, not a sign that there
+            is none; and an acceleration fitted over the last second, held for seconds, is
+            the larger error. Found from the tuning suite's collisions:
             1.5 s before contact, 19 of 41 crossing and merging pairs had their true paths
             judged apart, 10 of them because one of the two, braking, was forecast to stop
-            short of the conflict point (at constant speed, the 25 measured 2 s before
-            contact arrived within 0.52 s of each other). False: both at their fitted
-            acceleration.
+            short of the conflict point, 7 because the two arrivals at their fitted
+            accelerations were 0.54-1.22 s apart (at constant speed, the 25 measured 2 s
+            before contact arrived within 0.52 s of each other). False: both at their
+            fitted acceleration.
         merge_follow: at a merge of two paths into one lane where one vehicle must yield,
             whichever reaches the merge point second follows the other into the lane. If
             the yielder is second, complying is fitting in behind (reaching the point a car
@@ -147,6 +149,16 @@ def _ramp(missing: Any, lo: float, hi: float) -> Any:
     return np.clip((missing - lo) / (hi - lo), 0, 1)
 
 
+def _shown(a: ArrayLike, cfg: RiskConfig) -> FloatArray:
+    """The deceleration vehicles with fitted accelerations ``a`` show (m/s^2, >= 0); an
+    unknown ``a`` (NaN: a track too young) counts as ``unknown_decel``."""
+    a = np.asarray(a, dtype=np.float64)
+    return np.asarray(
+        np.where(np.isnan(a), cfg.unknown_decel, np.maximum(-np.nan_to_num(a), 0.0)),
+        dtype=np.float64,
+    )
+
+
 def p_goes(
     s: FloatArray, v: FloatArray, a: FloatArray, stop_s: FloatArray, cfg: RiskConfig
 ) -> FloatArray:
@@ -158,8 +170,7 @@ def p_goes(
     s, v, a, stop_s = (np.asarray(x, dtype=np.float64) for x in (s, v, a, stop_s))
     d = stop_s - s
     need = v**2 / (2.0 * np.maximum(d, 0.25))
-    shown = np.where(np.isnan(a), cfg.unknown_decel, np.maximum(-np.nan_to_num(a), 0.0))
-    missing = need - shown
+    missing = need - _shown(a, cfg)
     ramp = _ramp(missing, cfg.comply_decel, cfg.hard_decel)
     g = cfg.floor + (1.0 - cfg.floor) * ramp
     g = np.where(d <= 0, 1.0, g)
@@ -258,8 +269,7 @@ def rear_end_risks(pred: Predictions, cfg: RiskConfig, d: float) -> list[Collisi
             leader_stop = 0.0 if vl < cfg.stopped_v else vl**2 / (2.0 * -a[j])
             room = max(gap + leader_stop - max(d - FOLLOW_LENGTH_M, 0.0), 0.25)
             need = vf**2 / (2.0 * room)
-            shown = cfg.unknown_decel if np.isnan(a[i]) else max(-a[i], 0.0)
-            missing = need - shown
+            missing = need - float(_shown(a[i], cfg))
             ramp = float(_ramp(missing, cfg.rear_comply, cfg.rear_hard))
             if ramp <= 0:
                 continue
@@ -419,8 +429,7 @@ class RiskModel:
         stop = _stop_target(rules, path, conflict.node, float(pred.s[y]), s_y, cfg.clear_m)
         goes = float(p_goes(pred.s[y : y + 1], pred.speed[y : y + 1], pred.accel[y : y + 1],
                             np.array([stop]), cfg)[0])  # fmt: skip
-        light = rules.signal(path, conflict.node, self.signals)
-        if light is not None and light != "" and light in STOP_LETTERS:
+        if rules.must_stop(path, conflict.node, self.signals):
             return goes  # a red or yellow light: stopping is what complying is
         d = np.array([s_y - pred.s[y], s_q - pred.s[q]])
         v = np.array([pred.speed[y], pred.speed[q]])
@@ -433,7 +442,7 @@ class RiskModel:
             if gap <= MIN_GAP_M:
                 return goes
             need = max(float(v[1]) - v_y, 0.0) ** 2 / (2.0 * gap)
-            shown = cfg.unknown_decel if np.isnan(a[1]) else max(-float(a[1]), 0.0)
+            shown = float(_shown(a[1], cfg))
             return goes * float(_ramp(need - shown, cfg.comply_decel, cfg.hard_decel))
         if not np.isfinite(t_q) or d[0] <= 0 or v[0] < cfg.stopped_v:
             return goes
@@ -442,7 +451,7 @@ class RiskModel:
         t_req = float(t_q) + FOLLOW_LENGTH_M / max(float(v[1]), cfg.stopped_v)
         fit = max(-2.0 * (float(d[0]) - float(v[0]) * t_req) / t_req**2, 0.0)
         halt = float(v[0]) ** 2 / (2.0 * max(stop - float(pred.s[y]), 0.25))
-        shown = cfg.unknown_decel if np.isnan(a[0]) else max(-float(a[0]), 0.0)
+        shown = float(_shown(a[0], cfg))
         ramp = float(_ramp(min(fit, halt) - shown, cfg.comply_decel, cfg.hard_decel))
         return cfg.floor + (1.0 - cfg.floor) * ramp
 
@@ -450,7 +459,8 @@ class RiskModel:
         self, pred: Predictions, comb: Combinations, table: dict[tuple[int, int], YieldAt]
     ) -> Combinations:
         """``comb`` plus the hypothesis combinations whose predicted post-encroachment time at
-        a conflict of the rules, where one of them must yield, is at most ``ppet_s``."""
+        a conflict of the rules, where one of them must yield, is at most ``ppet_s``
+        (arrivals at constant speed with ``ppet_hold``)."""
         cfg = self.config
         h = len(pred)
         if cfg.ppet_s is None or h < 2:
@@ -468,7 +478,7 @@ class RiskModel:
         if not len(h1):
             return comb
         assert pred.accel is not None
-        accel = np.maximum(np.nan_to_num(pred.accel), 0.0) if cfg.ppet_hold else pred.accel
+        accel = np.zeros(len(pred.accel)) if cfg.ppet_hold else pred.accel
         t1 = _arrival(s_at[pred.path[h1], pred.path[h2]] - pred.s[h1], pred.speed[h1], accel[h1])
         t2 = _arrival(s_at[pred.path[h2], pred.path[h1]] - pred.s[h2], pred.speed[h2], accel[h2])
         first = np.minimum(t1, t2)

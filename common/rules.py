@@ -32,6 +32,10 @@ CONFLICT_KINDS = ("crossing", "merging")
 STOP_LETTERS = "ryYu"  # red, yellow, red-yellow: the stream must stop (if it still can)
 
 
+def _stops(letter: str | None) -> bool:
+    return letter is not None and letter != "" and letter in STOP_LETTERS
+
+
 class RulesError(ValueError):
     """A rules document is malformed; the message names the entry."""
 
@@ -121,6 +125,11 @@ class SiteRules:
             return None
         return state[ln.link]
 
+    def must_stop(self, path: str, node: str, signals: Mapping[str, str] | None) -> bool:
+        """Whether ``path``'s signal at ``node`` shows red or yellow now (False: another
+        letter, unsignalised, or the phase unknown)."""
+        return _stops(self.signal(path, node, signals))
+
     def must_yield(
         self, c: PathConflict, signals: Mapping[str, str] | None = None
     ) -> tuple[bool, bool]:
@@ -128,10 +137,7 @@ class SiteRules:
         yellow signal, a permissive green ``g`` against a protected ``G``, else the
         junction's priorities (also where the phase is unknown)."""
         sa, sb = self.signal(c.a, c.node, signals), self.signal(c.b, c.node, signals)
-        stop_a, stop_b = (
-            sa is not None and sa in STOP_LETTERS,
-            sb is not None and sb in STOP_LETTERS,
-        )
+        stop_a, stop_b = _stops(sa), _stops(sb)
         if stop_a or stop_b:
             return stop_a, stop_b
         if sa == "g" and sb == "G":
