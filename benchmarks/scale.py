@@ -1,9 +1,10 @@
 """``vtwin bench scale``: how far one tracker and collision service go, several sites on one
 bus, and the pipeline over two hosts, with replayed detections (no inference).
 
-Detections are the bench scenario's truth boxes with 2 px of noise, sent as real detectors
-send them: one ``DetectionsMessage`` per camera and frame on ``vtwin/<site>/cam/<cam>/
-detections`` at 20 Hz in real time, each camera with its detector liveliness token. Past the
+Detections are the bench scenario's truth boxes with 2 px of noise (the ``--seconds`` up to
+just after its crash: all of it by default), sent as real detectors send them: one
+``DetectionsMessage`` per camera and frame on ``vtwin/<site>/cam/<cam>/detections`` at 20 Hz
+in real time, each camera with its detector liveliness token. Past the
 scenario's four cameras, camera ``k`` is a copy of camera ``(k - 1) % 4 + 1`` (same pose, its
 own noise), so a vehicle is seen by ``N / 4`` views that fusion must merge: the tracker does
 the work of N cameras.
@@ -101,8 +102,14 @@ def make_replay(
     base = len(yaml.safe_load((suite / "site.yaml").read_text())["cameras"])
     rng = np.random.default_rng(seed)
     n = min(len(truth.frame_times), int(round(seconds * truth.fps)))
+    # The ``seconds`` up to just after the scenario's meeting (a short run still carries the
+    # warnings a collision service publishes); the whole scenario when it is that long.
+    cols = info.get("collisions") or []
+    meet = cols[0]["t"] if cols else info.get("conflict", {}).get("planned_meeting_t", 0.0)
+    first = int(np.clip(round((float(meet) + 0.5) * truth.fps) - n, 0, len(truth.frame_times) - n))
     payloads = []
-    for k in range(n):
+    for j in range(n):
+        k = first + j
         row = []
         for ci, cam in enumerate(site.cameras):
             _, b = truth.boxes(k, ci % base)
@@ -112,7 +119,7 @@ def make_replay(
             xy[:, [1, 3]] = np.sort(xy[:, [1, 3]], axis=1)
             boxes = np.column_stack([xy, np.full(len(b), 0.9), np.zeros(len(b))])
             w, h = cam.image_size
-            msg = DetectionsMessage(cam.id, k, start_at + k / truth.fps, (w, h), boxes)
+            msg = DetectionsMessage(cam.id, j, start_at + j / truth.fps, (w, h), boxes)
             row.append(encode(msg))
         payloads.append(row)
     return Replay(site.site, [c.id for c in site.cameras], payloads, float(truth.fps))
