@@ -399,22 +399,24 @@ class RiskModel:
                     continue
                 key = (row, other)
                 if key not in goes:
-                    target = _stop_target(
-                        rules, path, conflict.node, float(pred.s[row]), s_c, cfg.clear_m
-                    )
-                    goes[key] = float(
-                        p_goes(
-                            pred.s[row : row + 1],
-                            pred.speed[row : row + 1],
-                            pred.accel[row : row + 1],
-                            np.array([target]),
-                            cfg,
-                        )[0]
-                    )
+                    goes[key] = self._goes(pred, row, path, conflict.node, s_c)[1]
                 f[c] *= goes[key]
                 yielder = row
             info.append((conflict.kind, yielder))
         return f, info
+
+    def _goes(
+        self, pred: Predictions, row: int, path: str, node: str, s_conflict: float
+    ) -> tuple[float, float]:
+        """Where hypothesis ``row`` on ``path`` is expected to stop for a conflict at
+        ``s_conflict`` of junction ``node``, and its ``P(goes)`` against that."""
+        assert pred.accel is not None
+        stop = _stop_target(
+            self.rules, path, node, float(pred.s[row]), s_conflict, self.config.clear_m
+        )
+        r = slice(row, row + 1)
+        goes = p_goes(pred.s[r], pred.speed[r], pred.accel[r], np.array([stop]), self.config)
+        return stop, float(goes[0])
 
     def _merge(
         self, pred: Predictions, y: int, q: int, conflict: PathConflict, a_yields: bool
@@ -426,9 +428,7 @@ class RiskModel:
             return 1.0
         s_y, s_q = (conflict.s_a, conflict.s_b) if a_yields else (conflict.s_b, conflict.s_a)
         path = conflict.a if a_yields else conflict.b
-        stop = _stop_target(rules, path, conflict.node, float(pred.s[y]), s_y, cfg.clear_m)
-        goes = float(p_goes(pred.s[y : y + 1], pred.speed[y : y + 1], pred.accel[y : y + 1],
-                            np.array([stop]), cfg)[0])  # fmt: skip
+        stop, goes = self._goes(pred, y, path, conflict.node, s_y)
         if rules.must_stop(path, conflict.node, self.signals):
             return goes  # a red or yellow light: stopping is what complying is
         d = np.array([s_y - pred.s[y], s_q - pred.s[q]])
