@@ -135,7 +135,21 @@ def time_band(times: FloatArray, dt: float) -> tuple[IntArray, IntArray]:
 
 
 def _offsets(times: FloatArray, dt: float) -> list[tuple[int, Any, Any]]:
-    """For each index offset ``o = l - k``, the ``(k, l)`` pairs whose times differ by <= dt."""
+    """For each index offset ``o = l - k``, the ``(k, l)`` pairs whose times differ by <= dt
+    (the same every tick of a site: made once per forecast times and ``dt``)."""
+    key = (times.tobytes(), float(dt))
+    band = _BANDS.get(key)
+    if band is None:
+        if len(_BANDS) >= 8:  # a process runs a few configurations at most
+            _BANDS.clear()
+        band = _BANDS[key] = _make_offsets(times, dt)
+    return band
+
+
+_BANDS: dict[tuple[bytes, float], list[tuple[int, Any, Any]]] = {}
+
+
+def _make_offsets(times: FloatArray, dt: float) -> list[tuple[int, Any, Any]]:
     n = len(times)
     out: list[tuple[int, Any, Any]] = []
     for o in range(-(n - 1), n):

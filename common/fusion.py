@@ -7,8 +7,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from vtwin.common.geometry import box_ground_points, boxes_truncated
@@ -44,24 +42,46 @@ def merge_observations(
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
     pairs = pairs[cam[pairs[:, 0]] != cam[pairs[:, 1]]] if len(pairs) else pairs
-    n = len(p)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    label = label.astype(np.int64)
-    # A group holding one camera twice is ambiguous: keep its points apart.
-    next_label = int(label.max()) + 1
-    for g in np.unique(label):
-        members = np.flatnonzero(label == g)
-        if len(np.unique(cam[members])) < len(members):
-            for m in members[1:]:
-                label[m] = next_label
-                next_label += 1
+    label = _components(len(p), pairs)
+    # A group holding one camera twice is ambiguous: keep its points apart (its first point
+    # keeps the group's label, the others become groups of their own, in order).
+    _, cam_k = np.unique(cam, return_inverse=True)
+    ncam = int(cam_k.max()) + 1
+    members = np.bincount(label)
+    cameras_in = np.bincount(np.unique(label * ncam + cam_k) // ncam, minlength=len(members))
+    ambiguous = (cameras_in < members)[label]
+    first = np.zeros(len(p), dtype=bool)
+    first[np.unique(label, return_index=True)[1]] = True
+    split = np.flatnonzero(ambiguous & ~first)
+    if len(split):
+        split = split[np.lexsort((split, label[split]))]
+        label = label.copy()
+        label[split] = int(label.max()) + 1 + np.arange(len(split))
     _, label = np.unique(label, return_inverse=True)
     k = int(label.max()) + 1
     merged = np.zeros((k, 2))
     np.add.at(merged, label, p)
     merged /= np.bincount(label, minlength=k)[:, None]
     return merged, label.astype(np.int64)
+
+
+def _components(n: int, pairs: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Connected components of ``n`` nodes joined by ``pairs`` ``(E, 2)``: each node's label
+    is its component's rank by lowest node (as scipy's ``connected_components`` numbers them),
+    without building a sparse graph for the few points of one frame."""
+    root = np.arange(n, dtype=np.int64)
+    if len(pairs):
+        a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+        while True:  # each node takes the lowest root of its neighbours until none changes
+            low = np.minimum(root[a], root[b])
+            new = root.copy()
+            np.minimum.at(new, a, low)
+            np.minimum.at(new, b, low)
+            new = new[new]
+            if np.array_equal(new, root):
+                break
+            root = new
+    return np.unique(root, return_inverse=True)[1].astype(np.int64)
 
 
 @dataclass(frozen=True)

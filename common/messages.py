@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -440,13 +440,16 @@ def _build_detections(d: Mapping[str, Any]) -> DetectionsMessage:
     )
 
 
-def _build_hyp(h: Any, where: str) -> HypothesisMessage:
+def _build_hyp(h: Any, where: str, future: FloatArray | None = None) -> HypothesisMessage:
+    """``future``: its points already checked (:func:`_futures_at_once`)."""
     if not isinstance(h, dict):
         raise MessageError(where, "must be a map")
+    if future is None:
+        future = _matrix(_get(h, "future", f"{where}."), f"{where}.future", 2, MAX_FUTURE)
     return HypothesisMessage(
         path=_str(_get(h, "path", f"{where}."), f"{where}.path"),
         index=_int(_get(h, "index", f"{where}."), f"{where}.index"),
-        future=_matrix(_get(h, "future", f"{where}."), f"{where}.future", 2, MAX_FUTURE),
+        future=future,
         # Optional (added within v1): a hypothesis without a weight has weight 1, shared out.
         w=_num(h.get("w", 1.0), f"{where}.w", 0.0, 1.0),
         s=None if h.get("s") is None else _num(h["s"], f"{where}.s"),
@@ -455,7 +458,32 @@ def _build_hyp(h: Any, where: str) -> HypothesisMessage:
     )
 
 
-def _build_track(tr: Any, where: str) -> TrackMessage:
+def _futures_at_once(tracks: list[Any]) -> Iterator[FloatArray] | None:
+    """Every hypothesis's future of a tracks message, checked and converted in one go (a
+    message holds thousands of points: one pass in C, not one per hypothesis), in message
+    order; None where anything is not as a well-formed message has it, and the hypotheses are
+    then checked one by one, for the error that names the field."""
+    try:
+        futs = [h["future"] for tr in tracks for h in tr["hyps"]]
+    except (TypeError, KeyError, IndexError):
+        return None
+    if not futs:
+        return iter(())
+    n = len(futs[0]) if isinstance(futs[0], list) else 0
+    if set(map(type, futs)) != {list} or not 1 <= n <= MAX_FUTURE or set(map(len, futs)) != {n}:
+        return None
+    rows = list(itertools.chain.from_iterable(futs))
+    if set(map(type, rows)) != {list} or set(map(len, rows)) != {2}:
+        return None
+    if not set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBER_TYPES:
+        return None
+    arr = np.asarray(rows, dtype=np.float64).reshape(len(futs), n, 2)
+    if not np.isfinite(arr).all():
+        return None
+    return iter(arr)
+
+
+def _build_track(tr: Any, where: str, futures: Iterator[FloatArray] | None = None) -> TrackMessage:
     if not isinstance(tr, dict):
         raise MessageError(where, "must be a map")
     xy = _list(_get(tr, "xy", f"{where}."), f"{where}.xy", 2, exact=2)
@@ -467,17 +495,21 @@ def _build_track(tr: Any, where: str) -> TrackMessage:
         speed=_num(_get(tr, "speed", f"{where}."), f"{where}.speed", 0.0),
         heading=_num(_get(tr, "heading", f"{where}."), f"{where}.heading"),
         cams=tuple(_str(c, f"{where}.cams[{k}]") for k, c in enumerate(cams)),
-        hyps=tuple(_build_hyp(h, f"{where}.hyps[{k}]") for k, h in enumerate(hyps)),
+        hyps=tuple(
+            _build_hyp(h, f"{where}.hyps[{k}]", None if futures is None else next(futures))
+            for k, h in enumerate(hyps)
+        ),
     )
 
 
 def _build_tracks(d: Mapping[str, Any]) -> TracksMessage:
     tracks = _list(_get(d, "tracks", ""), "tracks", MAX_TRACKS)
+    futures = _futures_at_once(tracks)
     msg = TracksMessage(
         seq=_int(_get(d, "seq", ""), "seq"),
         t=_num(_get(d, "t", ""), "t", 0.0),
         horizon_s=_num(_get(d, "horizon_s", ""), "horizon_s", 0.0, 3600.0),
-        tracks=tuple(_build_track(tr, f"tracks[{k}]") for k, tr in enumerate(tracks)),
+        tracks=tuple(_build_track(tr, f"tracks[{k}]", futures) for k, tr in enumerate(tracks)),
     )
     # Futures are evenly spaced over horizon_s: one point count for the whole message.
     n = None

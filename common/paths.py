@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path as FilePath
 from typing import Any
 
@@ -118,6 +119,10 @@ class Association:
         return len(self.det)
 
 
+def _unit(d: FloatArray) -> FloatArray:
+    return np.asarray(d / max(float(np.hypot(*d)), 1e-12), dtype=np.float64)
+
+
 class PathMap:
     """All paths of a site, with one cached K-D tree over every path's points (built once,
     reused every tick)."""
@@ -142,6 +147,23 @@ class PathMap:
         self._points_per_path = np.array([len(q) for q in pts], dtype=np.int64)
         self._offset = np.cumsum(self._points_per_path) - self._points_per_path
         self._arc_all = np.concatenate([q.arc for q in self.paths]) if pts else np.zeros(0)
+        # Every path's arc lengths on one increasing axis (each path starts a metre past the
+        # last one's end), so one interpolation finds positions on any paths at once.
+        lengths = np.array([q.length for q in self.paths])
+        self._lengths = lengths
+        self._start = np.cumsum(lengths + 1.0) - (lengths + 1.0)
+        self._arc_line = self._arc_all + np.repeat(self._start, self._points_per_path)
+        self._points_all = np.vstack(pts) if pts else np.zeros((0, 2))
+        self._ends = (
+            np.array([[q.points[0], _unit(q.points[1] - q.points[0])] for q in self.paths])
+            if pts
+            else np.zeros((0, 2, 2))
+        )
+        self._tails = (
+            np.array([[q.points[-1], _unit(q.points[-1] - q.points[-2])] for q in self.paths])
+            if pts
+            else np.zeros((0, 2, 2))
+        )
         self.bounds = (
             np.vstack(pts).min(axis=0) if pts else np.zeros(2),
             np.vstack(pts).max(axis=0) if pts else np.zeros(2),
@@ -154,6 +176,32 @@ class PathMap:
     def ids(self) -> list[str]:
         """Path ids, in map order."""
         return [p.id for p in self.paths]
+
+    def positions(self, path: ArrayLike, s: ArrayLike) -> FloatArray:
+        """Positions at arc lengths ``s`` ``(H, T)`` along the paths ``path`` ``(H,)`` (map
+        indices), ``(H, T, 2)``: :meth:`RoutePath.at` for many paths in one interpolation
+        (extrapolated straight past either end, as it does)."""
+        p = np.asarray(path, dtype=np.int64).reshape(-1)
+        arc = np.asarray(s, dtype=np.float64)
+        if not len(p):
+            return np.zeros((0, *arc.shape[1:2], 2))
+        arc = arc.reshape(len(p), -1)
+        lo, hi = self._start[p][:, None], self._lengths[p][:, None]
+        q = np.clip(arc, 0.0, hi) + lo
+        out = np.stack(
+            [np.interp(q, self._arc_line, self._points_all[:, k]) for k in (0, 1)], axis=-1
+        )
+        before, after = arc < 0.0, arc > hi
+        if before.any():
+            r = np.nonzero(before)[0]
+            head = self._ends[p[r]]
+            out[before] = head[:, 0] + arc[before][:, None] * head[:, 1]
+        if after.any():
+            r = np.nonzero(after)[0]
+            tail = self._tails[p[r]]
+            past = arc[after] - np.broadcast_to(hi, arc.shape)[after]
+            out[after] = tail[:, 0] + past[:, None] * tail[:, 1]
+        return out
 
     def associate(self, centroids: ArrayLike, d_path: float) -> Association:
         """Alg. 2 for a batch: every path whose nearest point is within ``d_path`` of a centroid.
@@ -176,7 +224,7 @@ class PathMap:
         if not counts.sum():
             return Association(e, e.copy(), e.copy(), np.zeros(0), np.zeros(0))
         det = np.repeat(np.arange(len(c)), counts)
-        point = np.fromiter((q for n in near for q in n), dtype=np.int64, count=int(counts.sum()))
+        point = np.fromiter(chain.from_iterable(near), dtype=np.int64, count=int(counts.sum()))
         dist = np.hypot(*(self._tree.data[point] - c[det]).T)
         path = self._point_path[point]
         # Each path's nearest point to each centroid (ties: the lower point index).

@@ -373,6 +373,7 @@ class Predictor:
         )
         self._times = self.config.future_times()
         self._vcurve: dict[int, FloatArray] = {}
+        self._curves: tuple[FloatArray, IntArray, IntArray] | None = None
         counts = path_map.rules.turn_counts if path_map.rules is not None else {}
         self.built = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
         self.seen = np.zeros(len(path_map))  # tracks seen finishing on each path
@@ -542,18 +543,29 @@ class Predictor:
         """Per hypothesis, the deceleration (m/s^2, at least 0) its path's curves ahead within
         the horizon ask of the vehicle at its speed to take them at their curve speed."""
         cfg = self.config
-        out = np.zeros(len(paths))
+        if not len(paths):
+            return np.zeros(0)
+        table, first, size = self._curve_table()
         ahead = np.arange(1.0, 1.0 + max(float(speed.max(initial=0.0)) * cfg.horizon_s, 10.0))
-        for p in np.unique(paths):
-            sel = np.flatnonzero(paths == p)
-            vc = self._curve_speeds(int(p))
-            j = np.clip(np.floor(s_now[sel])[:, None] + ahead[None, :], 0, len(vc) - 1)
-            dist = np.maximum(j - s_now[sel][:, None], 1.0)
-            v = speed[sel][:, None]
-            within = dist <= np.maximum(v * cfg.horizon_s, 10.0)
-            need = np.where(within, (v**2 - vc[j.astype(np.int64)] ** 2) / (2.0 * dist), 0.0)
-            out[sel] = np.maximum(need.max(axis=1), 0.0)
-        return out
+        last = (size[paths] - 1)[:, None]
+        j = np.clip(np.floor(s_now)[:, None] + ahead[None, :], 0, last)
+        dist = np.maximum(j - s_now[:, None], 1.0)
+        v = speed[:, None]
+        within = dist <= np.maximum(v * cfg.horizon_s, 10.0)
+        vc = table[first[paths][:, None] + j.astype(np.int64)]
+        need = np.where(within, (v**2 - vc**2) / (2.0 * dist), 0.0)
+        return np.asarray(np.maximum(need.max(axis=1), 0.0), dtype=np.float64)
+
+    def _curve_table(self) -> tuple[FloatArray, IntArray, IntArray]:
+        """Every path's curve speeds on one axis: the speeds, each path's first entry and
+        count (built once)."""
+        if self._curves is None:
+            speeds = [self._curve_speeds(p) for p in range(len(self.path_map))]
+            size = np.array([len(v) for v in speeds], dtype=np.int64)
+            first = np.cumsum(size) - size
+            table = np.concatenate(speeds) if speeds else np.zeros(0)
+            self._curves = (table, first, size)
+        return self._curves
 
     def predict(
         self, t: float, track_ids: ArrayLike, xy: ArrayLike, velocity: ArrayLike | None = None
@@ -668,10 +680,7 @@ class Predictor:
         total = np.bincount(rows, weights=weight, minlength=len(ids))
         weight = weight / total[rows]
 
-        future = np.empty((len(rows), len(self._times), 2))
-        for p in np.unique(paths):
-            sel = paths == p
-            future[sel] = self.path_map.paths[p].at(s_fut[sel])
+        future = self.path_map.positions(paths, s_fut)
         index = hist.index[rows, hist.head, paths]
         return Predictions(
             owner=ids[rows],

@@ -141,6 +141,39 @@ def test_malformed_track_names_the_nested_field() -> None:
     assert err.value.field == "tracks[0].hyps[0].future[1][0]"
 
 
+def test_a_crowded_tracks_message_decodes_to_its_points_and_names_a_bad_one() -> None:
+    """Many tracks of several hypotheses (the futures are checked in one pass): every point
+    comes back in its own hypothesis, and a bad point deep in the message is still named."""
+    rng = np.random.default_rng(0)
+    tracks = tuple(
+        TrackMessage(
+            id=k,
+            xy=(float(k), 0.0),
+            speed=5.0,
+            heading=0.0,
+            hyps=tuple(
+                HypothesisMessage(f"p{j}", j, rng.normal(size=(30, 2)), w=1 / 3) for j in range(3)
+            ),
+        )
+        for k in range(12)
+    )
+    msg = TracksMessage(seq=1, t=10.0, horizon_s=3.0, tracks=tracks)
+    back = decode_tracks(encode(msg))
+    for tr, want in zip(back.tracks, msg.tracks, strict=True):
+        assert [h.path for h in tr.hyps] == [h.path for h in want.hyps]
+        for h, w in zip(tr.hyps, want.hyps, strict=True):
+            np.testing.assert_array_equal(h.future, w.future)
+    d = msg.to_wire()
+    d["tracks"][7]["hyps"][2]["future"][29][1] = True
+    with pytest.raises(MessageError) as err:
+        decode_tracks(msgpack.packb(d))
+    assert err.value.field == "tracks[7].hyps[2].future[29][1]"
+    d["tracks"][7]["hyps"][2]["future"][29] = [1.0, 2.0, 3.0]
+    with pytest.raises(MessageError) as err:
+        decode_tracks(msgpack.packb(d))
+    assert err.value.field == "tracks[7].hyps[2].future[29]"
+
+
 def test_hypotheses_of_one_tracks_message_share_their_point_count() -> None:
     """Futures are evenly spaced over horizon_s: a hypothesis with another number of points
     (or none) cannot be placed in time, so the message is rejected naming it."""

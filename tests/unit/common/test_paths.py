@@ -139,3 +139,20 @@ def test_arc_of_extends_past_the_ends() -> None:
     p = RoutePath("x", np.array([[0.0, 0.0], [10.0, 0.0]]))
     assert p.arc_of(np.array([-3.0, 0.5])) == pytest.approx(-3.0)
     assert p.arc_of(np.array([12.0, 0.0])) == pytest.approx(12.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.integers(0, len(ROUTES) - 1), min_size=0, max_size=12), st.integers(0, 2**31 - 1)
+)
+def test_positions_on_many_paths_at_once_are_each_paths_own(rows: list[int], seed: int) -> None:
+    """One interpolation over every path gives what each path's ``at`` gives, before its start,
+    along it and past its end."""
+    pm = PathMap(list(ROUTES.values()))
+    rng = np.random.default_rng(seed)
+    lengths = np.array([pm.paths[r].length for r in rows]).reshape(-1, 1)
+    s = rng.uniform(-0.2, 1.2, (len(rows), 9)) * lengths
+    got = pm.positions(rows, s)
+    assert got.shape == (len(rows), 9, 2)
+    for k, r in enumerate(rows):
+        np.testing.assert_allclose(got[k], pm.paths[r].at(s[k]), atol=1e-9)
