@@ -1,7 +1,7 @@
 """``vtwin bench detector``: frames per second of our detector and of a YOLO11n-shaped network
-at the same input size, and of our INT8 version, all on onnxruntime with one intra-op thread,
-measured in one run on the same rendered 1280x720 frames (letterbox + inference + decode +
-NMS); and mAP@0.5 of ours and of the INT8 one on held-out renders."""
+at the same input size, and of our INT8 version and the lite detector (float and INT8), all on
+onnxruntime with one intra-op thread, measured in one run on the same rendered 1280x720 frames
+(letterbox + inference + decode + NMS); and mAP@0.5 of each on held-out renders."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import numpy as np
 
 from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.common.detection import Detector, DetectorConfig
+from vtwin.models import model_path
 
 __all__ = ["add_parser", "measure", "run"]
 
@@ -38,16 +39,21 @@ FRAMES = 100
 
 
 def measure(
-    model: Path, frames: int = FRAMES, quick: bool = False, int8: Path | None = None
+    model: Path,
+    frames: int = FRAMES,
+    quick: bool = False,
+    int8: Path | None = None,
+    beside: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
-    """``model`` against a YOLO11n-shaped network, and (``int8``) against its INT8 version,
-    all timed in this run."""
+    """``model`` against a YOLO11n-shaped network, and against the models ``beside`` it (by
+    key: ``int8`` for its INT8 version, ``lite`` ...), all timed in this run."""
     import dataclasses
 
     from vtwin.benchmarks.yolo11n import build_yolo11n
     from vtwin.training.dataset import HELD_OUT, build_dataset
     from vtwin.training.heldout import score_detector
 
+    others = {**({"int8": int8} if int8 is not None else {}), **(beside or {})}
     cfg = DetectorConfig(threads=1)
     ours = Detector(model, cfg)
     spec = HELD_OUT
@@ -70,23 +76,21 @@ def measure(
         ref = Detector(build_yolo11n(Path(tmp) / "yolo11n.onnx", ours.height, ours.width), cfg)
         fps, ms = _fps(ours, imgs, frames)
         ref_fps, ref_ms = _fps(ref, imgs, frames)
-        if int8 is not None:
-            q_fps, q_ms = _fps(Detector(int8, cfg), imgs, frames)
+        timed = {k: _fps(Detector(p, cfg), imgs, frames) for k, p in others.items()}
     scores = score_detector(model, held)
     extra: dict[str, Any] = {}
-    if int8 is not None:
-        q_scores = score_detector(int8, held)
-        extra = {
-            "int8": {
-                "model": int8.name,
-                "fps_1thread": round(q_fps, 1),
-                "inference_ms": round(q_ms, 2),
-                "speedup_vs_float": round(q_fps / fps, 2),
-                "map50": q_scores["map50"],
-                "map50_95": q_scores["map50_95"],
-                "recall": q_scores["recall"],
-                "map50_loss": round(scores["map50"] - q_scores["map50"], 4),
-            }
+    for key, path in others.items():
+        o_fps, o_ms = timed[key]
+        o_scores = score_detector(path, held)
+        extra[key] = {
+            "model": path.name,
+            "fps_1thread": round(o_fps, 1),
+            "inference_ms": round(o_ms, 2),
+            "speedup_vs_float": round(o_fps / fps, 2),
+            "map50": o_scores["map50"],
+            "map50_95": o_scores["map50_95"],
+            "recall": o_scores["recall"],
+            "map50_loss": round(scores["map50"] - o_scores["map50"], 4),
         }
     return {
         "fps_1thread": round(fps, 1),
@@ -110,7 +114,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="our detector vs a YOLO11n-shaped network on one onnxruntime thread; held-out mAP",
     )
     add_json_argument(p)
-    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: ours)")
+    p.add_argument(
+        "--model",
+        type=model_path,
+        default=None,
+        help="ONNX model, a file or a shipped model's name (default: vtwin)",
+    )
     p.add_argument(
         "--int8",
         type=Path,
@@ -125,9 +134,16 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtwin.models import default_model, int8_model
+    from vtwin.models import default_model, int8_model, resolve_model
 
     model = args.model or default_model()
     int8 = args.int8 or (int8_model() if args.model is None and int8_model().is_file() else None)
-    print_result(measure(model, frames=args.frames, quick=args.quick, int8=int8), args.json)
+    beside: dict[str, Path] = {}
+    if args.model is None:  # ours: the lite detector beside it, float and INT8
+        for key, name in (("lite", "vtwin-lite"), ("lite_int8", "vtwin-lite-int8")):
+            path = resolve_model(name)
+            if path is not None and path.is_file():
+                beside[key] = path
+    result = measure(model, frames=args.frames, quick=args.quick, int8=int8, beside=beside)
+    print_result(result, args.json)
     return 0

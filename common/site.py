@@ -155,7 +155,7 @@ class CameraConfig:
     model: str = _f(
         "",
         "ONNX detect model for this camera, relative to the site file, or vtwin / vtwin-int8 "
-        "(default: --model)",
+        "/ vtwin-lite / vtwin-lite-int8 (default: --model)",
     )
 
     def model_file(self, base_dir: Path) -> Path | None:

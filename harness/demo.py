@@ -35,6 +35,7 @@ from vtwin.common.progress import bar_disabled
 from vtwin.common.site import SiteConfig
 from vtwin.harness.annotate import mosaic, render_scenario
 from vtwin.harness.scoring import ScenarioRun
+from vtwin.models import model_path
 from vtwin.services.bus import DEFAULT_ROUTER, Keys, ZenohOptions
 from vtwin.services.history import query_history
 from vtwin.services.signals import send, timeline
@@ -364,7 +365,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--listen", default=DEFAULT_ROUTER, help="the router's endpoint (clients connect here)"
     )
-    p.add_argument("--model", type=Path, default=None, help="ONNX detector (default: ours)")
+    p.add_argument(
+        "--model",
+        type=model_path,
+        default=None,
+        help="ONNX detector, a file or a shipped model's name (default: vtwin)",
+    )
     p.set_defaults(run=run)
 
 

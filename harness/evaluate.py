@@ -35,6 +35,7 @@ from vtwin.harness.scoring import (
     false_alarm_causes,
     seen_in_time,
 )
+from vtwin.models import model_path
 from vtwin.twin.pathbuild import suite_paths
 from vtwin.twin.truth import SOURCES, ScenarioTruth
 
@@ -243,7 +244,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="noised ground-truth boxes, or the detector on the suite's videos",
     )
     p.add_argument(
-        "--model", type=Path, default=src.model, help="--from video: ONNX detector (default: ours)"
+        "--model",
+        type=model_path,
+        default=src.model,
+        help="--from video: ONNX detector, a file or a shipped model's name (vtwin, vtwin-int8, "
+        "vtwin-lite, vtwin-lite-int8; default: vtwin)",
     )
     p.add_argument(
         "--paths",

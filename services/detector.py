@@ -625,8 +625,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         type=Path,
         default=os.environ.get("VTWIN_MODEL") or None,
         help="ONNX detect model: a file (ours or a YOLO11/YOLOv8 export), or 'vtwin' / "
-        "'vtwin-int8' for the shipped float / INT8 one ($VTWIN_MODEL; default: the camera's "
-        "model in the site file, else vtwin)",
+        "'vtwin-int8' for the shipped float / INT8 one, 'vtwin-lite' / 'vtwin-lite-int8' for "
+        "its cheaper lite version ($VTWIN_MODEL; default: the camera's model in the site file, "
+        "else vtwin)",
     )
     p.add_argument(
         "--as-fast-as-possible",

@@ -57,7 +57,15 @@ class _Residual(nn.Module):
 class TinyDetector(nn.Module):
     """Backbone, top-down pyramid and decoupled heads at strides 8, 16, 32."""
 
-    def __init__(self, num_classes: int = 3, width: tuple[int, ...] = (16, 32, 48, 80, 128)):
+    def __init__(
+        self,
+        num_classes: int = 3,
+        width: tuple[int, ...] = (16, 32, 48, 80, 128),
+        neck: int = 64,
+        lateral_k: int = 3,
+    ):
+        """``neck``: channels of the pyramid and heads; ``lateral_k``: kernel of the pyramid's
+        lateral convolutions at strides 16 and 8 (the lite detector: 48 and 1)."""
         super().__init__()
         c1, c2, c3, c4, c5 = width
         self.num_classes = num_classes
@@ -65,10 +73,10 @@ class TinyDetector(nn.Module):
         self.s8 = nn.Sequential(_conv(c2, c3, 3, 2), _Residual(c3))
         self.s16 = nn.Sequential(_conv(c3, c4, 3, 2), _Residual(c4))
         self.s32 = nn.Sequential(_conv(c4, c5, 3, 2), _Residual(c5))
-        n = 64
+        n = neck
         self.lat5 = _conv(c5, n, 1)
-        self.lat4 = _conv(c4 + n, n)
-        self.lat3 = _conv(c3 + n, n)
+        self.lat4 = _conv(c4 + n, n, lateral_k)
+        self.lat3 = _conv(c3 + n, n, lateral_k)
         self.heads = nn.ModuleList(
             nn.Sequential(_conv(n, n), nn.Conv2d(n, 4 + num_classes, 1)) for _ in STRIDES
         )
@@ -189,6 +197,11 @@ class TrainConfig:
     threads: int = 2
     min_visible: float = 0.3
     box_weight: float = 2.0
+    neck: int = 64  # pyramid and head channels (TinyDetector)
+    lateral_k: int = 3  # pyramid lateral kernel at strides 16 and 8
+
+
+LITE = {"neck": 48, "lateral_k": 1}  # the lite detector's shape (``vtwin train detector --lite``)
 
 
 def _augment(
@@ -314,7 +327,7 @@ def train(
     torch.set_num_threads(config.threads)
     torch.use_deterministic_algorithms(True)
     rng = np.random.default_rng(config.seed)
-    model = TinyDetector(num_classes=3)
+    model = TinyDetector(num_classes=3, neck=config.neck, lateral_k=config.lateral_k)
     h, w = data.images.shape[1:3]
     pts, strides = grid_points(level_shapes(h, w))
     pts_np, strides_np = pts.T.numpy(), strides.numpy()

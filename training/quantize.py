@@ -177,9 +177,16 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="the committed detector as INT8 (onnxruntime static quantization, calibrated on "
         "training renders), both formats timed and scored, the faster accurate one written",
     )
-    p.add_argument("--model", type=Path, default=None, help="float ONNX model (default: ours)")
     p.add_argument(
-        "--out", type=Path, default=None, help="INT8 model to write (default: the committed one)"
+        "--model",
+        default=None,
+        help="float ONNX model: a file, or vtwin / vtwin-lite for a shipped one (default: vtwin)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="INT8 model to write (default for a shipped model: its committed INT8 version)",
     )
     p.add_argument("--images", type=int, default=CALIBRATION_IMAGES, help="calibration frames")
     p.add_argument("--frames", type=int, default=100, help="frames timed per model and round")
@@ -202,12 +209,17 @@ QUICK_HELD_OUT = dataclasses.replace(HELD_OUT, sites=(("rand", 7),), scenes_per_
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtwin.models import default_model, int8_model
+    from vtwin.models import INT8, LITE, LITE_INT8, default_model, resolve_model
 
     cache = args.cache or Path.home() / ".cache" / "vtwin" / "detector"
+    model = resolve_model(args.model) or Path(args.model) if args.model else default_model()
+    # The shipped models' INT8 versions sit beside them; any other model needs --out.
+    beside = {default_model().name: INT8, LITE: LITE_INT8}.get(model.name)
+    if args.out is None and beside is None:
+        raise SystemExit(f"vtwin train quantize: give --out for the INT8 version of {model}")
     card = run_quantize(
-        args.model or default_model(),
-        args.out or int8_model(),
+        model,
+        args.out or model.with_name(beside or ""),
         cache,
         calibration=QUICK_CALIBRATION if args.quick else CALIBRATION,
         held_out=QUICK_HELD_OUT if args.quick else HELD_OUT,

@@ -27,6 +27,7 @@ def train_detector(
     cache: Path | None = None,
     workers: int = WORKERS,
     progress: bool = True,
+    lite: bool = False,
 ) -> dict[str, Any]:
     """Reproduce the committed model at ``out`` (``.onnx``) with its card (``.md``, ``.json``)."""
     try:
@@ -35,14 +36,14 @@ def train_detector(
         raise RuntimeError(
             "training needs torch: pip install -e '.[train]' (the pinned CPU build)"
         ) from None
-    from vtwin.training.detector import TrainConfig, count_parameters, export_onnx, train
+    from vtwin.training.detector import LITE, TrainConfig, count_parameters, export_onnx, train
     from vtwin.training.heldout import score_detector
 
     cache = cache or Path.home() / ".cache" / "vtwin" / "detector"
     t0 = time.perf_counter()
     data = build_dataset(TRAINING, cache, workers, progress)
     t_data = time.perf_counter() - t0
-    config = TrainConfig(steps=steps, seed=seed)
+    config = TrainConfig(steps=steps, seed=seed, **(LITE if lite else {}))
     log: list[dict[str, float]] = []
     t1 = time.perf_counter()
     model = train(data, config, progress, log)
@@ -91,7 +92,11 @@ def model_card(card: dict[str, Any]) -> str:
     tr, ho = card["train"], card["held_out"]
     sites = ", ".join(f"{k} (seed {s})" for k, s in tr["spec"]["sites"])
     held_sites = ", ".join(f"{k} (seed {s})" for k, s in ho["spec"]["sites"])
-    return f"""# {card["model"]}: vtwin's vehicle detector
+    neck, lateral = tr.get("neck", 64), tr.get("lateral_k", 3)
+    lite = (neck, lateral) != (64, 3)
+    what = "vtwin's lite vehicle detector" if lite else "vtwin's vehicle detector"
+    command = "vtwin train detector" + (" --lite" if lite else "")
+    return f"""# {card["model"]}: {what}
 
 A small anchor-free single-stage detector (`training/detector.py`) trained from scratch on
 renders of the vtwin digital twin. Output layout as an Ultralytics YOLO11 detect export:
@@ -100,6 +105,8 @@ renders of the vtwin digital twin. Output layout as an Ultralytics YOLO11 detect
 | | |
 |---|---|
 | input | {card["input_hw"][0]} x {card["input_hw"][1]} (H x W), letterboxed, RGB in [0, 1] |
+| network | plain conv backbone (strides 2-32), {neck}-channel pyramid with {lateral}x{lateral} \
+laterals, heads at strides 8, 16, 32 |
 | classes | {", ".join(card["classes"])} |
 | parameters | {card["parameters"]:,} |
 | file size | {card["size_bytes"] / 1e6:.2f} MB |
@@ -132,7 +139,7 @@ Counted vehicles: at least half visible and at least 14 source pixels on the sho
 | mAP@0.5:0.95 mean over car/van/bus | {ho["class_map50_95"]:.3f} |
 | median time per frame (1 thread, letterbox + inference + decode) | {ho["ms_per_image"]} ms |
 
-Reproduce: `pip install -e '.[train,twin]' && vtwin train detector --out models/{card["model"]}`.
+Reproduce: `pip install -e '.[train,twin]' && {command} --out models/{card["model"]}`.
 Limits: trained only on our renders (boxes-and-cabins vehicles, no pedestrians, no weather). It
 is for the twin: on real footage it fires on facades, trees and road markings (42 boxes a frame
 on a real junction video, mAP@0.5 0.00 on five labelled real street frames; `vtwin bench
@@ -150,10 +157,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="render twin data, train the vehicle detector, export ONNX and its model card",
     )
     p.add_argument(
-        "--out", type=Path, default=None, help="ONNX file to write (default: the committed one)"
+        "--out",
+        type=Path,
+        default=None,
+        help="ONNX file to write (default: the committed one; with --lite, the lite one)",
     )
     p.add_argument("--steps", type=int, default=STEPS, help="training steps of 16 images")
     p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--lite",
+        action="store_true",
+        help="the lite detector: a 48-channel pyramid with 1x1 laterals (a third fewer "
+        "multiply-adds; models/vtwin-detector-lite.onnx)",
+    )
     p.add_argument("--workers", type=int, default=WORKERS, help="render processes")
     p.add_argument(
         "--cache", type=Path, default=None, help="rendered data cache (~/.cache/vtwin/detector)"
@@ -162,11 +178,16 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtwin.models import default_model
+    from vtwin.models import LITE, default_model
 
-    out = args.out or default_model()
+    out = args.out or (default_model().with_name(LITE) if args.lite else default_model())
     card = train_detector(
-        out, steps=args.steps, seed=args.seed, cache=args.cache, workers=args.workers
+        out,
+        steps=args.steps,
+        seed=args.seed,
+        cache=args.cache,
+        workers=args.workers,
+        lite=args.lite,
     )
     print(f"wrote {out} and its model card {out.with_suffix('.md')}")
     print(dumps(card["held_out"] | {"spec": None}))

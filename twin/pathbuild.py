@@ -29,6 +29,7 @@ from vtwin.common.geometry import PinholeCamera, box_ground_points, boxes_trunca
 from vtwin.common.paths import PathMap, build_path
 from vtwin.common.progress import bar_disabled
 from vtwin.common.site import SiteConfig
+from vtwin.models import model_path
 from vtwin.twin.rules import derive_rules
 from vtwin.twin.suite import load_world
 from vtwin.twin.traffic import TYPE_BY_ID, VehicleSpec, run_sumo
@@ -297,7 +298,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--traversals", type=int, default=d.traversals, help="drives per route")
     p.add_argument(
-        "--model", type=Path, default=d.model, help="--from video: ONNX detector (default: ours)"
+        "--model",
+        type=model_path,
+        default=d.model,
+        help="--from video: ONNX detector, a file or a shipped model's name (default: vtwin)",
     )
     p.add_argument(
         "--every", type=int, default=d.every, help="--from video: detect every n-th frame"

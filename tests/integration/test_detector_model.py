@@ -12,7 +12,7 @@ import pytest
 from tests.helpers import vtwin
 from vtwin.common.detection import Detector
 from vtwin.common.evaluation import box_iou
-from vtwin.models import int8_model, resolve_model
+from vtwin.models import INT8, LITE, LITE_INT8, int8_model, model_path, resolve_model
 from vtwin.services.detector import default_model
 
 pytestmark = pytest.mark.integration
@@ -20,9 +20,10 @@ pytestmark = pytest.mark.integration
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 
-@pytest.mark.parametrize("name", ["vtwin", "vtwin-int8"])
+@pytest.mark.parametrize("name", ["vtwin", "vtwin-int8", "vtwin-lite", "vtwin-lite-int8"])
 def test_the_committed_model_finds_every_vehicle_of_a_held_out_render(name: str) -> None:
-    """The float model and its INT8 version (chosen by name, as --model and a site take it)."""
+    """The float model, its INT8 version and the lite detector, float and INT8 (chosen by name,
+    as --model and a site take it)."""
     model = resolve_model(name)
     assert model is not None and model.is_file()
     det = Detector(model)
@@ -85,9 +86,12 @@ def test_bench_detector_prints_the_documented_json() -> None:
         assert key in out
     assert out["fps_1thread"] > 0 and out["yolo11n_fps_1thread"] > 0
     assert out["input"] == [256, 416] and 0 <= out["map50"] <= 1
-    # The INT8 model beside it, in the same run.
-    assert out["int8"]["model"] == int8_model().name and out["int8"]["fps_1thread"] > 0
-    assert out["int8"]["map50_loss"] == round(out["map50"] - out["int8"]["map50"], 4)
+    # The INT8 model and the lite detector (float and INT8) beside it, in the same run.
+    for key, name in (("int8", INT8), ("lite", LITE), ("lite_int8", LITE_INT8)):
+        assert out[key]["model"] == name and out[key]["fps_1thread"] > 0
+        assert out[key]["map50_loss"] == round(out["map50"] - out[key]["map50"], 4)
+        speedup = out[key]["fps_1thread"] / out["fps_1thread"]
+        assert out[key]["speedup_vs_float"] == pytest.approx(speedup, abs=0.01)
 
 
 def test_the_int8_model_card_holds_the_measured_figures() -> None:
@@ -102,6 +106,25 @@ def test_the_int8_model_card_holds_the_measured_figures() -> None:
     assert meta["quantization"].startswith("int8 static")
 
 
+def test_the_lite_model_cards_hold_the_measured_figures() -> None:
+    """The lite detector (`vtwin train detector --lite`): a quarter fewer parameters, its
+    held-out mAP@0.5 within 0.01 of the full detector's, and its INT8 version (`vtwin train
+    quantize --model vtwin-lite`) within 0.01 of it and faster than it on one thread."""
+    lite, lite_int8 = resolve_model("vtwin-lite"), resolve_model("vtwin-lite-int8")
+    assert lite is not None and lite_int8 is not None
+    full = json.loads(default_model().with_suffix(".json").read_text())
+    card = json.loads(lite.with_suffix(".json").read_text())
+    assert (card["train"]["neck"], card["train"]["lateral_k"]) == (48, 1)
+    assert card["parameters"] < 0.8 * full["parameters"]
+    assert full["held_out"]["map50"] - card["held_out"]["map50"] <= 0.01
+    q = json.loads(lite_int8.with_suffix(".json").read_text())
+    assert q["from"] == lite.name and q["format"] in ("qdq", "qoperator")
+    assert q["map50"]["float"] == card["held_out"]["map50"]
+    assert q["map50"]["float"] - q["map50"][q["format"]] <= 0.01
+    assert q["speedup_vs_float"][q["format"]] > 1.0
+    assert "lite" in lite.with_suffix(".md").read_text().splitlines()[0]
+
+
 @pytest.mark.slow
 def test_train_quantize_writes_an_int8_model_that_keeps_its_accuracy(tmp_path: Path) -> None:
     out = tmp_path / "int8.onnx"
@@ -113,3 +136,16 @@ def test_train_quantize_writes_an_int8_model_that_keeps_its_accuracy(tmp_path: P
     assert card["map50"]["float"] - card["map50"][card["format"]] <= 0.01
     det = Detector(out)
     assert det.class_names == ("car", "van", "bus")  # metadata kept
+
+
+def test_models_are_named_as_the_command_lines_take_them(tmp_path: Path) -> None:
+    """A shipped model's name or a file, wherever a command takes --model; quantizing a model
+    that is not shipped needs --out (nothing is written beside the user's file unasked)."""
+    for name in ("vtwin", "vtwin-int8", "vtwin-lite", "vtwin-lite-int8"):
+        assert model_path(name) == resolve_model(name)
+    assert model_path(tmp_path / "mine.onnx") == tmp_path / "mine.onnx"
+    mine = tmp_path / "mine.onnx"
+    mine.write_bytes(default_model().read_bytes())
+    res = vtwin("train", "quantize", "--model", str(mine), timeout=120)
+    assert res.returncode != 0 and "give --out" in res.stderr, res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.onnx"]
