@@ -42,7 +42,6 @@ def measure(
     model: Path,
     frames: int = FRAMES,
     quick: bool = False,
-    int8: Path | None = None,
     beside: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
     """``model`` against a YOLO11n-shaped network, and against the models ``beside`` it (by
@@ -53,7 +52,7 @@ def measure(
     from vtwin.training.dataset import HELD_OUT, build_dataset
     from vtwin.training.heldout import score_detector
 
-    others = {**({"int8": int8} if int8 is not None else {}), **(beside or {})}
+    others = beside or {}
     cfg = DetectorConfig(threads=1)
     ours = Detector(model, cfg)
     spec = HELD_OUT
@@ -138,12 +137,12 @@ def run(args: argparse.Namespace) -> int:
 
     model = args.model or default_model()
     int8 = args.int8 or (int8_model() if args.model is None and int8_model().is_file() else None)
-    beside: dict[str, Path] = {}
+    beside: dict[str, Path] = {} if int8 is None else {"int8": int8}
     if args.model is None:  # ours: the lite detector beside it, float and INT8
         for key, name in (("lite", "vtwin-lite"), ("lite_int8", "vtwin-lite-int8")):
             path = resolve_model(name)
             if path is not None and path.is_file():
                 beside[key] = path
-    result = measure(model, frames=args.frames, quick=args.quick, int8=int8, beside=beside)
+    result = measure(model, frames=args.frames, quick=args.quick, beside=beside)
     print_result(result, args.json)
     return 0

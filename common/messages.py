@@ -366,13 +366,10 @@ def _list(v: Any, name: str, max_len: int, exact: int | None = None) -> list[Any
 _NUMBER_TYPES = frozenset({int, float})
 
 
-def _matrix(v: Any, name: str, cols: int, max_rows: int) -> FloatArray:
-    rows = _list(v, name, max_rows)
-    if not rows:
-        return np.zeros((0, cols))
-    # Fast path (a tracks message holds thousands of numbers): rows that are all lists of
-    # ``cols`` plain ints and floats (never bools) are checked in C; anything else is looked at
-    # element by element below, for the error that names it.
+def _rows_at_once(rows: list[Any], cols: int) -> FloatArray | None:
+    """Fast path (a tracks message holds thousands of numbers): rows that are all lists of
+    ``cols`` plain ints and floats (never bools), all finite, checked in C; None for anything
+    else, which is then looked at element by element, for the error that names it."""
     if (
         set(map(type, rows)) == {list}
         and set(map(len, rows)) == {cols}
@@ -381,6 +378,16 @@ def _matrix(v: Any, name: str, cols: int, max_rows: int) -> FloatArray:
         arr = np.asarray(rows, dtype=np.float64)
         if np.isfinite(arr).all():
             return arr
+    return None
+
+
+def _matrix(v: Any, name: str, cols: int, max_rows: int) -> FloatArray:
+    rows = _list(v, name, max_rows)
+    if not rows:
+        return np.zeros((0, cols))
+    arr = _rows_at_once(rows, cols)
+    if arr is not None:
+        return arr
     for k, row in enumerate(rows):
         r = _list(row, f"{name}[{k}]", cols, exact=cols)
         for j, x in enumerate(r):
@@ -472,15 +479,8 @@ def _futures_at_once(tracks: list[Any]) -> Iterator[FloatArray] | None:
     n = len(futs[0]) if isinstance(futs[0], list) else 0
     if set(map(type, futs)) != {list} or not 1 <= n <= MAX_FUTURE or set(map(len, futs)) != {n}:
         return None
-    rows = list(itertools.chain.from_iterable(futs))
-    if set(map(type, rows)) != {list} or set(map(len, rows)) != {2}:
-        return None
-    if not set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBER_TYPES:
-        return None
-    arr = np.asarray(rows, dtype=np.float64).reshape(len(futs), n, 2)
-    if not np.isfinite(arr).all():
-        return None
-    return iter(arr)
+    arr = _rows_at_once(list(itertools.chain.from_iterable(futs)), 2)
+    return None if arr is None else iter(arr.reshape(len(futs), n, 2))
 
 
 def _build_track(tr: Any, where: str, futures: Iterator[FloatArray] | None = None) -> TrackMessage:

@@ -119,10 +119,6 @@ class Association:
         return len(self.det)
 
 
-def _unit(d: FloatArray) -> FloatArray:
-    return np.asarray(d / max(float(np.hypot(*d)), 1e-12), dtype=np.float64)
-
-
 class PathMap:
     """All paths of a site, with one cached K-D tree over every path's points (built once,
     reused every tick)."""
@@ -154,16 +150,14 @@ class PathMap:
         self._start = np.cumsum(lengths + 1.0) - (lengths + 1.0)
         self._arc_line = self._arc_all + np.repeat(self._start, self._points_per_path)
         self._points_all = np.vstack(pts) if pts else np.zeros((0, 2))
-        self._ends = (
-            np.array([[q.points[0], _unit(q.points[1] - q.points[0])] for q in self.paths])
-            if pts
-            else np.zeros((0, 2, 2))
-        )
-        self._tails = (
-            np.array([[q.points[-1], _unit(q.points[-1] - q.points[-2])] for q in self.paths])
-            if pts
-            else np.zeros((0, 2, 2))
-        )
+        # Per path, its first and last point and the driving direction there: (P, end, 2, 2).
+        self._end_rays = np.array(
+            [
+                [[q.points[0], d0], [q.points[-1], d1]]
+                for q in self.paths
+                for d0, d1 in [q.tangent([0.0, q.length])]
+            ]
+        ).reshape(-1, 2, 2, 2)
         self.bounds = (
             np.vstack(pts).min(axis=0) if pts else np.zeros(2),
             np.vstack(pts).max(axis=0) if pts else np.zeros(2),
@@ -191,16 +185,11 @@ class PathMap:
         out = np.stack(
             [np.interp(q, self._arc_line, self._points_all[:, k]) for k in (0, 1)], axis=-1
         )
-        before, after = arc < 0.0, arc > hi
-        if before.any():
-            r = np.nonzero(before)[0]
-            head = self._ends[p[r]]
-            out[before] = head[:, 0] + arc[before][:, None] * head[:, 1]
-        if after.any():
-            r = np.nonzero(after)[0]
-            tail = self._tails[p[r]]
-            past = arc[after] - np.broadcast_to(hi, arc.shape)[after]
-            out[after] = tail[:, 0] + past[:, None] * tail[:, 1]
+        rows = np.broadcast_to(p[:, None], arc.shape)
+        for end, off, beyond in ((0, arc, arc < 0.0), (1, arc - hi, arc > hi)):
+            if beyond.any():
+                ray = self._end_rays[rows[beyond], end]
+                out[beyond] = ray[:, 0] + off[beyond][:, None] * ray[:, 1]
         return out
 
     def associate(self, centroids: ArrayLike, d_path: float) -> Association:

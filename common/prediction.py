@@ -372,7 +372,6 @@ class Predictor:
             len(path_map), max(self.config.span, self.config.accel_ticks)
         )
         self._times = self.config.future_times()
-        self._vcurve: dict[int, FloatArray] = {}
         self._curves: tuple[FloatArray, IntArray, IntArray] | None = None
         counts = path_map.rules.turn_counts if path_map.rules is not None else {}
         self.built = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
@@ -520,10 +519,8 @@ class Predictor:
         return np.asarray(np.clip(accel, -cfg.max_decel, cfg.max_accel))  # NaN stays NaN
 
     def _curve_speeds(self, p: int) -> FloatArray:
-        """Curve speed (m/s) of path ``p`` every metre of arc length (cached)."""
-        cached = self._vcurve.get(p)
-        if cached is not None:
-            return cached
+        """Curve speed (m/s) of path ``p`` every metre of arc length (:meth:`_curve_table`
+        keeps them)."""
         path = self.path_map.paths[p]
         s1 = np.arange(0.0, path.length + 1.0, 1.0)
         tan = path.tangent(s1)
@@ -536,7 +533,6 @@ class Predictor:
         # A path's first and last metres curl where few traversals were seen: no curve there.
         edge = (s1 < CURVE_EDGE_M) | (s1 > path.length - CURVE_EDGE_M)
         v[edge] = np.inf
-        self._vcurve[p] = v
         return v
 
     def _curve_need(self, paths: IntArray, s_now: FloatArray, speed: FloatArray) -> FloatArray:

@@ -209,17 +209,21 @@ QUICK_HELD_OUT = dataclasses.replace(HELD_OUT, sites=(("rand", 7),), scenes_per_
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtwin.models import INT8, LITE, LITE_INT8, default_model, resolve_model
+    from vtwin.models import DETECTOR, INT8, LITE, LITE_INT8, default_model, resolve_model
 
     cache = args.cache or Path.home() / ".cache" / "vtwin" / "detector"
     model = resolve_model(args.model) or Path(args.model) if args.model else default_model()
     # The shipped models' INT8 versions sit beside them; any other model needs --out.
-    beside = {default_model().name: INT8, LITE: LITE_INT8}.get(model.name)
-    if args.out is None and beside is None:
+    beside = {DETECTOR: INT8, LITE: LITE_INT8}.get(model.name)
+    if args.out is not None:
+        out = args.out
+    elif beside is not None:
+        out = model.with_name(beside)
+    else:
         raise SystemExit(f"vtwin train quantize: give --out for the INT8 version of {model}")
     card = run_quantize(
         model,
-        args.out or model.with_name(beside or ""),
+        out,
         cache,
         calibration=QUICK_CALIBRATION if args.quick else CALIBRATION,
         held_out=QUICK_HELD_OUT if args.quick else HELD_OUT,
