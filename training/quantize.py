@@ -3,9 +3,14 @@
 Static quantization calibrated on twin renders of the *training* networks and scenes (never
 the held-out ones): ``quant_pre_process`` (shape inference and graph optimisation), then
 ``quantize_static`` with per-channel INT8 weights and UINT8 activations (MinMax calibration)
-on the convolutions only. The decode tail (softplus box distances, sigmoid scores and their
-concatenation into one output) stays in float: quantizing it with one scale for pixel
-coordinates and scores together halves mAP. Both formats are made, QDQ and QOperator; each
+on the network's body: its convolutions and what lies between them (ReLU, residual adds, the
+pyramid's upsampling and concatenations), so that activations stay INT8 from the first
+convolution to the heads (ReLU folds into the convolution before it). Quantizing the
+convolutions alone left a dequantize-requantize pair around every ReLU, add and
+concatenation: 11-14% slower, the same mAP. The decode tail (everything after the heads'
+last convolutions: softplus box distances, sigmoid scores and their concatenation into one
+output) stays in float: quantizing it with one scale for pixel coordinates and scores
+together halves mAP. Both formats are made, QDQ and QOperator; each
 is timed on one thread beside the float model in the same run and scored on the held-out
 renders, and the faster one whose mAP@0.5 is within ``--max-map-loss`` of the float model's
 is written (with a JSON card of every figure). Needs ``onnx`` (the ``train`` or ``test``
@@ -36,6 +41,36 @@ CALIBRATION = dataclasses.replace(TRAINING, scenes_per_site=1)
 CALIBRATION_IMAGES = 128
 MAX_MAP_LOSS = 0.01
 FORMATS = ("qdq", "qoperator")
+BODY_OPS = ["Conv", "Relu", "Add", "Resize", "Concat"]
+
+
+def decode_tail(model: Any) -> list[str]:
+    """Names of the nodes of an ONNX ``model`` that take the heads' outputs further (the
+    decode tail): every node downstream of a ``Conv`` that no other ``Conv`` follows."""
+    graph = model.graph
+    users: dict[str, list[Any]] = {}
+    for n in graph.node:
+        for i in n.input:
+            users.setdefault(i, []).append(n)
+
+    def downstream(names: list[str]) -> set[str]:
+        seen: set[str] = set()
+        todo = list(names)
+        while todo:
+            for n in users.get(todo.pop(), []):
+                if n.name not in seen:
+                    seen.add(n.name)
+                    todo.extend(n.output)
+        return seen
+
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    by_name = {n.name: n for n in graph.node}
+    heads = [
+        c
+        for c in convs
+        if not any(by_name[m].op_type == "Conv" for m in downstream(list(c.output)))
+    ]
+    return sorted(downstream([o for c in heads for o in c.output]))
 
 
 def _batches(det: Detector, images: np.ndarray) -> Iterator[dict[str, np.ndarray]]:
@@ -84,7 +119,8 @@ def quantize_detector(
             weight_type=QuantType.QInt8,
             per_channel=True,
             calibrate_method=CalibrationMethod.MinMax,
-            op_types_to_quantize=["Conv"],
+            op_types_to_quantize=BODY_OPS,
+            nodes_to_exclude=decode_tail(onnx.load(str(pre))),
         )
     # quantize_static drops the model's metadata (class names, channel order): put it back.
     src, q = onnx.load(str(model)), onnx.load(str(out))
@@ -92,7 +128,7 @@ def quantize_detector(
     for prop in src.metadata_props:
         if prop.key not in kept:
             q.metadata_props.add(key=prop.key, value=prop.value)
-    q.metadata_props.add(key="quantization", value=f"int8 static {fmt}, convolutions")
+    q.metadata_props.add(key="quantization", value=f"int8 static {fmt}, network body")
     onnx.save(q, str(out))
     return out
 
@@ -152,7 +188,7 @@ def run_quantize(
         "model": out.name,
         "from": model.name,
         "format": best,
-        "ops": ["Conv"],
+        "ops": BODY_OPS,
         "weights": "int8 per channel",
         "activations": "uint8 per tensor, MinMax",
         "calibration": {

@@ -125,6 +125,60 @@ def test_the_lite_model_cards_hold_the_measured_figures() -> None:
     assert "lite" in lite.with_suffix(".md").read_text().splitlines()[0]
 
 
+def _int8_body(path: Path, tmp: Path) -> dict[str, int]:
+    """Op counts of ``path`` as onnxruntime runs it (its graph optimised, QDQ pairs fused)."""
+    import collections
+
+    import onnx
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.optimized_model_filepath = str(tmp / f"{path.stem}-run.onnx")
+    opts.log_severity_level = 3
+    ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return dict(
+        collections.Counter(n.op_type for n in onnx.load(opts.optimized_model_filepath).graph.node)
+    )
+
+
+def test_decode_tail_is_what_follows_the_heads() -> None:
+    """The nodes `vtwin train quantize` keeps in float: everything after the heads' last
+    convolutions, down to the output, and nothing of the body (its ReLUs, residual adds and
+    the pyramid's concatenations)."""
+    import onnx
+
+    from vtwin.training.quantize import decode_tail
+
+    for name in ("vtwin", "vtwin-lite"):
+        path = resolve_model(name)
+        assert path is not None
+        graph = onnx.load(str(path)).graph
+        tail = set(decode_tail(onnx.load(str(path))))
+        by_name = {n.name: n for n in graph.node}
+        assert tail and not any(by_name[n].op_type == "Conv" for n in tail)
+        assert any(graph.output[0].name in by_name[n].output for n in tail)
+        body = [n for n in graph.node if n.op_type in ("Relu", "Add", "Concat", "Resize")]
+        assert {n.name for n in body if n.name.startswith(("/s8", "/s16", "/s32", "/lat"))}
+        for n in body:
+            if n.name.startswith(("/stem", "/s8", "/s16", "/s32", "/lat", "/heads")):
+                assert n.name not in tail, n.name
+        assert sum(by_name[n].op_type == "Softplus" for n in tail) == 1
+
+
+def test_the_int8_models_keep_the_body_in_int8(tmp_path: Path) -> None:
+    """As onnxruntime runs them, the shipped INT8 models quantize the input once and
+    dequantize once per head: no float ReLU, add or concatenation between the convolutions
+    (each cost a dequantize-requantize pair: 9-12% of a frame)."""
+    for name in ("vtwin-int8", "vtwin-lite-int8"):
+        path = resolve_model(name)
+        assert path is not None
+        ops = _int8_body(path, tmp_path)
+        assert ops["QLinearConv"] == 20 and ops.get("Conv", 0) == 0, ops
+        assert ops["QuantizeLinear"] == 1 and ops["DequantizeLinear"] == 3, ops
+        assert ops["QLinearAdd"] == 3 and ops["QLinearConcat"] == 2, ops
+        assert "Relu" not in ops, ops
+
+
 @pytest.mark.slow
 def test_train_quantize_writes_an_int8_model_that_keeps_its_accuracy(tmp_path: Path) -> None:
     out = tmp_path / "int8.onnx"
@@ -136,6 +190,8 @@ def test_train_quantize_writes_an_int8_model_that_keeps_its_accuracy(tmp_path: P
     assert card["map50"]["float"] - card["map50"][card["format"]] <= 0.01
     det = Detector(out)
     assert det.class_names == ("car", "van", "bus")  # metadata kept
+    ops = _int8_body(out, tmp_path)
+    assert ops["QuantizeLinear"] == 1 and "Relu" not in ops, ops
 
 
 def test_models_are_named_as_the_command_lines_take_them(tmp_path: Path) -> None:
