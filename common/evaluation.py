@@ -34,6 +34,7 @@ __all__ = [
     "box_iou",
     "TrackingScorer",
     "assign_frame",
+    "post_encroachment",
     "summarise_collisions",
     "sweep_thresholds",
 ]
@@ -48,6 +49,27 @@ def _dist(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.asarray(
         np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1]), dtype=np.float64
     )
+
+
+def post_encroachment(
+    a_t: ArrayLike, a_xy: ArrayLike, b_t: ArrayLike, b_xy: ArrayLike, radius: float = 1.5
+) -> float | None:
+    """The true post-encroachment time of two vehicles' courses: the least time between one
+    and the other passing the same spot (points of the two courses within ``radius`` metres),
+    seconds; None where the courses never come that close (neither was ever where the other
+    had been or would be). ``a_t`` (N,) and ``a_xy`` (N, 2): one vehicle's times and
+    positions; ``b_t``, ``b_xy`` the other's."""
+    ta, xa = np.asarray(a_t, np.float64).ravel(), np.asarray(a_xy, np.float64).reshape(-1, 2)
+    tb, xb = np.asarray(b_t, np.float64).ravel(), np.asarray(b_xy, np.float64).reshape(-1, 2)
+    if len(ta) != len(xa) or len(tb) != len(xb):
+        raise ValueError("each course needs one time per position")
+    best = np.inf
+    for lo in range(0, len(xa), 512):  # bounded memory on long courses
+        near = _dist(xa[lo : lo + 512], xb) <= radius
+        if near.any():
+            i, j = np.nonzero(near)
+            best = min(best, float(np.min(np.abs(ta[lo + i] - tb[j]))))
+    return None if not np.isfinite(best) else best
 
 
 def assign_frame(

@@ -20,6 +20,7 @@ from vtwin.common.evaluation import (
     DetectionScorer,
     TrackingScorer,
     assign_frame,
+    post_encroachment,
     summarise_collisions,
 )
 from vtwin.common.geometry import apply_homography
@@ -43,6 +44,10 @@ __all__ = [
 ]
 
 MATCH_M = 3.0
+# Two true courses within this of each other share a spot: a false pair whose courses never do
+# was warned of a route one of them did not take (docs/risk.md, "Where the false alarms come
+# from"); one whose courses did is a conflict one of them gave way in.
+PET_M = 1.5
 
 
 def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
@@ -179,6 +184,19 @@ class ScenarioRun:
             return "following"
         return "background"
 
+    def true_pet(self, pair: tuple[int, int]) -> float | None:
+        """The true post-encroachment time of a pair of true vehicles over the whole
+        scenario (:func:`post_encroachment`); None for a spurious track or courses that never
+        came within ``PET_M``."""
+        if min(pair) < 0:
+            return None
+        tr = self.truth
+        (ta, xa), (tb, xb) = (
+            (tr.pose_frame[sel] / tr.fps, tr.pose[sel, :2])
+            for sel in (tr.pose_vehicle == i for i in pair)
+        )
+        return post_encroachment(ta, xa, tb, xb, radius=PET_M)
+
     def report(self) -> dict[str, Any]:
         s = self.scorer.summary()
         out, truth = self.outcome, self.truth
@@ -208,6 +226,8 @@ class ScenarioRun:
                     "max_p": out.max_p[(a, b)],
                     "kind": self.warn_kind.get((a, b), ""),
                     "cause": self.false_cause((a, b)),
+                    # None: the two true courses never came within PET_M of each other.
+                    "true_pet_s": self.true_pet((a, b)),
                 }
                 for a, b in sorted(out.false_pairs, key=lambda q: out.first_warning[q])
             ],
@@ -265,8 +285,9 @@ FALSE_CAUSES = ("background", "following", "near-miss", "near-collision", "spuri
 
 def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     """Share of safe scenarios with a false warning of each cause (a scenario can count under
-    several), and the false-alarm rate without near collisions (true PET under 1 s: a warning
-    there is defensible; the targets count them all)."""
+    several; ``background`` also split into pairs whose true courses never met, ``apart``,
+    and those that did, ``crossed``), and the false-alarm rate without near collisions (true
+    PET under 1 s: a warning there is defensible; the targets count them all)."""
     safe = [s for s in per_scenario if s["label"] == "safe"]
     n = max(len(safe), 1)
     out = {
@@ -276,6 +297,20 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
         / n
         for c in FALSE_CAUSES
     }
+    # The background pairs split: courses that never met (a route not taken) or that did
+    # (one driver gave way).
+    for name, apart in (("apart", True), ("crossed", False)):
+        out[f"false_alarm_background_{name}"] = (
+            sum(
+                1
+                for s in safe
+                if any(
+                    f.get("cause") == "background" and (f.get("true_pet_s") is None) == apart
+                    for f in s["false_pairs"]
+                )
+            )
+            / n
+        )
     out["false_alarm_rate_without_near_collisions"] = (
         sum(1 for s in safe if any(f.get("cause") != "near-collision" for f in s["false_pairs"]))
         / n

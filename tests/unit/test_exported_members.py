@@ -68,6 +68,7 @@ EXPECTED = {
         "assign_frame",
         "average_precision",
         "box_iou",
+        "post_encroachment",
         "summarise_collisions",
         "sweep_thresholds",
     ],

@@ -9,6 +9,7 @@ from vtwin.common.evaluation import (
     CollisionOutcome,
     TrackingScorer,
     assign_frame,
+    post_encroachment,
     summarise_collisions,
 )
 
@@ -180,3 +181,43 @@ def test_scenarios_scored_as_blocks_equal_one_scorer_with_their_ids_apart() -> N
     assert a.keys() == b.keys()
     for k in a:
         assert a[k] == pytest.approx(b[k], abs=1e-12), k
+
+
+def _course(t0: float, t1: float, start: tuple[float, float], v: tuple[float, float]):
+    t = np.arange(t0, t1, 0.05)
+    return t, np.asarray(start) + (t - t0)[:, None] * np.asarray(v)
+
+
+def test_post_encroachment_of_crossing_courses_is_the_gap_between_their_passes() -> None:
+    """A along x through the origin at t = 2 s, B along y through it at t = 3.5 s (10 m/s):
+    their courses share the origin 1.5 s apart (less the 1.5 m radius's 0.15 s each way)."""
+    ta, xa = _course(0.0, 5.0, (-20.0, 0.0), (10.0, 0.0))
+    tb, xb = _course(0.0, 6.0, (0.0, -35.0), (0.0, 10.0))
+    pet = post_encroachment(ta, xa, tb, xb, radius=1.5)
+    assert pet is not None and 1.2 <= pet <= 1.5
+    assert post_encroachment(tb, xb, ta, xa, radius=1.5) == pytest.approx(pet)
+
+
+def test_post_encroachment_of_courses_in_adjacent_lanes_is_none() -> None:
+    """Two cars passing each other in adjacent lanes 3.2 m apart never share a spot."""
+    ta, xa = _course(0.0, 8.0, (-40.0, 0.0), (10.0, 0.0))
+    tb, xb = _course(0.0, 8.0, (40.0, 3.2), (-10.0, 0.0))
+    assert post_encroachment(ta, xa, tb, xb, radius=1.5) is None
+    assert post_encroachment(ta[:0], xa[:0], tb, xb) is None  # a course with no point
+
+
+def test_post_encroachment_over_long_courses_equals_the_whole_comparison() -> None:
+    rng = np.random.default_rng(3)
+    ta = np.arange(1300) * 0.05
+    xa = np.cumsum(rng.normal(0, 0.5, (1300, 2)), axis=0)
+    tb = np.arange(700) * 0.05 + 4.0
+    xb = np.cumsum(rng.normal(0, 0.5, (700, 2)), axis=0) + 2.0
+    d = np.hypot(*(xa[:, None, :] - xb[None, :, :]).transpose(2, 0, 1))
+    i, j = np.nonzero(d <= 1.5)
+    want = float(np.min(np.abs(ta[i] - tb[j]))) if len(i) else None
+    assert post_encroachment(ta, xa, tb, xb, radius=1.5) == want
+
+
+def test_post_encroachment_needs_a_time_per_position() -> None:
+    with pytest.raises(ValueError, match="one time per position"):
+        post_encroachment([0.0, 1.0], [[0.0, 0.0]], [0.0], [[1.0, 1.0]])

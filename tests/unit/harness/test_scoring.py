@@ -6,7 +6,7 @@ from typing import Any
 
 import pytest
 
-from vtwin.harness.scoring import seen_in_time
+from vtwin.harness.scoring import false_alarm_causes, seen_in_time
 
 
 def _col(seen_s: float, lead_s: float | None) -> dict[str, Any]:
@@ -30,3 +30,24 @@ def test_seen_in_time_without_such_collisions_says_none() -> None:
     got = seen_in_time([{"collisions": [_col(1.0, 0.5)]}], 3.0)
     assert got["collisions"] == 0 and got["collision_recall"] is None
     assert got["median_lead_s"] is None
+
+
+def _fp(cause: str, pet: float | None) -> dict[str, Any]:
+    return {"cause": cause, "true_pet_s": pet}
+
+
+def test_background_false_alarms_split_by_whether_the_true_courses_met() -> None:
+    """A background pair whose courses never met was warned of a route not taken (apart); one
+    whose courses met was a conflict that a driver gave way in (crossed). Safe scenarios only."""
+    per = [
+        {"label": "safe", "false_pairs": [_fp("background", None)]},
+        {"label": "safe", "false_pairs": [_fp("background", 2.5), _fp("background", None)]},
+        {"label": "safe", "false_pairs": [_fp("spurious", None)]},
+        {"label": "safe", "false_pairs": []},
+        {"label": "collision", "false_pairs": [_fp("background", 1.2)]},
+    ]
+    got = false_alarm_causes(per)
+    assert got["false_alarm_background"] == pytest.approx(2 / 4)
+    assert got["false_alarm_background_apart"] == pytest.approx(2 / 4)
+    assert got["false_alarm_background_crossed"] == pytest.approx(1 / 4)
+    assert got["false_alarm_spurious"] == pytest.approx(1 / 4)
