@@ -7,7 +7,7 @@ on the network's body: its convolutions and what lies between them (ReLU, residu
 pyramid's upsampling and concatenations), so that activations stay INT8 from the first
 convolution to the heads (ReLU folds into the convolution before it). Quantizing the
 convolutions alone left a dequantize-requantize pair around every ReLU, add and
-concatenation: 11-14% slower, the same mAP. The decode tail (everything after the heads'
+concatenation: 8-16% of a frame, at the same mAP. The decode tail (everything after the heads'
 last convolutions: softplus box distances, sigmoid scores and their concatenation into one
 output) stays in float: quantizing it with one scale for pixel coordinates and scores
 together halves mAP. Both formats are made, QDQ and QOperator; each

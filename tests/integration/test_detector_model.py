@@ -152,8 +152,8 @@ def test_decode_tail_is_what_follows_the_heads() -> None:
     for name in ("vtwin", "vtwin-lite"):
         path = resolve_model(name)
         assert path is not None
-        graph = onnx.load(str(path)).graph
-        tail = set(decode_tail(onnx.load(str(path))))
+        model = onnx.load(str(path))
+        graph, tail = model.graph, set(decode_tail(model))
         by_name = {n.name: n for n in graph.node}
         assert tail and not any(by_name[n].op_type == "Conv" for n in tail)
         assert any(graph.output[0].name in by_name[n].output for n in tail)
@@ -168,7 +168,7 @@ def test_decode_tail_is_what_follows_the_heads() -> None:
 def test_the_int8_models_keep_the_body_in_int8(tmp_path: Path) -> None:
     """As onnxruntime runs them, the shipped INT8 models quantize the input once and
     dequantize once per head: no float ReLU, add or concatenation between the convolutions
-    (each cost a dequantize-requantize pair: 9-12% of a frame)."""
+    (each cost a dequantize-requantize pair: 8-16% of a frame)."""
     for name in ("vtwin-int8", "vtwin-lite-int8"):
         path = resolve_model(name)
         assert path is not None
