@@ -18,6 +18,8 @@ from typing import Any
 
 from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.benchmarks.live import TICKS, busy_core, cpu_seconds, live_pipeline, memory_kib
+from vtwin.common.detection import Detector
+from vtwin.models import model_path
 
 __all__ = ["add_parser", "measure", "run"]
 
@@ -168,7 +170,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     add_json_argument(p)
     p.add_argument("--listen", default=LISTEN, help="the bench's router")
     p.add_argument(
-        "--model", type=Path, default=None, help="the detectors' ONNX model (default: ours)"
+        "--model",
+        type=model_path,
+        default=None,
+        help="the detectors' ONNX model, a file or a shipped model's name (default: vtwin)",
     )
     p.add_argument(
         "--no-loaded", action="store_true", help="skip the second run with a core kept busy"
@@ -199,6 +204,8 @@ def _streams(text: str) -> tuple[str, ...]:
 def run(args: argparse.Namespace) -> int:
     if args.detectors is not None and not 1 <= args.detectors <= 4:
         raise ValueError(f"--detectors must be 1 to 4 processes, got {args.detectors}")
+    if args.model is not None:
+        Detector(args.model)  # a missing or unusable model fails now, not in the services
     result = measure(
         args.listen,
         model=args.model,

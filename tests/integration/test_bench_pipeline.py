@@ -5,13 +5,14 @@ and the documented JSON."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from tests.helpers import vtwin
 from tests.integration.conftest import free_endpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.realtime]
 
 
 def test_bench_pipeline_replays_the_sub_streams_through_two_detector_processes() -> None:
@@ -42,9 +43,16 @@ def test_bench_pipeline_replays_the_sub_streams_through_two_detector_processes()
     )
 
 
-def test_bench_pipeline_names_a_bad_stream_or_process_count() -> None:
+def test_bench_pipeline_names_a_bad_stream_process_count_or_model(tmp_path: Path) -> None:
     res = vtwin("bench", "pipeline", "--stream", "hd")
     assert res.returncode != 0 and "must be main, sub or main,sub" in res.stderr
     res = vtwin("bench", "pipeline", "--detectors", "5")
     assert res.returncode == 1 and "--detectors must be 1 to 4 processes, got 5" in res.stderr
+    assert "Traceback" not in res.stderr
+    # A model is checked before anything starts: a missing file, then one that is not ONNX.
+    res = vtwin("bench", "pipeline", "--model", str(tmp_path / "gone.onnx"))
+    assert res.returncode == 1 and "gone.onnx: model file not found" in res.stderr
+    (tmp_path / "text.onnx").write_text("not a model")
+    res = vtwin("bench", "pipeline", "--model", str(tmp_path / "text.onnx"))
+    assert res.returncode == 1 and "text.onnx: not a usable ONNX model" in res.stderr
     assert "Traceback" not in res.stderr
