@@ -52,7 +52,7 @@ from vtwin.twin.pathbuild import suite_paths
 from vtwin.twin.suite import SuiteOptions, generate_suite
 from vtwin.twin.truth import ScenarioTruth
 
-__all__ = ["add_parser", "run", "run_demo"]
+__all__ = ["add_parser", "demo_suite", "run", "run_demo"]
 
 FPS = 20.0
 DURATION_S = 12.0
@@ -62,8 +62,10 @@ DEMO_SEED = 7
 DEMO_MIX = (("scripted", 1.0),)
 
 
-def _suite(out: Path, seed: int, quiet: bool) -> Path:
-    suite = out / "suite"
+def demo_suite(suite: Path, seed: int = DEMO_SEED, quiet: bool = True) -> Path:
+    """The demo's two scenarios (our town, a collision and a near miss, 12 s at 20 fps, four
+    1280x720 cameras) in ``suite``: built there unless a build of the same options is
+    already there (a second ``vtwin demo`` into one folder reuses it)."""
     opts = SuiteOptions(
         out=suite,
         scenarios=2,
@@ -251,7 +253,7 @@ def run_demo(
 
     Detector(model or default_model())  # a bad model fails now, not after the build
     out.mkdir(parents=True, exist_ok=True)
-    suite = _suite(out, seed, quiet)
+    suite = demo_suite(out / "suite", seed, quiet)
     site = SiteConfig.load(suite / "site.yaml")
     path_map = suite_paths(suite, progress=not quiet)
     manifest = json.loads((suite / "manifest.json").read_text())

@@ -1,6 +1,32 @@
+"""Options, markers and the split of the suite over two test workers (``-n 2``).
+
+Tests marked ``realtime`` pace services in real time (live pipelines, fault injection, the
+demo, the benches). Under pytest-xdist they all go to one worker, one at a time, at normal
+priority; every other test goes to the other worker, which lowers its own CPU and disk
+priority (nice 19, in a scheduler autogroup of its own where the kernel has them; the idle
+I/O class, where the disk's scheduler honours it), so the live tests see an almost idle
+machine while the offline ones use what they leave. Without ``-n`` everything runs in one
+process as before.
+"""
+
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
+import subprocess
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
 import pytest
+from hypothesis import settings
+
+# No wall-clock bound in a test: the offline worker runs niced beside live pipelines.
+settings.register_profile("vtwin", deadline=None)
+settings.load_profile("vtwin")
+
+REALTIME_GROUP = "realtime"
+BATCH_GROUP = "batch"
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -10,9 +36,81 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        group = REALTIME_GROUP if "realtime" in item.keywords else BATCH_GROUP
+        item.add_marker(pytest.mark.xdist_group(group))
+    # Each group runs in collection order on its worker: the live worker starts with the
+    # modules that do not need the bus suite while the other worker starts with those that do,
+    # building it (shared_build). Modules stay whole, so module fixtures are set up once.
+    first: dict[object, int] = {}
+    needs_suite: set[object] = set()
+    for i, item in enumerate(items):
+        first.setdefault(item.module, i)
+        if "bus_suite" in getattr(item, "fixturenames", ()):
+            needs_suite.add(item.module)
+
+    def order(item: pytest.Item) -> tuple[bool, int]:
+        realtime = "realtime" in item.keywords
+        return (realtime == (item.module in needs_suite), first[item.module])
+
+    items.sort(key=order)
     if config.getoption("--run-slow"):
         return
     skip = pytest.mark.skip(reason="slow: pass --run-slow (CI does)")
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+_lowered = False
+
+
+def _lower_priority() -> None:
+    """This worker and everything it starts yield the CPU and the disk to the live worker."""
+    global _lowered
+    if _lowered:
+        return
+    _lowered = True
+    # With autogroups, nice only ranks processes of one session: take a session of our own
+    # and lower that too, so processes the live tests start in sessions of theirs (dockerd)
+    # still come first.
+    autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    if autogroup.is_file() and autogroup.read_text().strip() == "1":
+        with contextlib.suppress(OSError):
+            os.setsid()
+            Path("/proc/self/autogroup").write_text("19")
+    os.nice(19 - os.nice(0))
+    with contextlib.suppress(OSError):
+        subprocess.run(["ionice", "-c", "3", "-p", str(os.getpid())], check=False)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if os.environ.get("PYTEST_XDIST_WORKER") and "realtime" not in item.keywords:
+        _lower_priority()
+
+
+def shared_build(factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None]) -> Path:
+    """``build(folder)`` run once for the whole run: under xdist the first worker to ask builds
+    it while a second waits on a lock, then both use the same folder."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        out = factory.mktemp(name)
+        build(out)
+        return out
+    root = factory.getbasetemp().parent  # this run's folder, shared by its workers
+    out, done = root / name, root / f"{name}.done"
+    with _locked(root / f"{name}.lock"):
+        if not done.exists():
+            out.mkdir(exist_ok=True)
+            build(out)
+            done.touch()
+    return out
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

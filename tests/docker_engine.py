@@ -5,7 +5,9 @@ socket if there is one, else a ``dockerd`` of its own (its own socket, data and 
 stopped by its PID and removed afterwards). Compose v2 is the ``docker-compose`` binary inside
 PyPI's ``compose-go`` wheel (the ``test`` extra). No image registry is reachable here, so when
 ``python:3.11-slim`` is missing a stand-in is made: a Debian bookworm root from
-``debootstrap`` (its Python is 3.11) with the host's CA bundle for pip.
+``debootstrap`` (its Python is 3.11) with the host's CA bundle for pip. The live tests' first
+one starts that ``debootstrap`` in the background (``start_base_rootfs``, niced), so the
+Docker test mostly finds it done.
 
 Missing pieces (``dockerd``, ``debootstrap``) are installed with apt only when
 ``VTWIN_TEST_DOCKER=install`` (``.ci/run`` sets it; CI machines are Debian, as root); otherwise
@@ -25,6 +27,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 BASE_IMAGE = "python:3.11-slim"
 HOST_CA = Path("/etc/ssl/certs/ca-certificates.crt")
@@ -154,20 +157,82 @@ def _debian_mirror() -> str:
     return "http://deb.debian.org/debian"
 
 
+def _debootstrap(rootfs: Path) -> list[str]:
+    return [
+        "debootstrap", "--variant=minbase",
+        "--include=python3,python3-venv,python3-pip,ca-certificates",
+        "bookworm", str(rootfs), _debian_mirror(),
+    ]  # fmt: skip
+
+
+@dataclass
+class _EarlyRootfs:
+    work: Path
+    proc: subprocess.Popen[bytes]
+    log: IO[bytes]
+
+
+_early: _EarlyRootfs | None = None
+
+
+def start_base_rootfs() -> None:
+    """Start the stand-in base's ``debootstrap`` now, in the background at the lowest CPU
+    priority (it is mostly downloading: about a minute here), for :func:`ensure_base_image`
+    to find done. Only where ``debootstrap`` is installed; once per process."""
+    global _early
+    if _early is not None or shutil.which("debootstrap") is None:
+        return
+    work = Path(tempfile.mkdtemp(prefix="vtwin-base-"))
+    log = open(work / "debootstrap.log", "wb")
+    proc = subprocess.Popen(
+        ["nice", "-n", "19", *_debootstrap(work / "rootfs")], stdout=log, stderr=subprocess.STDOUT
+    )
+    _early = _EarlyRootfs(work, proc, log)
+
+
+def stop_base_rootfs() -> None:
+    """Stop an early ``debootstrap`` still running and remove what it made."""
+    global _early
+    if _early is None:
+        return
+    early, _early = _early, None
+    if early.proc.poll() is None:
+        early.proc.terminate()
+        try:
+            early.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            early.proc.kill()
+            early.proc.wait()
+    early.log.close()
+    _unmount_under(early.work)
+    shutil.rmtree(early.work, ignore_errors=True)
+
+
+def _base_rootfs(work: Path) -> Path:
+    """The stand-in base's root file system: the early one once done, else made now."""
+    if _early is not None:
+        try:
+            rc = _early.proc.wait(timeout=600)
+        except subprocess.TimeoutExpired:
+            rc = None
+        if rc != 0:
+            text = (_early.work / "debootstrap.log").read_text(errors="replace")
+            raise Unavailable(f"debootstrap failed: {text[-800:]}")
+        return _early.work / "rootfs"
+    if shutil.which("debootstrap") is None:
+        _install(["debootstrap"])
+    rootfs = work / "rootfs"
+    r = subprocess.run(_debootstrap(rootfs), capture_output=True, text=True, timeout=600)
+    if r.returncode != 0:
+        raise Unavailable(f"debootstrap failed: {r.stdout[-800:]}{r.stderr[-800:]}")
+    return rootfs
+
+
 def ensure_base_image(engine: Engine, work: Path) -> None:
     """``python:3.11-slim`` in the engine: the real one if present, else the stand-in."""
     if engine.has_image(BASE_IMAGE):
         return
-    if shutil.which("debootstrap") is None:
-        _install(["debootstrap"])
-    rootfs = work / "rootfs"
-    r = subprocess.run(
-        ["debootstrap", "--variant=minbase", "--include=python3,python3-venv,python3-pip,"
-         "ca-certificates", "bookworm", str(rootfs), _debian_mirror()],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    if r.returncode != 0:
-        raise Unavailable(f"debootstrap failed: {r.stdout[-800:]}{r.stderr[-800:]}")
+    rootfs = _base_rootfs(work)
     tar = subprocess.Popen(["tar", "-C", str(rootfs), "-c", "."], stdout=subprocess.PIPE)
     imp = subprocess.run(
         ["docker", "import", "-", "vtwin-test-base:bookworm"],

@@ -1,7 +1,9 @@
 from __future__ import annotations
 
+import hashlib
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -13,7 +15,36 @@ from typing import Any
 
 import pytest
 
+from tests.conftest import shared_build
+
 pytest.importorskip("libsumo", reason="the twin needs the 'twin' extra (eclipse-sumo, libsumo)")
+
+
+_docker_checked = False
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """On the process that runs the live tests (all of them without ``-n``), the first one
+    starts the Docker test's stand-in base image in the background, niced, when that test is
+    in the run and could find an engine (tests/docker_engine.py)."""
+    global _docker_checked
+    if _docker_checked or "realtime" not in item.keywords:
+        return
+    _docker_checked = True
+    from tests.docker_engine import start_base_rootfs
+
+    docker_here = bool(shutil.which("docker") or shutil.which("dockerd"))
+    if not docker_here and os.environ.get("VTWIN_TEST_DOCKER") != "install":
+        return
+    if any(it.module is not None and it.module.__name__.endswith(".test_docker")
+           for it in item.session.items):  # fmt: skip
+        start_base_rootfs()
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    from tests.docker_engine import stop_base_rootfs
+
+    stop_base_rootfs()
 
 
 @pytest.fixture(scope="session")
@@ -22,9 +53,9 @@ def small_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tests.helpers import SMALL_SUITE
     from vtwin.twin.suite import SuiteOptions, generate_suite
 
-    out = tmp_path_factory.mktemp("suite")
-    generate_suite(SuiteOptions(out=out, **SMALL_SUITE))
-    return out
+    return shared_build(
+        tmp_path_factory, "suite", lambda out: generate_suite(SuiteOptions(out=out, **SMALL_SUITE))
+    )
 
 
 def free_endpoint() -> str:
@@ -36,31 +67,24 @@ def free_endpoint() -> str:
 @pytest.fixture(scope="session")
 def bus_suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo's suite (our town, seed 7: a collision and a near miss, 12 s, 20 fps, four
-    1280x720 cameras) and its path maps: the pipeline's tests run the detector on its videos."""
-    from vtwin.harness.demo import DEMO_MIX
+    1280x720 cameras, built by the demo's own code) and its path maps: the pipeline's tests run
+    the detector on its videos, and the demo's test runs the demo on a copy of it."""
+    from vtwin.harness.demo import demo_suite
     from vtwin.twin.pathbuild import PathBuildOptions, build_paths
-    from vtwin.twin.suite import SuiteOptions, generate_suite
 
-    # VTWIN_TEST_BUS_SUITE: reuse a folder built by an earlier run (when iterating locally).
-    cached = os.environ.get("VTWIN_TEST_BUS_SUITE")
-    if cached and (Path(cached) / "paths.json").is_file():
-        return Path(cached)
-    out = Path(cached) if cached else tmp_path_factory.mktemp("bus-suite")
-    generate_suite(
-        SuiteOptions(
-            out=out,
-            scenarios=2,
-            seed=7,
-            duration=12.0,
-            fps=20.0,
-            collision_share=0.5,
-            progress=False,
-            mix=DEMO_MIX,
-            drivers="perfect",
+    def build(out: Path) -> None:
+        demo_suite(out)
+        build_paths(
+            PathBuildOptions(site=out / "site.yaml", out=out / "paths.json", progress=False)
         )
-    )
-    build_paths(PathBuildOptions(site=out / "site.yaml", out=out / "paths.json", progress=False))
-    return out
+
+    # VTWIN_TEST_BUS_SUITE: a folder to build it in once and reuse (when iterating locally).
+    cached = os.environ.get("VTWIN_TEST_BUS_SUITE")
+    if cached:
+        if not (Path(cached) / "paths.json").is_file():
+            build(Path(cached))
+        return Path(cached)
+    return shared_build(tmp_path_factory, "bus-suite", build)
 
 
 @contextmanager
@@ -93,27 +117,44 @@ def router_and_tracker(
                 p.wait(timeout=10)
 
 
+_detections: dict[bytes, Any] = {}
+
+
+def _detector() -> Any:
+    """The committed model, its output kept per frame (by the frame's bytes) for this test
+    process: tests that replay the same videos in process run the network once."""
+    from vtwin.common.detection import Detector
+    from vtwin.models import default_model
+
+    net = Detector(default_model())
+
+    def detect(img: Any) -> Any:
+        key = hashlib.blake2b(memoryview(img), digest_size=16).digest()
+        if key not in _detections:
+            _detections[key] = net(img)
+        return _detections[key]
+
+    return detect
+
+
 def in_process_collisions(
     suite: Path, info: dict[str, Any], start: float, turns: dict[str, float] | None = None
 ) -> list[Any]:
     """The collision messages of one scenario's videos through every stage in one process
     (the committed model), frame 0 captured at ``start``; ``turns`` is filled with the turn
     counts the tracker stage saw."""
-    from vtwin.common.detection import Detector
     from vtwin.common.paths import PathMap
     from vtwin.common.pipeline import FusionStage
     from vtwin.common.site import SiteConfig
     from vtwin.harness.replay import replay_videos
-    from vtwin.models import default_model
 
     site = SiteConfig.load(suite / "site.yaml")
     path_map = PathMap.load(suite / "paths.json")
     fusion = FusionStage(site, path_map)
     out = []
     for fr in replay_videos(
-        site, path_map, suite / info["id"], Detector(default_model()), info["fps"],
-        start=start, fusion=fusion,
-    ):  # fmt: skip
+        site, path_map, suite / info["id"], _detector(), info["fps"], start=start, fusion=fusion
+    ):
         out.extend(fr.collisions)
     if turns is not None:
         turns.update(fusion.pipeline.predictor.seen_counts())

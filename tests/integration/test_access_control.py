@@ -15,7 +15,7 @@ import pytest
 
 from tests.integration.conftest import detector_log_counts, free_endpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults, pytest.mark.realtime]
 
 FORGED = (900, 901)  # track ids no real vehicle gets in a 12 s scenario
 

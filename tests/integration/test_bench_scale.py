@@ -13,7 +13,7 @@ import pytest
 
 from tests.helpers import vtwin
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.realtime]
 
 
 def test_bench_scale_short() -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from tests.helpers import vtwin
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.realtime]
 
 
 def test_bench_soak_short_reports_memory_cpu_queues_and_nothing_lost() -> None:

@@ -158,6 +158,7 @@ def test_the_real_clip_end_to_end_against_otvision(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_hand_written_one_camera_site_through_site_check_and_up(
     bus_suite: Path, tmp_path: Path
 ) -> None:

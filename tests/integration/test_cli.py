@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -27,13 +28,19 @@ def test_unknown_subcommand_fails_with_usage() -> None:
 
 
 @pytest.mark.slow
-def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Path) -> None:
+@pytest.mark.realtime
+def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(
+    bus_suite: Path, tmp_path: Path
+) -> None:
     """The demo runs the distributed pipeline (router, detectors, tracker, collision, logger as
     processes) on the twin's videos; its figures are those of the same code in one process
-    (vtwin eval --from video) when no frame was dropped or late."""
+    (vtwin eval --from video) when no frame was dropped or late. Run as a second demo into
+    one folder is: on the suite its own code built before (``bus_suite``, copied), reused."""
     pytest.importorskip("libsumo")
     from tests.integration.conftest import free_endpoint
 
+    shutil.copytree(bus_suite, tmp_path / "suite")
+    built = {str(p): p.stat().st_mtime_ns for p in (tmp_path / "suite").rglob("*.mp4")}
     res = vtwin("demo", "--out", str(tmp_path), "--quiet", "--listen", free_endpoint())
     assert res.returncode == 0, res.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -53,7 +60,8 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(tmp_path: Pat
         assert sc["ticks"] >= sc["frames"] - 2 - sc["dropped_frames"], sc
         assert sc["stored_in_logger"] == sc["collision_messages"]
     assert str(tmp_path) in res.stdout
-    ev = vtwin("eval", str(tmp_path / "suite"), "--from", "video", "--json")
+    assert built == {str(p): p.stat().st_mtime_ns for p in (tmp_path / "suite").rglob("*.mp4")}
+    ev = vtwin("eval", str(tmp_path / "suite"), "--from", "video", "--json", "--workers", "2")
     assert ev.returncode == 0, ev.stderr
     scored = {s["id"]: s for s in json.loads(ev.stdout)["per_scenario"]}
     for sc in summary["scenarios"]:

@@ -14,7 +14,7 @@ import pytest
 
 from tests.integration.conftest import free_endpoint, in_process_collisions, router_and_tracker
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults, pytest.mark.realtime]
 
 REPO = Path(__file__).resolve().parents[2]
 TICK_S = 0.05

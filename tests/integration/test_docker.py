@@ -20,7 +20,7 @@ import pytest
 
 from tests.docker_engine import Engine, Unavailable, docker_engine, ensure_base_image
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.realtime]
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "deploy" / "compose.yaml"

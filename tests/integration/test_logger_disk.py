@@ -20,7 +20,7 @@ import pytest
 
 from tests.integration.conftest import free_endpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults, pytest.mark.realtime]
 
 REPO = Path(__file__).resolve().parents[2]
 # How long the disk stays full and the database locked (the note's run: 60 s).

@@ -19,7 +19,7 @@ import pytest
 
 from tests.integration.conftest import free_endpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.faults, pytest.mark.realtime]
 
 
 def _ip(*args: str) -> None:

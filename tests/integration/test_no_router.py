@@ -17,7 +17,7 @@ import pytest
 from tests.helpers import REPO, vtwin
 from tests.integration.conftest import free_endpoint
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 
 def _start(*args: str) -> subprocess.Popen[str]:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.realtime]
 
 REPO = Path(__file__).resolve().parents[2]
 

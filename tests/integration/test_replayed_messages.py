@@ -13,7 +13,7 @@ import pytest
 
 from tests.integration.conftest import free_endpoint
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 
 def _status(rec: Any, service: str, after: float) -> Any:

@@ -74,6 +74,7 @@ def _until(what: str, cond, timeout: float) -> float:  # type: ignore[no-untyped
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+@pytest.mark.realtime
 def test_a_stream_that_never_opens_waits_until_stopped() -> None:
     """No server at all: the live source keeps trying (it is accepted as given) and gives up
     at once when stopped."""
@@ -89,6 +90,7 @@ def test_a_stream_that_never_opens_waits_until_stopped() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_detector_reads_rtsp_and_comes_back_after_the_server_restarts(tmp_path: Path) -> None:
     video = _video(tmp_path / "clip.mp4")
     port = _free_port()

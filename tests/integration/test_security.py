@@ -17,7 +17,7 @@ import zenoh
 
 from tests.integration.conftest import free_endpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.realtime]
 
 REPO = Path(__file__).resolve().parents[2]
 PASSWORD = "correct horse battery"

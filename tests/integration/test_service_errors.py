@@ -137,6 +137,7 @@ def test_malformed_site_paths_or_model_name_the_file_and_key_and_start_nothing(
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_malformed_messages_are_counted_and_the_tracker_keeps_serving(
     bus_suite: Path, tmp_path: Path
 ) -> None:
