@@ -22,7 +22,12 @@ def test_bench_pipeline_replays_the_sub_streams_through_two_detector_processes()
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
-    assert (out["stream"], out["detector_processes"], out["model"]) == ("sub", 2, "vtwin-int8")
+    # The model by its file, as `vtwin bench detector` names it.
+    assert (out["stream"], out["detector_processes"], out["model"]) == (
+        "sub",
+        2,
+        "vtwin-detector-int8.onnx",
+    )
     assert "loaded" not in out and "streams" not in out
     # Two detector processes of two cameras each, named by their cameras.
     assert sorted(n for n in out["cpu_s"] if n.startswith("detector")) == [
