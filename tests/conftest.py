@@ -1,12 +1,13 @@
-"""Options, markers and the split of the suite over two test workers (``-n 2``).
+"""Options, markers and the split of the suite over three test workers (``-n 3``).
 
 Tests marked ``realtime`` pace services in real time (live pipelines, fault injection, the
 demo, the benches). Under pytest-xdist they all go to one worker, one at a time, at normal
-priority; every other test goes to the other worker, which lowers its own CPU and disk
-priority (nice 19, in a scheduler autogroup of its own where the kernel has them; the idle
-I/O class, where the disk's scheduler honours it), so the live tests see an almost idle
-machine while the offline ones use what they leave. Without ``-n`` everything runs in one
-process as before.
+priority; every other test goes to one of two more workers, which lower their own CPU and
+disk priority (nice 19, in a scheduler autogroup of their own where the kernel has them; the
+idle I/O class, where the disk's scheduler honours it), so the live tests see an almost idle
+machine while the offline ones use what they leave (on two cores: the live tests mostly wait
+on the clock, so two offline workers fill what one would leave idle). Without ``-n``
+everything runs in one process as before.
 """
 
 from __future__ import annotations
@@ -26,7 +27,10 @@ settings.register_profile("vtwin", deadline=None)
 settings.load_profile("vtwin")
 
 REALTIME_GROUP = "realtime"
-BATCH_GROUP = "batch"
+BATCH_GROUPS = ("batch-0", "batch-1")
+# The Docker test's engine waits for the debootstrap its first live test starts in the
+# background (tests/docker_engine.py): last among the live tests, it finds it done.
+LIVE_LAST = ("tests.integration.test_docker",)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -35,13 +39,32 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     )
 
 
+def _module_fixtures(item: pytest.Item) -> bool:
+    info = getattr(item, "_fixtureinfo", None)
+    return info is not None and any(
+        d.scope == "module" for defs in info.name2fixturedefs.values() for d in defs
+    )
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    run_slow = config.getoption("--run-slow")
+    # The live tests are one group; the others are shared out over two, balanced by a rough
+    # cost (a slow test as ten quick ones), a module whole where it has module fixtures.
+    load = [0, 0]
+    module_group: dict[object, int] = {}
+    group: dict[int, str] = {}
     for item in items:
-        group = REALTIME_GROUP if "realtime" in item.keywords else BATCH_GROUP
-        item.add_marker(pytest.mark.xdist_group(group))
-    # Each group runs in collection order on its worker: the live worker starts with the
-    # modules that do not need the bus suite while the other worker starts with those that do,
-    # building it (shared_build). Modules stay whole, so module fixtures are set up once.
+        if "realtime" in item.keywords:
+            group[id(item)] = REALTIME_GROUP
+        else:
+            lighter = int(load[1] < load[0])
+            g = module_group.setdefault(item.module, lighter) if _module_fixtures(item) else lighter
+            load[g] += 10 if run_slow and "slow" in item.keywords else 1
+            group[id(item)] = BATCH_GROUPS[g]
+        item.add_marker(pytest.mark.xdist_group(group[id(item)]))
+    # Each group runs in collection order on its worker. The live worker and the second batch
+    # worker start with the modules that do not need the bus suite while the first batch
+    # worker starts with those that do, building it (shared_build).
     first: dict[object, int] = {}
     needs_suite: set[object] = set()
     for i, item in enumerate(items):
@@ -49,12 +72,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if "bus_suite" in getattr(item, "fixturenames", ()):
             needs_suite.add(item.module)
 
-    def order(item: pytest.Item) -> tuple[bool, int]:
-        realtime = "realtime" in item.keywords
-        return (realtime == (item.module in needs_suite), first[item.module])
+    def order(item: pytest.Item) -> tuple[bool, bool, int]:
+        suite_first = group[id(item)] == BATCH_GROUPS[0]
+        last = item.module is not None and item.module.__name__ in LIVE_LAST
+        return (suite_first != (item.module in needs_suite), last, first[item.module])
 
     items.sort(key=order)
-    if config.getoption("--run-slow"):
+    if run_slow:
         return
     skip = pytest.mark.skip(reason="slow: pass --run-slow (CI does)")
     for item in items:
