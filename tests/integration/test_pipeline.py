@@ -219,21 +219,29 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     bus_suite: Path, tmp_path: Path
 ) -> None:
     """Same scenario, same model, same code: the services over Zenoh and the in-process replay
-    give the same collision messages when no frame was dropped, late or waited out (and the
-    tracker keeps the same turn counts as the in-process tracker stage saw). Replayed
+    give the same collision messages when no frame was dropped, late, waited out or never
+    received (and the tracker keeps the same turn counts as the in-process tracker stage saw).
+    Replayed
     at half speed (capture times stay the video's), each detector keeping 3 s of frames and
     the tracker waiting up to 5 s for a slow or silent camera, so a detector that falls behind
     on a busy 2-core machine loses nothing. A run where the tracker still had to close a slot
     without some camera's frame (its status counts it) is not comparable and is run once more
     at quarter speed, and fails if that happens again."""
+    from vtwin.common.site import SiteConfig
+
     info = _collision_scenario(bus_suite)
+    cameras = len(SiteConfig.load(bus_suite / "site.yaml").cameras)
+    frames_sent = cameras * int(info["duration_s"] * info["fps"])
     for attempt in range(2):
         # The rerun at quarter speed: this VM's speed varies by half from hour to hour.
         speed = 0.5 if attempt == 0 else 0.25
         cols, start, dropped, counts = _distributed_run(
             bus_suite, info, tmp_path / f"{attempt}", speed
         )
-        missed = dropped + counts.get("late", 0) + counts.get("timed_out", 0)
+        # Frames that never reached the tracker count too: a camera whose first frames went
+        # out before the tracker knew it was up is not waited for (seen once on a loaded run).
+        unseen = frames_sent - counts.get("received", 0)
+        missed = dropped + counts.get("late", 0) + counts.get("timed_out", 0) + max(unseen, 0)
         if not missed:
             break
     else:
