@@ -90,8 +90,9 @@ def test_bench_detector_prints_the_documented_json() -> None:
     for key, name in (("int8", INT8), ("lite", LITE), ("lite_int8", LITE_INT8)):
         assert out[key]["model"] == name and out[key]["fps_1thread"] > 0
         assert out[key]["map50_loss"] == round(out["map50"] - out[key]["map50"], 4)
+        # The ratio of the unrounded rates: from the printed (rounded) ones within a percent.
         speedup = out[key]["fps_1thread"] / out["fps_1thread"]
-        assert out[key]["speedup_vs_float"] == pytest.approx(speedup, abs=0.01)
+        assert out[key]["speedup_vs_float"] == pytest.approx(speedup, rel=0.01, abs=0.01)
 
 
 def test_the_int8_model_card_holds_the_measured_figures() -> None:
