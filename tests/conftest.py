@@ -30,7 +30,8 @@ REALTIME_GROUP = "realtime"
 BATCH_GROUPS = ("batch-0", "batch-1")
 # The Docker test's engine waits for the debootstrap its first live test starts in the
 # background (tests/docker_engine.py): last among the live tests, it finds it done.
-LIVE_LAST = ("tests.integration.test_docker",)
+DOCKER_TESTS = "tests.integration.test_docker"
+LIVE_LAST = (DOCKER_TESTS,)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

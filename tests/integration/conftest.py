@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import shared_build
+from tests.conftest import DOCKER_TESTS, shared_build
 
 pytest.importorskip("libsumo", reason="the twin needs the 'twin' extra (eclipse-sumo, libsumo)")
 
@@ -36,8 +36,9 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
     docker_here = bool(shutil.which("docker") or shutil.which("dockerd"))
     if not docker_here and os.environ.get("VTWIN_TEST_DOCKER") != "install":
         return
-    if any(it.module is not None and it.module.__name__.endswith(".test_docker")
-           for it in item.session.items):  # fmt: skip
+    if any(
+        it.module is not None and it.module.__name__ == DOCKER_TESTS for it in item.session.items
+    ):
         start_base_rootfs()
 
 

@@ -221,17 +221,17 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
     """Same scenario, same model, same code: the services over Zenoh and the in-process replay
     give the same collision messages when no frame was dropped, late, waited out or never
     received (and the tracker keeps the same turn counts as the in-process tracker stage saw).
-    Replayed
-    at half speed (capture times stay the video's), each detector keeping 3 s of frames and
-    the tracker waiting up to 5 s for a slow or silent camera, so a detector that falls behind
-    on a busy 2-core machine loses nothing. A run where the tracker still had to close a slot
-    without some camera's frame (its status counts it) is not comparable and is run once more
-    at quarter speed, and fails if that happens again."""
+    Replayed at half speed (capture times stay the video's), each detector keeping 3 s of
+    frames and the tracker waiting up to 5 s for a slow or silent camera, so a detector that
+    falls behind on a busy 2-core machine loses nothing. A run where the tracker still had to
+    close a slot without some camera's frame (its status counts it) is not comparable and is
+    run once more at quarter speed, and fails if that happens again."""
     from vtwin.common.site import SiteConfig
 
     info = _collision_scenario(bus_suite)
     cameras = len(SiteConfig.load(bus_suite / "site.yaml").cameras)
-    frames_sent = cameras * int(info["duration_s"] * info["fps"])
+    ticks = int(info["duration_s"] * info["fps"])
+    frames_sent = cameras * ticks
     for attempt in range(2):
         # The rerun at quarter speed: this VM's speed varies by half from hour to hour.
         speed = 0.5 if attempt == 0 else 0.25
@@ -246,7 +246,7 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
             break
     else:
         pytest.fail(f"frames dropped ({dropped}) or slots incomplete ({counts}) twice")
-    assert counts.get("ticks") == int(info["duration_s"] * info["fps"]), counts
+    assert counts.get("ticks") == ticks, counts
     turns: dict[str, float] = {}
     local = in_process_collisions(bus_suite, info, start, turns)
     dist = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for _, m in cols)
