@@ -27,6 +27,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
+from vtwin.common.collision import time_to_collision
+
 __all__ = [
     "CollisionOutcome",
     "DetectionScorer",
@@ -34,6 +36,7 @@ __all__ = [
     "box_iou",
     "TrackingScorer",
     "assign_frame",
+    "min_time_to_collision",
     "post_encroachment",
     "summarise_collisions",
     "sweep_thresholds",
@@ -70,6 +73,25 @@ def post_encroachment(
             i, j = np.nonzero(near)
             best = min(best, float(np.min(np.abs(ta[lo + i] - tb[j]))))
     return None if not np.isfinite(best) else best
+
+
+def min_time_to_collision(
+    a_t: ArrayLike, a_pose: ArrayLike, b_t: ArrayLike, b_pose: ArrayLike, radius: float
+) -> float | None:
+    """The smallest constant-velocity time to collision of two vehicles (centres within
+    ``radius`` metres) over the times both are seen, seconds; None where they never are at
+    once or never close. ``a_t`` (N,) times; ``a_pose`` (N, 4) rows ``x, y, heading rad CCW
+    from +x, speed m/s``; the same for ``b``."""
+    ta, tb = np.asarray(a_t, np.float64).ravel(), np.asarray(b_t, np.float64).ravel()
+    pa, pb = np.asarray(a_pose, np.float64), np.asarray(b_pose, np.float64)
+    common, ia, ib = np.intersect1d(ta, tb, return_indices=True)
+    if not len(common):
+        return None
+    va = pa[ia, 3:4] * np.column_stack([np.cos(pa[ia, 2]), np.sin(pa[ia, 2])])
+    vb = pb[ib, 3:4] * np.column_stack([np.cos(pb[ib, 2]), np.sin(pb[ib, 2])])
+    ttc = time_to_collision(pb[ib, :2] - pa[ia, :2], vb - va, radius)
+    finite = ttc[np.isfinite(ttc)]
+    return float(finite.min()) if len(finite) else None
 
 
 def assign_frame(

@@ -20,6 +20,7 @@ from vtwin.common.evaluation import (
     DetectionScorer,
     TrackingScorer,
     assign_frame,
+    min_time_to_collision,
     post_encroachment,
     summarise_collisions,
 )
@@ -48,6 +49,12 @@ MATCH_M = 3.0
 # was warned of a route one of them did not take (docs/risk.md, "Where the false alarms come
 # from"); one whose courses did is a conflict one of them gave way in.
 PET_M = 1.5
+# A pair whose true courses met (within PET_M) and came under either of these was a serious
+# conflict by the usual measures (forward-collision-warning tests want a warning by a time to
+# collision of 2.1 s; a PET under 1 s is a near collision): a warning there is defensible, and
+# ``false_alarm_rate_without_conflicts`` leaves such pairs out. The targets count them all.
+CONFLICT_TTC_S = 2.1
+CONFLICT_PET_S = 1.0
 
 
 def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
@@ -197,6 +204,38 @@ class ScenarioRun:
         )
         return post_encroachment(ta, xa, tb, xb, radius=PET_M)
 
+    def true_min_ttc(self, pair: tuple[int, int]) -> float | None:
+        """The smallest true constant-velocity time to collision of a pair of true vehicles
+        over the scenario (:func:`min_time_to_collision`, centres within the mean of their
+        lengths and widths); None for a spurious track or a pair never on a collision
+        course."""
+        if min(pair) < 0:
+            return None
+        tr = self.truth
+        (ta, pa), (tb, pb) = (
+            (tr.pose_frame[sel] / tr.fps, tr.pose[sel])
+            for sel in (tr.pose_vehicle == i for i in pair)
+        )
+        va, vb = (tr.vehicles[i] for i in pair)
+        radius = (va.length + va.width + vb.length + vb.width) / 4
+        return min_time_to_collision(ta, pa, tb, pb, radius)
+
+    def _false_pair(self, pair: tuple[int, int]) -> dict[str, Any]:
+        out = self.outcome
+        pet, ttc = self.true_pet(pair), self.true_min_ttc(pair)
+        return {
+            "ids": [self._vid(pair[0]), self._vid(pair[1])],
+            "t": out.first_warning[pair],
+            "max_p": out.max_p[pair],
+            "kind": self.warn_kind.get(pair, ""),
+            "cause": self.false_cause(pair),
+            # None: the two true courses never came within PET_M of each other.
+            "true_pet_s": pet,
+            "true_min_ttc_s": ttc,
+            "conflict": pet is not None
+            and (pet < CONFLICT_PET_S or (ttc is not None and ttc < CONFLICT_TTC_S)),
+        }
+
     def report(self) -> dict[str, Any]:
         s = self.scorer.summary()
         out, truth = self.outcome, self.truth
@@ -220,16 +259,8 @@ class ScenarioRun:
             ],
             "false_warning_pairs": len(out.false_pairs),
             "false_pairs": [
-                {
-                    "ids": [self._vid(a), self._vid(b)],
-                    "t": out.first_warning[(a, b)],
-                    "max_p": out.max_p[(a, b)],
-                    "kind": self.warn_kind.get((a, b), ""),
-                    "cause": self.false_cause((a, b)),
-                    # None: the two true courses never came within PET_M of each other.
-                    "true_pet_s": self.true_pet((a, b)),
-                }
-                for a, b in sorted(out.false_pairs, key=lambda q: out.first_warning[q])
+                self._false_pair(q)
+                for q in sorted(out.false_pairs, key=lambda q: out.first_warning[q])
             ],
             "false_warnings": out.false_warnings,
             "max_false_p": max(false_p, default=0.0),
@@ -286,8 +317,11 @@ FALSE_CAUSES = ("background", "following", "near-miss", "near-collision", "spuri
 def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     """Share of safe scenarios with a false warning of each cause (a scenario can count under
     several; ``background`` also split into pairs whose true courses never met, ``apart``,
-    and those that did, ``crossed``), and the false-alarm rate without near collisions (true
-    PET under 1 s: a warning there is defensible; the targets count them all)."""
+    and those that did, ``crossed``), the false-alarm rate without near collisions (the
+    scenario's own pair with a true PET under 1 s), and without any pair that was a serious
+    conflict (``conflict``: courses met, true PET under ``CONFLICT_PET_S`` or smallest time to
+    collision under ``CONFLICT_TTC_S``). A warning there is defensible; the targets count them
+    all."""
     safe = [s for s in per_scenario if s["label"] == "safe"]
     n = max(len(safe), 1)
     out = {
@@ -314,6 +348,9 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     out["false_alarm_rate_without_near_collisions"] = (
         sum(1 for s in safe if any(f.get("cause") != "near-collision" for f in s["false_pairs"]))
         / n
+    )
+    out["false_alarm_rate_without_conflicts"] = (
+        sum(1 for s in safe if any(not f.get("conflict") for f in s["false_pairs"])) / n
     )
     return out
 

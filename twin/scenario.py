@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from vtwin.common.evaluation import min_time_to_collision
 from vtwin.common.geometry import PinholeCamera
 from vtwin.common.paths import RoutePath
 from vtwin.twin.layout import Manoeuvre, TwinLayout, Zone
@@ -627,23 +628,6 @@ def _pet(
     return max(0.0, second[0] - first[1])
 
 
-def _min_ttc(
-    ta: FloatArray, pa: FloatArray, tb: FloatArray, pb: FloatArray, radius: float
-) -> float | None:
-    """The smallest constant-velocity time to collision (centres within ``radius``) over the
-    frames both vehicles are in, s; None if they never are at once or never close."""
-    from vtwin.common.collision import time_to_collision
-
-    common, ia, ib = np.intersect1d(ta, tb, return_indices=True)
-    if not len(common):
-        return None
-    va = pa[ia, 3:4] * np.column_stack([np.cos(pa[ia, 2]), np.sin(pa[ia, 2])])
-    vb = pb[ib, 3:4] * np.column_stack([np.cos(pb[ib, 2]), np.sin(pb[ib, 2])])
-    ttc = time_to_collision(pb[ib, :2] - pa[ia, :2], vb - va, radius)
-    finite = ttc[np.isfinite(ttc)]
-    return float(finite.min()) if len(finite) else None
-
-
 def _max_decel(t: FloatArray, p: FloatArray, until: float | None = None) -> float:
     """The hardest braking, m/s^2 (speed change over 0.25 s windows), up to time ``until``."""
     if until is not None:
@@ -689,7 +673,11 @@ def describe_conflict(world: TwinWorld, plan: ScenarioPlan, truth: ScenarioTruth
     radius = 0.0
     if "s0" in info and "s1" in info:
         radius = (info["s0"].length + info["s0"].width + info["s1"].length + info["s1"].width) / 4
-    ttc = 0.0 if contact is not None else (_min_ttc(ta, pa, tb, pb, radius) if radius else None)
+    ttc = None
+    if contact is not None:
+        ttc = 0.0
+    elif radius:
+        ttc = min_time_to_collision(ta, pa, tb, pb, radius)
     out["min_ttc_s"] = None if ttc is None else round(ttc, 3)
     out["offender_max_decel"] = round(_max_decel(ta, pa, contact), 3)
     return out

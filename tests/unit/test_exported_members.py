@@ -68,6 +68,7 @@ EXPECTED = {
         "assign_frame",
         "average_precision",
         "box_iou",
+        "min_time_to_collision",
         "post_encroachment",
         "summarise_collisions",
         "sweep_thresholds",

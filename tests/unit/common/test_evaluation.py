@@ -9,6 +9,7 @@ from vtwin.common.evaluation import (
     CollisionOutcome,
     TrackingScorer,
     assign_frame,
+    min_time_to_collision,
     post_encroachment,
     summarise_collisions,
 )
@@ -196,6 +197,34 @@ def test_post_encroachment_of_crossing_courses_is_the_gap_between_their_passes()
     pet = post_encroachment(ta, xa, tb, xb, radius=1.5)
     assert pet is not None and 1.2 <= pet <= 1.5
     assert post_encroachment(tb, xb, ta, xa, radius=1.5) == pytest.approx(pet)
+
+
+def _poses(t: np.ndarray, xy: np.ndarray, v: tuple[float, float]) -> np.ndarray:
+    heading = math.atan2(v[1], v[0])
+    return np.column_stack([xy, np.full(len(t), heading), np.full(len(t), math.hypot(*v))])
+
+
+def test_min_time_to_collision_of_two_cars_head_on_is_their_gap_over_their_closing_speed() -> None:
+    """60 m apart at 10 m/s each, centres 3 m from contact: (60 - 3) / 20 s at the start."""
+    ta, xa = _course(0.0, 1.0, (-30.0, 0.0), (10.0, 0.0))
+    tb, xb = _course(0.0, 1.0, (30.0, 0.0), (-10.0, 0.0))
+    got = min_time_to_collision(ta, _poses(ta, xa, (10, 0)), tb, _poses(tb, xb, (-10, 0)), 3.0)
+    # The least is at the last common frame, 0.95 s on: (57 - 19) / 20.
+    assert got == pytest.approx((57.0 - 20.0 * 0.95) / 20.0, abs=1e-9)
+
+
+def test_min_time_to_collision_of_cars_that_never_close_or_never_meet_is_none() -> None:
+    ta, xa = _course(0.0, 2.0, (-30.0, 0.0), (10.0, 0.0))
+    tb, xb = _course(0.0, 2.0, (30.0, 5.0), (-10.0, 0.0))  # passing 5 m apart
+    assert (
+        min_time_to_collision(ta, _poses(ta, xa, (10, 0)), tb, _poses(tb, xb, (-10, 0)), 3.0)
+        is None
+    )
+    tc, xc = _course(5.0, 6.0, (30.0, 0.0), (-10.0, 0.0))  # only once the other has gone
+    assert (
+        min_time_to_collision(ta, _poses(ta, xa, (10, 0)), tc, _poses(tc, xc, (-10, 0)), 3.0)
+        is None
+    )
 
 
 def test_post_encroachment_of_courses_in_adjacent_lanes_is_none() -> None:

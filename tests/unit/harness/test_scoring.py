@@ -51,3 +51,23 @@ def test_background_false_alarms_split_by_whether_the_true_courses_met() -> None
     assert got["false_alarm_background_apart"] == pytest.approx(2 / 4)
     assert got["false_alarm_background_crossed"] == pytest.approx(1 / 4)
     assert got["false_alarm_spurious"] == pytest.approx(1 / 4)
+
+
+def test_the_rate_without_conflicts_leaves_out_only_safe_scenarios_whose_every_pair_was_one() -> (
+    None
+):
+    """A scenario counts without conflicts only where one of its false pairs was not a
+    serious conflict; the plain rate counts every falsely warned safe scenario."""
+    conflict = {**_fp("near-miss", 1.4), "conflict": True}
+    per = [
+        {"label": "safe", "false_pairs": [conflict]},
+        {
+            "label": "safe",
+            "false_pairs": [conflict, {**_fp("background", None), "conflict": False}],
+        },
+        {"label": "safe", "false_pairs": [_fp("spurious", None)]},  # no flag: not a conflict
+        {"label": "safe", "false_pairs": []},
+    ]
+    got = false_alarm_causes(per)
+    assert got["false_alarm_rate_without_conflicts"] == pytest.approx(2 / 4)
+    assert got["false_alarm_rate_without_near_collisions"] == pytest.approx(3 / 4)
