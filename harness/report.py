@@ -263,6 +263,14 @@ def write_report(
             f"{seen['collisions']} of {seen['of']}, detection rate / median lead (s) | | "
             f"{_fmt(seen['collision_recall'])} / {_fmt(seen['median_lead_s'])} | |"
         )
+    causes = first.get("false_alarm_causes")
+    if causes:
+        lines.append(
+            "| false-alarm rate without near collisions / without serious conflicts "
+            "(true PET < 1 s or TTC < 2.1 s; docs/risk.md) | | "
+            f"{_fmt(causes['false_alarm_rate_without_near_collisions'])} / "
+            f"{_fmt(causes['false_alarm_rate_without_conflicts'])} | |"
+        )
     if "det_map50" in first:
         lines.append(
             f"| detection mAP@0.5 / recall | | {_fmt(first['det_map50'], 3)} / "

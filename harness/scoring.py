@@ -223,17 +223,21 @@ class ScenarioRun:
     def _false_pair(self, pair: tuple[int, int]) -> dict[str, Any]:
         out = self.outcome
         pet, ttc = self.true_pet(pair), self.true_min_ttc(pair)
+        cause = self.false_cause(pair)
+        met = pet is not None and (
+            pet < CONFLICT_PET_S or (ttc is not None and ttc < CONFLICT_TTC_S)
+        )
         return {
             "ids": [self._vid(pair[0]), self._vid(pair[1])],
             "t": out.first_warning[pair],
             "max_p": out.max_p[pair],
             "kind": self.warn_kind.get(pair, ""),
-            "cause": self.false_cause(pair),
+            "cause": cause,
             # None: the two true courses never came within PET_M of each other.
             "true_pet_s": pet,
             "true_min_ttc_s": ttc,
-            "conflict": pet is not None
-            and (pet < CONFLICT_PET_S or (ttc is not None and ttc < CONFLICT_TTC_S)),
+            # A near collision (the scenario's own pair, its PET under 1 s) is one too.
+            "conflict": met or cause == "near-collision",
         }
 
     def report(self) -> dict[str, Any]:
@@ -320,8 +324,8 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     and those that did, ``crossed``), the false-alarm rate without near collisions (the
     scenario's own pair with a true PET under 1 s), and without any pair that was a serious
     conflict (``conflict``: courses met, true PET under ``CONFLICT_PET_S`` or smallest time to
-    collision under ``CONFLICT_TTC_S``). A warning there is defensible; the targets count them
-    all."""
+    collision under ``CONFLICT_TTC_S``; or a near collision). A warning there is defensible;
+    the targets count them all."""
     safe = [s for s in per_scenario if s["label"] == "safe"]
     n = max(len(safe), 1)
     out = {

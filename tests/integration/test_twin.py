@@ -330,6 +330,13 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
     assert got["seen_3s"]["of"] == len(cols)
     report = (out / "REPORT.md").read_text()
     assert "| ByteTrack + our prediction |" in report and "| collision_recall | >= 0.95 |" in report
+    causes = got["false_alarm_causes"]
+    assert (
+        causes["false_alarm_rate_without_conflicts"]
+        <= causes["false_alarm_rate_without_near_collisions"]
+        <= got["false_alarm_rate"]
+    )
+    assert "without serious conflicts" in report
     for png in ("detection_vs_lead", "detection_vs_false_alarms", "latency_per_stage"):
         img = cv2.imread(str(out / f"{png}.png"))
         assert img is not None and img.shape[0] > 200, png
