@@ -46,8 +46,9 @@ __all__ = [
 
 MATCH_M = 3.0
 # Two true courses within this of each other share a spot: a false pair whose courses never do
-# was warned of a route one of them did not take (docs/risk.md, "Where the false alarms come
-# from"); one whose courses did is a conflict one of them gave way in.
+# was warned of a route one of them did not take, or of a meeting one of them never reached (it
+# stopped short, or the twin removed it at its route's end; docs/risk.md, "Where the false
+# alarms come from"); one whose courses did is a conflict one of them gave way in.
 PET_M = 1.5
 # A pair whose true courses met (within PET_M) and came under either of these was a serious
 # conflict by the usual measures (forward-collision-warning tests want a warning by a time to

@@ -205,7 +205,8 @@ def _poses(t: np.ndarray, xy: np.ndarray, v: tuple[float, float]) -> np.ndarray:
 
 
 def test_min_time_to_collision_of_two_cars_head_on_is_their_gap_over_their_closing_speed() -> None:
-    """60 m apart at 10 m/s each, centres 3 m from contact: (60 - 3) / 20 s at the start."""
+    """60 m apart at 10 m/s each, contact with centres 3 m apart: the time to collision
+    shrinks as they close, so the least is at the last frame both are seen."""
     ta, xa = _course(0.0, 1.0, (-30.0, 0.0), (10.0, 0.0))
     tb, xb = _course(0.0, 1.0, (30.0, 0.0), (-10.0, 0.0))
     got = min_time_to_collision(ta, _poses(ta, xa, (10, 0)), tb, _poses(tb, xb, (-10, 0)), 3.0)
