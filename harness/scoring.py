@@ -30,7 +30,7 @@ from vtwin.common.pipeline import TickResult
 from vtwin.common.site import SiteConfig
 from vtwin.harness.methods import Method, make_method
 from vtwin.harness.observations import Observation
-from vtwin.twin.truth import MIN_VISIBLE, ScenarioTruth
+from vtwin.twin.truth import MIN_VISIBLE, ScenarioTruth, contact_radius
 
 __all__ = [
     "BRIEF",
@@ -192,33 +192,30 @@ class ScenarioRun:
             return "following"
         return "background"
 
+    def _course(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """True vehicle ``i``'s times (s) and pose rows (x, y, heading, speed)."""
+        tr = self.truth
+        sel = tr.pose_vehicle == i
+        return tr.pose_frame[sel] / tr.fps, tr.pose[sel]
+
     def true_pet(self, pair: tuple[int, int]) -> float | None:
         """The true post-encroachment time of a pair of true vehicles over the whole
         scenario (:func:`post_encroachment`); None for a spurious track or courses that never
         came within ``PET_M``."""
         if min(pair) < 0:
             return None
-        tr = self.truth
-        (ta, xa), (tb, xb) = (
-            (tr.pose_frame[sel] / tr.fps, tr.pose[sel, :2])
-            for sel in (tr.pose_vehicle == i for i in pair)
-        )
-        return post_encroachment(ta, xa, tb, xb, radius=PET_M)
+        (ta, pa), (tb, pb) = (self._course(i) for i in pair)
+        return post_encroachment(ta, pa[:, :2], tb, pb[:, :2], radius=PET_M)
 
     def true_min_ttc(self, pair: tuple[int, int]) -> float | None:
         """The smallest true constant-velocity time to collision of a pair of true vehicles
-        over the scenario (:func:`min_time_to_collision`, centres within the mean of their
-        lengths and widths); None for a spurious track or a pair never on a collision
+        over the scenario (:func:`min_time_to_collision`, centres within
+        :func:`contact_radius`); None for a spurious track or a pair never on a collision
         course."""
         if min(pair) < 0:
             return None
-        tr = self.truth
-        (ta, pa), (tb, pb) = (
-            (tr.pose_frame[sel] / tr.fps, tr.pose[sel])
-            for sel in (tr.pose_vehicle == i for i in pair)
-        )
-        va, vb = (tr.vehicles[i] for i in pair)
-        radius = (va.length + va.width + vb.length + vb.width) / 4
+        (ta, pa), (tb, pb) = (self._course(i) for i in pair)
+        radius = contact_radius(*(self.truth.vehicles[i] for i in pair))
         return min_time_to_collision(ta, pa, tb, pb, radius)
 
     def _false_pair(self, pair: tuple[int, int]) -> dict[str, Any]:

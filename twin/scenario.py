@@ -63,6 +63,7 @@ from vtwin.twin.truth import (
     CollisionEvent,
     ScenarioTruth,
     VehicleInfo,
+    contact_radius,
     footprint,
     footprints_overlap,
     overlap_point,
@@ -670,9 +671,7 @@ def describe_conflict(world: TwinWorld, plan: ScenarioPlan, truth: ScenarioTruth
         lb = info["s1"].length if "s1" in info else 4.5
         pet = _pet(ta, pa[:, :2], la, tb, pb[:, :2], lb, point)
     out["pet_s"] = None if pet is None else round(pet, 3)
-    radius = 0.0
-    if "s0" in info and "s1" in info:
-        radius = (info["s0"].length + info["s0"].width + info["s1"].length + info["s1"].width) / 4
+    radius = contact_radius(info["s0"], info["s1"]) if "s0" in info and "s1" in info else 0.0
     ttc = None
     if contact is not None:
         ttc = 0.0

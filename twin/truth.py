@@ -23,6 +23,7 @@ __all__ = [
     "CollisionEvent",
     "ScenarioTruth",
     "VehicleInfo",
+    "contact_radius",
     "footprint",
     "footprints_overlap",
     "overlap_point",
@@ -224,6 +225,12 @@ class ScenarioTruth:
             ],
             signals={k: list(v) for k, v in d.get("signals", {}).items()},
         )
+
+
+def contact_radius(a: VehicleInfo, b: VehicleInfo) -> float:
+    """Centre distance at which two vehicles count as touching in a time-to-collision test:
+    the mean of their lengths and widths."""
+    return (a.length + a.width + b.length + b.width) / 4
 
 
 def footprint(x: float, y: float, heading: float, length: float, width: float) -> FloatArray:
