@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vtwin.common.site import SiteConfig
+from vtwin.common.site import DEFAULT_FPS, SiteConfig
 from vtwin.services.bus import Keys, ZenohOptions, open_session, wait_for_services
 from vtwin.services.watch import StatusStore
 
@@ -102,17 +102,17 @@ def busy_core() -> subprocess.Popen[bytes]:
 SUBSTREAM = (640, 360)  # the bench scenario's sub-streams, as an IP camera's second stream
 
 
-def bench_suite(cache: Path) -> Path:
-    """The one-scenario, 12 s collision suite the live benchmarks replay, with 640x360
-    sub-streams beside its videos (made once)."""
+def bench_suite(cache: Path, fps: float = DEFAULT_FPS) -> Path:
+    """The one-scenario, 12 s collision suite the live benchmarks replay, its cameras at
+    ``fps``, with 640x360 sub-streams beside its videos (made once per rate)."""
     from vtwin.twin.pathbuild import suite_paths
     from vtwin.twin.suite import SuiteOptions, generate_suite
 
-    out = cache / "bench-pipeline-suite"
+    out = cache / ("bench-pipeline-suite" + ("" if fps == DEFAULT_FPS else f"-{fps:g}fps"))
     manifest = out / "manifest.json"
     if not manifest.is_file() or "substream" not in json.loads(manifest.read_text()):
         generate_suite(
-            SuiteOptions(out=out, scenarios=1, seed=7, duration=12.0, fps=20.0,
+            SuiteOptions(out=out, scenarios=1, seed=7, duration=12.0, fps=fps,
                          collision_share=1.0, progress=False, mix=(("scripted", 1.0),),
                          drivers="perfect", substream=SUBSTREAM)
         )  # fmt: skip
@@ -147,10 +147,12 @@ def live_pipeline(
     model: Path | None = None,
     stream: str = "main",
     detectors: int | None = None,
+    fps: float = DEFAULT_FPS,
 ) -> Iterator[LivePipeline]:
     """Start everything (database and logs under ``cache`` named ``name``), the detectors
     (``detectors`` processes, default one per camera) starting their replay of the cameras'
-    ``stream`` (``main`` or ``sub``) ``lead_s`` seconds from now; stop every process on exit."""
+    ``stream`` (``main`` or ``sub``, cameras at ``fps``) ``lead_s`` seconds from now; stop
+    every process on exit."""
     from vtwin.services.up import (
         ProcessGroup,
         UpOptions,
@@ -160,7 +162,7 @@ def live_pipeline(
     )
     from vtwin.twin.truth import SUBSTREAM_DIR
 
-    suite = bench_suite(cache)
+    suite = bench_suite(cache, fps)
     info = json.loads((suite / "manifest.json").read_text())["scenarios"][0]
     site_file = suite / "site.yaml"
     site = SiteConfig.load(site_file)

@@ -1,4 +1,5 @@
-"""``vtwin bench pipeline``: a 4-camera twin scenario replayed at 20 fps in real time through the
+"""``vtwin bench pipeline``: a 4-camera twin scenario replayed at 20 fps (``--fps``) in real time
+through the
 whole distributed pipeline (router, detector processes running the committed ONNX model, one
 per camera unless ``--detectors`` says fewer, tracker, collision service, logger), measuring
 capture-to-collision-publish latency per tick (the collision service's own measurement),
@@ -19,6 +20,7 @@ from typing import Any
 from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.benchmarks.live import TICKS, busy_core, cpu_seconds, live_pipeline, memory_kib
 from vtwin.common.detection import Detector
+from vtwin.common.site import DEFAULT_FPS
 from vtwin.models import model_path
 
 __all__ = ["add_parser", "measure", "run"]
@@ -32,11 +34,11 @@ TARGET_CPU_SHARE = 0.5  # of every core, idle machine
 
 
 def _run_once(
-    listen: str, cache: Path, model: Path | None, stream: str, detectors: int | None
+    listen: str, cache: Path, model: Path | None, stream: str, detectors: int | None, fps: float
 ) -> dict[str, Any]:
     with live_pipeline(
         "bench-pipeline", listen, cache, lead_s=4.0, model=model, stream=stream,
-        detectors=detectors,
+        detectors=detectors, fps=fps,
     ) as live:  # fmt: skip
         meter = live.cpu_meter()
         duration = float(live.info["duration_s"])
@@ -103,19 +105,21 @@ def measure(
     loaded: bool = True,
     streams: tuple[str, ...] = ("main",),
     detectors: int | None = None,
+    fps: float = DEFAULT_FPS,
 ) -> dict[str, Any]:
-    """The pipeline on an idle machine, then (``loaded``) again with one core kept busy by a
-    competing process; the same figures for both, the second under ``loaded``. With several
-    ``streams`` (``main``, ``sub``: the cameras' 640x360 sub-streams), the first one's figures
-    are at the top and each other's under ``streams``, all from this run."""
+    """The pipeline (cameras at ``fps``) on an idle machine, then (``loaded``) again with one
+    core kept busy by a competing process; the same figures for both, the second under
+    ``loaded``. With several ``streams`` (``main``, ``sub``: the cameras' 640x360
+    sub-streams), the first one's figures are at the top and each other's under ``streams``,
+    all from this run."""
     from vtwin.models import default_model
 
     cache = cache or Path.home() / ".cache" / "vtwin"
-    runs = {s: _stream_runs(listen, cache, model, s, detectors, loaded) for s in streams}
+    runs = {s: _stream_runs(listen, cache, model, s, detectors, loaded, fps) for s in streams}
     first = runs[streams[0]]
     out: dict[str, Any] = {
         "cameras": 4,
-        "fps": 20.0,
+        "fps": fps,
         "model": (model or default_model()).name,
         "cores": os.cpu_count(),
         "stream": streams[0],
@@ -129,14 +133,20 @@ def measure(
 
 
 def _stream_runs(
-    listen: str, cache: Path, model: Path | None, stream: str, detectors: int | None, loaded: bool
+    listen: str,
+    cache: Path,
+    model: Path | None,
+    stream: str,
+    detectors: int | None,
+    loaded: bool,
+    fps: float,
 ) -> dict[str, Any]:
-    idle = _run_once(listen, cache, model, stream, detectors)
+    idle = _run_once(listen, cache, model, stream, detectors, fps)
     out: dict[str, Any] = dict(idle)
     if loaded:
         hog = busy_core()
         try:
-            out["loaded"] = _run_once(listen, cache, model, stream, detectors)
+            out["loaded"] = _run_once(listen, cache, model, stream, detectors, fps)
             out["loaded"]["competitor_cpu_cores"] = round(
                 cpu_seconds(hog.pid) / max(1e-9, time.time() - _started(hog.pid)), 2
             )
@@ -165,7 +175,7 @@ def _started(pid: int) -> float:
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "pipeline",
-        help="a 4-camera scenario at 20 fps in real time through the distributed pipeline",
+        help="a 4-camera scenario at 20 fps (--fps) in real time through the distributed pipeline",
     )
     add_json_argument(p)
     p.add_argument("--listen", default=LISTEN, help="the bench's router")
@@ -191,6 +201,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=None,
         help="detector processes, the four cameras shared out (default: one per camera)",
     )
+    p.add_argument(
+        "--fps",
+        type=float,
+        default=DEFAULT_FPS,
+        help="the cameras' frame rate (a camera's stream set to 10 fps halves the detectors' "
+        "work; a scenario at another rate is rendered once and kept)",
+    )
     p.set_defaults(run=run)
 
 
@@ -204,6 +221,8 @@ def _streams(text: str) -> tuple[str, ...]:
 def run(args: argparse.Namespace) -> int:
     if args.detectors is not None and not 1 <= args.detectors <= 4:
         raise ValueError(f"--detectors must be 1 to 4 processes, got {args.detectors}")
+    if not 1 <= args.fps <= 120:
+        raise ValueError(f"--fps must be 1 to 120 frames a second, got {args.fps:g}")
     if args.model is not None:
         Detector(args.model)  # a missing or unusable model fails now, not in the services
     result = measure(
@@ -212,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
         loaded=not args.no_loaded,
         streams=args.stream,
         detectors=args.detectors,
+        fps=args.fps,
     )
     print_result(result, args.json)
     return 0

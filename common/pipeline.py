@@ -25,7 +25,7 @@ from vtwin.common.messages import (
 from vtwin.common.paths import PathMap
 from vtwin.common.peers import PeerTracker
 from vtwin.common.prediction import PredictionConfig, Predictions, Predictor
-from vtwin.common.risk import AlarmRule, RiskModel
+from vtwin.common.risk import RiskModel
 from vtwin.common.rules import SiteRules
 from vtwin.common.site import SiteConfig
 from vtwin.common.tracking import Tracker, TrackerConfig, TrackSnapshot
@@ -204,7 +204,7 @@ class FusionStage:
         self.site = site
         self.views = camera_views(site)
         self._index = {v.id: k for k, v in enumerate(self.views)}
-        prediction = thr.prediction()
+        prediction = thr.prediction(site.fps)
         if previous:
             prediction = replace(
                 prediction,
@@ -288,9 +288,7 @@ class CollisionStage:
         thr = site.thresholds
         model = None
         if not kinematic:
-            model = RiskModel(
-                thr.collision(), rules, thr.risk(), AlarmRule(thr.alarm_p, thr.alarm_hold)
-            )
+            model = RiskModel(thr.collision(), rules, thr.risk(), thr.alarm(site.fps))
         return cls(thr.collision(), lambda xy: site.zone_of([xy]), model, thr.alarm_p)
 
     def set_signal(self, tls: str, state: str, t: float | None = None) -> None:

@@ -24,11 +24,12 @@ from vtwin.common.conflicts import JunctionRules, StopLine, rules_from_hand
 from vtwin.common.geometry import PinholeCamera
 from vtwin.common.paths import PathMap
 from vtwin.common.prediction import PredictionConfig
-from vtwin.common.risk import RiskConfig
+from vtwin.common.risk import AlarmRule, RiskConfig
 from vtwin.common.rules import RulesError, SiteRules
 from vtwin.common.tracking import TrackerConfig
 
 __all__ = [
+    "DEFAULT_FPS",
     "CameraConfig",
     "CameraPose",
     "GroundConfig",
@@ -41,6 +42,9 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 C = TypeVar("C")
+DEFAULT_FPS = 20.0  # a site's frame rate unless its file says (the twin renders at 20 fps)
+# Thresholds older site files gave in ticks, read as seconds at the file's fps.
+TICK_KEYS = {"history_k": "history_step_s", "accel_ticks": "accel_s", "alarm_hold": "alarm_hold_s"}
 
 
 class SiteConfigError(ValueError):
@@ -64,7 +68,10 @@ def _f(
 class Thresholds:
     """Algorithm thresholds, metres and seconds (paper symbols in brackets). The defaults are
     those of the stages' own configs (:class:`TrackerConfig`, :class:`PredictionConfig`,
-    :class:`CollisionConfig`), so a site that sets nothing runs as the bare stages do."""
+    :class:`CollisionConfig`), so a site that sets nothing runs as the bare stages do. The
+    stages count some in ticks; the site file says seconds, so a site's cameras at another
+    frame rate (``SiteConfig.fps``) keep the same method: :meth:`prediction` and
+    :meth:`alarm` convert at the rate given (at 20 fps, the stages' own tick counts)."""
 
     d_path: float = _f(
         PredictionConfig.d_path, "path association radius [D_path], m", 0, 50, lo_open=True
@@ -77,18 +84,26 @@ class Thresholds:
     )
     n_future: int = _f(PredictionConfig.n_future, "future points per hypothesis [N]", 2, 1000)
     history_l: int = _f(PredictionConfig.history_l, "retained history samples [L]", 1, 100)
-    history_k: int = _f(PredictionConfig.history_k, "ticks between retained samples [K]", 1, 100)
+    history_step_s: float = _f(
+        PredictionConfig.history_k / DEFAULT_FPS,
+        "time between retained samples [K / fps], s (at least one tick)",
+        0,
+        10,
+    )
     alarm_p: float = _f(0.65, "probability at which a risk is an alarm", 0, 1)
-    alarm_hold: int = _f(1, "ticks a pair's p must stay >= alarm_p to be an alarm", 1, 1000)
+    alarm_hold_s: float = _f(
+        0.0, "how long after its first tick a pair's p must stay >= alarm_p to alarm, s", 0, 60
+    )
     max_missed_s: float = _f(
         TrackerConfig.max_missed_s, "how long a track coasts without detections, s", 0, 10
     )
     min_hits: int = _f(TrackerConfig.min_hits, "detections before a track is confirmed", 1, 50)
-    accel_ticks: int = _f(
-        PredictionConfig.accel_ticks,
-        "ticks of history the forecast's acceleration is fitted over (0: none)",
+    accel_s: float = _f(
+        PredictionConfig.accel_ticks / DEFAULT_FPS,
+        "history the forecast's acceleration is fitted over, s (at least the samples' window; "
+        "0: none)",
         0,
-        1000,
+        60,
     )
     ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
     min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
@@ -99,16 +114,34 @@ class Thresholds:
             d_trk=self.d_trk, max_missed_s=self.max_missed_s, min_hits=self.min_hits
         )
 
-    def prediction(self) -> PredictionConfig:
-        """Settings for :class:`vtwin.common.prediction.Predictor`."""
+    def history_k(self, fps: float) -> int:
+        """``history_step_s`` in ticks at ``fps`` frames a second [K], at least 1."""
+        return max(1, round(self.history_step_s * fps))
+
+    def accel_ticks(self, fps: float) -> int:
+        """``accel_s`` in ticks at ``fps``; 0 where it is 0, else at least the history window
+        (:attr:`PredictionConfig.span`) and 3 ticks."""
+        if self.accel_s == 0:
+            return 0
+        span = (self.history_l - 1) * self.history_k(fps) + 1
+        return max(round(self.accel_s * fps), span, 3)
+
+    def prediction(self, fps: float = DEFAULT_FPS) -> PredictionConfig:
+        """Settings for :class:`vtwin.common.prediction.Predictor` on cameras at ``fps``
+        frames a second (the predictor counts ticks; the site file says seconds)."""
         return PredictionConfig(
             d_path=self.d_path,
             history_l=self.history_l,
-            history_k=self.history_k,
+            history_k=self.history_k(fps),
             horizon_s=self.horizon_s,
             n_future=self.n_future,
-            accel_ticks=self.accel_ticks,
+            accel_ticks=self.accel_ticks(fps),
         )
+
+    def alarm(self, fps: float = DEFAULT_FPS) -> AlarmRule:
+        """The alarm rule (:class:`vtwin.common.risk.AlarmRule`) at ``fps``: ``alarm_p`` held
+        for ``1 + alarm_hold_s * fps`` consecutive ticks."""
+        return AlarmRule(self.alarm_p, 1 + round(self.alarm_hold_s * fps))
 
     def risk(self) -> RiskConfig:
         """Settings for :class:`vtwin.common.risk.RiskModel` (the expectation model)."""
@@ -281,6 +314,13 @@ class SiteConfig:
     """A whole site."""
 
     site: str = _f("default", "site name, used in the Zenoh key space")
+    fps: float = _f(
+        DEFAULT_FPS,
+        "the cameras' frame rate, frames/s: the tracker ticks once a frame, and thresholds "
+        "in seconds are counted in its ticks",
+        1,
+        240,
+    )
     paths: str = _f("paths.json", "paths file, relative to the site file")
     cameras: list[CameraConfig] = _f([], "cameras")
     zones: list[ZoneConfig] = _f([], "zones")
@@ -329,7 +369,7 @@ class SiteConfig:
     @classmethod
     def from_dict(cls, doc: Any, where: str = "<site>", base_dir: Path | None = None) -> SiteConfig:
         """Parse and validate; errors name ``where`` and the key."""
-        site = _parse(cls, doc, where, "")
+        site = _parse(cls, _from_ticks(doc, where), where, "")
         for check in _SITE_CHECKS:
             check(site, where)
         return dataclasses.replace(site, base_dir=base_dir or Path("."), where=where)
@@ -366,6 +406,30 @@ class SiteConfig:
 
 def _err(where: str, key: str, problem: str) -> SiteConfigError:
     return SiteConfigError(f"{where}: {key or '<top level>'}: {problem}")
+
+
+def _from_ticks(doc: Any, where: str) -> Any:
+    """An older site file's tick-counted thresholds (:data:`TICK_KEYS`) as the seconds they
+    meant at the file's ``fps``; anything else is left to the parser to judge."""
+    if not isinstance(doc, Mapping) or not isinstance(doc.get("thresholds"), Mapping):
+        return doc
+    thr = dict(doc["thresholds"])
+    if not any(k in thr for k in TICK_KEYS):
+        return doc
+    meta = {f.name: f.metadata for f in dataclasses.fields(SiteConfig)}
+    fps = _value(float, doc.get("fps", DEFAULT_FPS), where, "fps", meta["fps"])
+    for old, new in TICK_KEYS.items():
+        if old not in thr:
+            continue
+        ticks = thr.pop(old)
+        key = f"thresholds.{old}"
+        if new in thr:
+            raise _err(where, key, f"give {old} (ticks, as older files did) or {new}, not both")
+        least = 0 if old == "accel_ticks" else 1
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < least:
+            raise _err(where, key, f"must be an integer >= {least} (ticks), got {ticks!r}")
+        thr[new] = (ticks - 1 if old == "alarm_hold" else ticks) / fps
+    return {**doc, "thresholds": thr}
 
 
 def _parse(cls: type[C], doc: Any, where: str, key: str) -> C:

@@ -130,7 +130,7 @@ def _bus_run(
             for info in manifest["scenarios"]:
                 sid, label = info["id"], info["label"]
                 pairs = [(c.id, str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
-                start_at = mid_slot_start(3.0)  # detectors load the model meanwhile
+                start_at = mid_slot_start(3.0, 1.0 / site.fps)  # detectors load the model meanwhile
                 first_start = min(first_start, start_at)
                 start_detectors(group, opts, pairs, start_at)
                 # The scenario's signal states, stamped like its frames (as `vtwin up` does).

@@ -136,7 +136,6 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
     check_suite(suite, ("site.yaml",))
     site = SiteConfig.load(suite / "site.yaml")  # a malformed site names its key first
     check_suite(suite)
-    path_map = suite_paths(suite, opts.paths, opts.progress)
     manifest = json.loads((suite / "manifest.json").read_text())
     src = opts.observing
     if src.source == "video" and src.stream == "sub" and "substream" not in manifest:
@@ -144,6 +143,14 @@ def evaluate_suite(opts: EvalOptions) -> dict[str, Any]:
             f"{suite}: --stream sub, but this suite has no sub-streams (make it with "
             "`vtwin twin suite --substream 640x360`)"
         )
+    rates = sorted({float(i["fps"]) for i in manifest["scenarios"]} - {site.fps})
+    if rates:
+        raise ValueError(
+            f"{suite}: site.yaml says fps {site.fps:g}, but scenarios were rendered at "
+            f"{', '.join(f'{r:g}' for r in rates)} fps; the method counts its ticks at the "
+            "site's fps, so set site.yaml's fps to the scenarios' rate"
+        )
+    path_map = suite_paths(suite, opts.paths, opts.progress)
     det_scorer = DetectionScorer(class_agnostic=True)
     per_camera = {c.id: DetectionScorer(class_agnostic=True) for c in site.cameras}
     totals = {m: MethodTotals() for m in opts.methods}

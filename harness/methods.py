@@ -52,8 +52,8 @@ class TtcPipeline:
     every pair of live tracks with TTC < ``horizon_s`` (3 s, SUMO's SSM default) within ``d``
     is warned with ``p = 1``; no path maps, no prediction."""
 
-    def __init__(self, path_map: PathMap, thr: Thresholds) -> None:
-        self.pipe = SitePipeline(path_map, thr.tracker(), thr.prediction(), thr.collision())
+    def __init__(self, path_map: PathMap, thr: Thresholds, fps: float) -> None:
+        self.pipe = SitePipeline(path_map, thr.tracker(), thr.prediction(fps), thr.collision())
         self.thr = thr
 
     def step(
@@ -85,7 +85,7 @@ class PaperPipeline:
             thr.d_trk,
             thr.d_path,
             thr.history_l,
-            thr.history_k,
+            thr.history_k(fps),
             thr.n_future,
             thr.d,
             thr.dt,
@@ -163,7 +163,7 @@ def make_method(name: str, site: SiteConfig, path_map: PathMap, fps: float) -> M
     if name == "paper":
         return PaperPipeline(path_map, thr, fps)
     if name == "ttc":
-        return TtcPipeline(path_map, thr)
+        return TtcPipeline(path_map, thr, fps)
     if name in PEERS:
         return WireChain(site, path_map, make_peer(name, fps, thr.tracker()))
     if name == "ours":

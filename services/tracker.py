@@ -140,7 +140,7 @@ class TrackerOptions:
     site: Path
     zenoh: ZenohOptions
     paths: Path | None = None
-    tick_s: float = AlignConfig.period_s
+    tick_s: float | None = None  # None: one frame of the site's cameras (1 / its fps)
     max_wait_s: float = AlignConfig.max_wait_s
     queue: int = 1024
     status_period_s: float = 1.0
@@ -166,6 +166,8 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             f"--max-clock-offset-s must be more than {ClockConfig.deadband_s} s (offsets "
             f"within that are left alone), got {opts.max_clock_offset_s}"
         )
+    if opts.tick_s is not None and not opts.tick_s > 0:
+        raise ValueError(f"--tick-s must be > 0 seconds, got {opts.tick_s}")
     site, path_map = load_site_and_paths(opts.site, opts.paths)
     keys = Keys(site.site)
     stage = FusionStage(site, path_map)
@@ -185,7 +187,10 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         )
     known = {c.id for c in site.cameras}
     aligner: FrameAligner[DetectionsMessage] = FrameAligner(
-        AlignConfig(period_s=opts.tick_s, max_wait_s=opts.max_wait_s)
+        AlignConfig(
+            period_s=1.0 / site.fps if opts.tick_s is None else opts.tick_s,
+            max_wait_s=opts.max_wait_s,
+        )
     )
     inbox: BoundedQueue[tuple[float, bytes]] = BoundedQueue(opts.queue)
     clocks = CameraClocks(ClockConfig(max_offset_s=opts.max_clock_offset_s))
@@ -364,7 +369,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--tick-s",
         type=float,
         default=d.tick_s,
-        help="tick length, seconds: one frame per camera per tick (0.05 suits 20 fps cameras)",
+        help="tick length, seconds: one frame per camera per tick (default: 1 / the site's "
+        "fps, 0.05 for 20 fps cameras)",
     )
     p.add_argument(
         "--max-wait-ms",

@@ -275,7 +275,7 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     group = ProcessGroup(child_env(opts.listen), opts.log_dir)
     try:
         start_services(group, opts)
-        start_at = mid_slot_start(opts.start_delay_s)
+        start_at = mid_slot_start(opts.start_delay_s, 1.0 / site.fps)
         truth = signal_truth(opts.sources)
         # The scenario's signal feed, stamped like its frames (sent again every 2 s for a
         # collision service that restarts); from this process: no interpreter more to start

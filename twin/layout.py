@@ -17,7 +17,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vtwin.common.geometry import PinholeCamera
-from vtwin.common.site import CameraConfig, CameraPose, Intrinsics, SiteConfig, ZoneConfig
+from vtwin.common.site import (
+    DEFAULT_FPS,
+    CameraConfig,
+    CameraPose,
+    Intrinsics,
+    SiteConfig,
+    ZoneConfig,
+)
 from vtwin.twin.network import Network
 
 __all__ = [
@@ -243,8 +250,9 @@ class TwinLayout:
     cameras: tuple[CameraSpec, ...]
     manoeuvres: tuple[Manoeuvre, ...]
 
-    def site_config(self, name: str = "twin") -> SiteConfig:
-        """The ``common/site.py`` view: cameras with model and derived homography, zones."""
+    def site_config(self, name: str = "twin", fps: float = DEFAULT_FPS) -> SiteConfig:
+        """The ``common/site.py`` view: cameras (at ``fps``) with model and derived
+        homography, zones."""
         cams = []
         for c in self.cameras:
             m = c.model
@@ -270,7 +278,7 @@ class TwinLayout:
                 [z.center[0] + z.radius * np.cos(a), z.center[1] + z.radius * np.sin(a)], axis=1
             )
             zones.append(ZoneConfig(id=z.id, polygon=np.round(poly, 3).tolist()))
-        return SiteConfig(site=name, paths="paths.json", cameras=cams, zones=zones)
+        return SiteConfig(site=name, fps=fps, paths="paths.json", cameras=cams, zones=zones)
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from vtwin.common.geometry import apply_homography
 from vtwin.common.progress import bar_disabled
-from vtwin.common.site import SiteConfig
+from vtwin.common.site import DEFAULT_FPS, SiteConfig
 from vtwin.twin.layout import (
     CameraSpec,
     TwinLayout,
@@ -82,7 +82,7 @@ class SuiteOptions:
     scenarios: int = 10
     seed: int = 0
     duration: float = 15.0
-    fps: float = 20.0
+    fps: float = DEFAULT_FPS
     collision_share: float = 0.5
     video: bool = True
     width: int = 1280
@@ -172,8 +172,10 @@ def build_site(
     height: int = 720,
     cameras_file: Path | None = None,
     min_px_per_m: float | None = None,
+    fps: float = DEFAULT_FPS,
 ) -> TwinLayout:
-    """Network, zones, cameras and manoeuvres; writes ``site.yaml`` and ``layout.json``.
+    """Network, zones, cameras and manoeuvres; writes ``site.yaml`` (cameras at ``fps``)
+    and ``layout.json``.
 
     Cameras come from ``cameras_file`` when given, else they are placed automatically.
     """
@@ -204,7 +206,7 @@ def build_site(
     if not layout.manoeuvres:
         raise ValueError(f"{net_path}: no routes pass through the camera zones")
     layout.save(out / "layout.json")
-    layout.site_config(name=name).save(out / "site.yaml")
+    layout.site_config(name=name, fps=fps).save(out / "site.yaml")
     return layout
 
 
@@ -411,6 +413,7 @@ def generate_suite(opts: SuiteOptions) -> dict[str, Any]:
         opts.height,
         opts.cameras_file,
         opts.min_px_per_m,
+        opts.fps,
     )
     labels = _labels(opts.scenarios, opts.collision_share)
     # Which kinds the network can stage needs its conflicts, not the rendered scene.

@@ -261,8 +261,9 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 
 def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
     """An 8-camera site served by two detector processes of four cameras each (--detectors 2):
-    every camera reported up by the tracker, each by its own status, tracks published;
-    quarter-speed replay so eight cameras fit on a 2-core machine."""
+    every camera reported up by the tracker, each by its own status, tracks published, one
+    tick a frame of the site's 10 fps cameras; quarter-speed replay so eight cameras fit on a
+    2-core machine."""
     from vtwin.services.watch import Recorder
     from vtwin.twin.pathbuild import PathBuildOptions, build_paths
     from vtwin.twin.suite import SuiteOptions, generate_suite
@@ -298,12 +299,15 @@ def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
                             serving[c] = st.counts.get("cameras_in_process", 0)
                 time.sleep(0.2)
             tracks, _ = rec.take()
+            counts = rec.status.counts("tracker")
         assert up.wait(timeout=30) == 0
     finally:
         if up.poll() is None:
             up.send_signal(signal.SIGTERM)
             up.wait(timeout=20)
     assert seen_up == {f"cam{k}" for k in range(1, 9)}
+    # The site's cameras run at 10 fps: the tracker ticks once a frame, 4 s x 10.
+    assert counts.get("ticks") == 40, counts
     assert len(tracks) >= 30
     assert serving == {f"cam{k}": 4 for k in range(1, 9)}
     logs = sorted(p.name for p in (tmp_path / "logs").glob("detector-*.log"))

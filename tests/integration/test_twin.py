@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial import cKDTree
 
 from tests.helpers import SMALL_SUITE, netgenerate, vtwin
@@ -227,6 +228,25 @@ def test_eval_from_truth_prints_the_documented_metrics(small_suite: Path) -> Non
     assert 0.0 <= out["collision_recall"] <= 1.0
     assert out["mota"] > 0.5  # noised truth boxes: tracking must mostly work
     assert {s["label"] for s in out["per_scenario"]} == {"collision", "safe"}
+
+
+def test_a_suite_at_10_fps_says_so_and_eval_tracks_it_at_that_rate(tmp_path: Path) -> None:
+    """Cameras at 10 fps: the site file says fps 10 (the tracker ticks at that rate, the
+    thresholds' seconds are counted in its ticks) and eval tracks it and sees its collision; a site
+    file whose fps is not the scenarios' rate is refused, naming both."""
+    out = tmp_path / "f10"
+    generate_suite(SuiteOptions(out=out, **{**SMALL_SUITE, "video": False, "fps": 10.0}))
+    site = SiteConfig.load(out / "site.yaml")
+    assert site.fps == 10.0 and site.thresholds.prediction(site.fps).history_k == 1
+    res = vtwin("eval", str(out), "--json", timeout=600)
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout)
+    assert got["mota"] > 0.5 and got["collision_recall_any_p"] == 1.0
+    doc = yaml.safe_load((out / "site.yaml").read_text())
+    (out / "site.yaml").write_text(yaml.safe_dump({**doc, "fps": 20.0}))
+    res = vtwin("eval", str(out), "--json", timeout=600)
+    assert res.returncode == 1
+    assert "fps 20" in res.stderr and "rendered at 10 fps" in res.stderr
 
 
 def test_cameras_can_be_read_from_a_camera_list(tmp_path: Path) -> None:

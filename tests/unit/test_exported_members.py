@@ -178,6 +178,7 @@ EXPECTED = {
         "track_distance",
     ],
     "vtwin.common.site": [
+        "DEFAULT_FPS",
         "CameraConfig",
         "CameraPose",
         "GroundConfig",

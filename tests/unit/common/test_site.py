@@ -63,6 +63,16 @@ def _bad(doc: dict, tmp_path: Path) -> str:
         (lambda d: d["thresholds"].update(alarm_p=1.5), "thresholds.alarm_p", "must be <= 1"),
         (lambda d: d["thresholds"].update(n_future=2.5), "thresholds.n_future", "integer"),
         (lambda d: d["thresholds"].update(dt="fast"), "thresholds.dt", "number"),
+        (lambda d: d.update(fps=0), "fps", "must be >= 1"),
+        (lambda d: d.update(fps="fast"), "fps", "number"),
+        (lambda d: d["thresholds"].update(history_k=1.5), "thresholds.history_k", "integer"),
+        (lambda d: d["thresholds"].update(alarm_hold=0), "thresholds.alarm_hold", ">= 1"),
+        (
+            lambda d: d["thresholds"].update(accel_ticks=20, accel_s=1.0),
+            "thresholds.accel_ticks",
+            "not both",
+        ),
+        (lambda d: d.update(fps=-5, thresholds={"history_k": 2}), "fps", "must be >= 1"),
         (
             lambda d: d["cameras"][0].update(homography=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
             "cameras[0].homography",
@@ -124,6 +134,45 @@ def test_thresholds_configure_every_stage() -> None:
     assert thr.prediction().d_path == thr.d_path
     assert thr.collision().dt == thr.dt
     assert thr.tracker().min_hits == thr.min_hits
+
+
+@pytest.mark.parametrize("fps", [10.0, 20.0, 25.0, 30.0])
+def test_thresholds_mean_the_same_seconds_at_any_frame_rate(fps: float) -> None:
+    """The stages count ticks; at each rate they are the site file's seconds (at 20 fps, the
+    stages' own defaults: a site that sets nothing runs as the bare stages do)."""
+    from vtwin.common.prediction import PredictionConfig
+
+    thr = SiteConfig().thresholds
+    pred, alarm = thr.prediction(fps), thr.alarm(fps)
+    assert pred.history_k / fps == pytest.approx(thr.history_step_s, abs=0.5 / fps + 1e-9)
+    assert pred.accel_ticks / fps == pytest.approx(thr.accel_s, abs=0.5 / fps + 1e-9)
+    assert alarm.hold == 1
+    held = SiteConfig.from_dict({"thresholds": {"alarm_hold_s": 0.2}}).thresholds.alarm(fps)
+    assert (held.hold - 1) / fps == pytest.approx(0.2, abs=0.5 / fps + 1e-9)
+    if fps == 20.0:
+        assert pred == PredictionConfig()
+
+
+def test_a_short_acceleration_window_is_the_history_window_at_least() -> None:
+    thr = SiteConfig.from_dict({"thresholds": {"accel_s": 0.05}}).thresholds
+    pred = thr.prediction(20.0)
+    assert pred.accel_ticks == pred.span == 9
+    assert SiteConfig.from_dict({"thresholds": {"accel_s": 0}}).thresholds.accel_ticks(20) == 0
+
+
+@pytest.mark.parametrize("fps", [10, 20, 25])
+def test_an_older_site_files_ticks_are_read_as_the_seconds_they_meant(fps: int) -> None:
+    """``history_k``, ``accel_ticks`` and ``alarm_hold`` were ticks at the file's rate: read,
+    they give the stages exactly those ticks, and the file written again says seconds."""
+    old = {"fps": fps, "thresholds": {"history_k": 3, "accel_ticks": 24, "alarm_hold": 2}}
+    site = SiteConfig.from_dict(old)
+    assert site.thresholds.prediction(fps).history_k == 3
+    assert site.thresholds.prediction(fps).accel_ticks == 24
+    assert site.thresholds.alarm(fps).hold == 2
+    written = site.to_dict()["thresholds"]
+    assert not {"history_k", "accel_ticks", "alarm_hold"} & set(written)
+    assert written["history_step_s"] == pytest.approx(3 / fps)
+    assert SiteConfig.from_dict(site.to_dict()) == site
 
 
 def test_a_camera_names_its_own_detect_model(tmp_path: Path) -> None:
