@@ -78,9 +78,13 @@ class SitePipeline:
         t0 = time.perf_counter()
         snap = self.tracker.update(t, centroids)
         t1 = time.perf_counter()
-        # Only tracks detected lately are predicted (see PredictionConfig.max_coast_s).
-        live = snap.confirmed & (t - snap.last_hit <= self.predictor.config.max_coast_s + 1e-9)
-        pred = self.predictor.predict(t, snap.ids[live], snap.xy[live], snap.velocity[live])
+        # Only tracks detected lately are predicted (see PredictionConfig.max_coast_s); the
+        # others coast, keeping their history.
+        live = snap.confirmed
+        coasting = t - snap.last_hit > self.predictor.config.max_coast_s + 1e-9
+        pred = self.predictor.predict(
+            t, snap.ids[live], snap.xy[live], snap.velocity[live], coasting[live]
+        )
         t2 = time.perf_counter()
         risks = assess_collisions(pred, self.collision) if collisions else []
         t3 = time.perf_counter()

@@ -564,15 +564,24 @@ class Predictor:
         return self._curves
 
     def predict(
-        self, t: float, track_ids: ArrayLike, xy: ArrayLike, velocity: ArrayLike | None = None
+        self,
+        t: float,
+        track_ids: ArrayLike,
+        xy: ArrayLike,
+        velocity: ArrayLike | None = None,
+        coasting: ArrayLike | None = None,
     ) -> Predictions:
         """Associate the tracks' current positions, record them, and predict their futures.
 
         Args:
             t: tick time, seconds.
-            track_ids: ``(V,)`` ids of the live tracks to predict.
+            track_ids: ``(V,)`` ids of the live tracks.
             xy: ``(V, 2)`` their positions, metres.
             velocity: ``(V, 2)`` m/s, used where the history is too short for a slope.
+            coasting: ``(V,) bool``, tracks not detected lately (``max_coast_s``): they keep
+                their history, this tick a gap in it, and are not predicted. A track left out
+                of ``track_ids`` loses its history: one missed frame too many would restart a
+                vehicle seen every other frame (measured at 10 fps) from nothing. None: none.
 
         Returns:
             :class:`Predictions` for every track that has at least one hypothesis.
@@ -585,7 +594,16 @@ class Predictor:
             if velocity is None
             else np.asarray(velocity, dtype=np.float64).reshape(-1, 2)
         )
+        gap = (
+            np.zeros(len(ids), dtype=bool)
+            if coasting is None
+            else np.asarray(coasting, dtype=bool).reshape(-1)
+        )
         assoc = self.path_map.associate(pos, cfg.d_path)
+        if gap.any():
+            keep = ~gap[assoc.det]
+            a = assoc
+            assoc = Association(a.det[keep], a.path[keep], a.index[keep], a.dist[keep], a.arc[keep])
         hist = self.history
         hist.record(t, ids, assoc)
         self._route_evidence(t, assoc)
@@ -604,7 +622,7 @@ class Predictor:
         empty = ~consistent.any(axis=1)
         mask = np.where(empty[:, None], newest, consistent)  # (V, P)
         min_age = cfg.span if cfg.min_age is None else cfg.min_age
-        mask &= (hist.age >= min_age)[:, None]
+        mask &= ((hist.age >= min_age) & ~gap)[:, None]
 
         # Least-squares slope of arc length over time, per (track, path).
         tt = (hist.t[slots] - t)[None, :, None]

@@ -167,6 +167,30 @@ def test_a_coasting_track_is_not_predicted_by_the_pipeline() -> None:
     assert len(tick.tracks) == 1 and len(tick.predictions) == 0
 
 
+def test_a_track_seen_every_other_frame_keeps_its_history_through_the_gaps() -> None:
+    """A vehicle detected every other frame (half-hidden, or a camera at half the rate) coasts
+    between detections: it keeps its history, so it is predicted once its window is full, and
+    its speed comes from the frames it was seen on. Dropped from the history at each gap, it
+    would never be predicted (measured: a crossing vehicle at 10 fps, never warned)."""
+    from vtwin.common.pipeline import SitePipeline
+    from vtwin.common.tracking import TrackerConfig
+
+    route = straight_path("r", [0, 0], [200, 0])
+    cfg = PredictionConfig(history_l=5, history_k=1, max_coast_s=0.05)
+    pipe = SitePipeline(PathMap([route]), TrackerConfig(min_hits=1), cfg)
+    predicted = []
+    for k in range(30):
+        seen = k % 2 == 0
+        tick = pipe.step(k / 10.0, [[10 + k * 1.2, 0]] if seen else np.zeros((0, 2)))
+        predicted.append(len(tick.predictions))
+        if not seen:
+            assert len(tick.predictions) == 0  # coasting: not predicted
+    assert all(predicted[k] == 1 for k in range(cfg.span + 1, 30, 2))
+    last = pipe.step(3.0, [[10 + 30 * 1.2, 0]])
+    assert last.predictions.owner.tolist() == [1]
+    assert last.predictions.speed[0] == pytest.approx(12.0, abs=0.5)
+
+
 def _run_braking(
     pred: Predictor, route: RoutePath, v0: float, a: float, n_ticks: int, s0: float = 5.0
 ):
