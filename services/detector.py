@@ -164,17 +164,27 @@ def _open_source(source: str) -> tuple[cv2.VideoCapture | None, bool]:
     return cap, True
 
 
-def check_source(source: str) -> str | None:
+def check_source(source: str, fps: float | None = None) -> str | None:
     """What stops a source from being read (None: nothing): a file that is missing or of which
-    OpenCV reads no frame. A live source is taken as given: a camera may come up later."""
+    OpenCV reads no frame, or, given the site's ``fps``, one recorded at another rate (the
+    tracker ticks once a frame of the site: a 25 fps file into 20 fps ticks loses a frame in
+    five). A live source is taken as given: a camera may come up later."""
     if is_live(source):
         return None
     if not Path(source).is_file():
         return "file not found"
     cap = cv2.VideoCapture(source)
     ok = cap.isOpened() and cap.read()[0]
+    rate = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if ok else 0.0
     cap.release()
-    return None if ok else "OpenCV cannot read a frame of it"
+    if not ok:
+        return "OpenCV cannot read a frame of it"
+    if fps is not None and rate > 0 and abs(rate - fps) > 0.01 * fps:
+        return (
+            f"recorded at {rate:g} fps, but the site's cameras run at {fps:g} (set the site "
+            f"file's fps: {rate:g})"
+        )
+    return None
 
 
 class LiveSource:

@@ -155,13 +155,14 @@ def resolve_sources(
     return list(zip(cams, sources, strict=True))
 
 
-def check_sources(pairs: Sequence[tuple[str, str]]) -> None:
-    """Every file source exists and OpenCV reads a frame of it; a URL or device number is
-    taken as given (a live camera may come up later)."""
+def check_sources(pairs: Sequence[tuple[str, str]], fps: float | None = None) -> None:
+    """Every file source exists, OpenCV reads a frame of it and (given the site's ``fps``) it
+    was recorded at that rate; a URL or device number is taken as given (a live camera may
+    come up later)."""
     from vtwin.services.detector import check_source
 
     for cam, src in pairs:
-        problem = check_source(src)
+        problem = check_source(src, fps)
         if problem:
             raise ValueError(f"camera {cam}: source {src}: {problem}")
 
@@ -271,7 +272,7 @@ def run_up(opts: UpOptions, stop: StopFlag | None = None) -> int:
     pairs = resolve_sources(site, opts.sources, opts.cameras)
     for model in {camera_model(site, cam, opts.model) for cam, _ in pairs}:
         Detector(model)
-    check_sources(pairs)
+    check_sources(pairs, site.fps)
     group = ProcessGroup(child_env(opts.listen), opts.log_dir)
     try:
         start_services(group, opts)

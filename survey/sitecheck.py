@@ -34,7 +34,7 @@ def _source(site: SiteConfig, cam_id: str) -> tuple[str, str | None]:
         src = camera_source(site, cam_id, None)
     except ValueError as exc:
         return "", str(exc)
-    return src, check_source(src)
+    return src, check_source(src, site.fps)
 
 
 def check_site(file: Path) -> dict[str, Any]:
@@ -105,6 +105,7 @@ def check_site(file: Path) -> dict[str, Any]:
     return {
         "site": site.site,
         "file": str(file),
+        "fps": site.fps,
         "cameras": cams,
         "zones": zones,
         "paths": paths,
@@ -115,7 +116,7 @@ def check_site(file: Path) -> dict[str, Any]:
 
 
 def _print(report: dict[str, Any]) -> None:
-    print(f"site {report['site']} ({report['file']})")
+    print(f"site {report['site']} ({report['file']}), cameras at {report['fps']:g} fps")
     for c in report["cameras"]:
         print(
             f"  camera {c['id']}: {c['source'] or '(no source)'}"

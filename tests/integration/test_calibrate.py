@@ -200,7 +200,7 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     res = vtwin("site", "check", str(site), "--json")
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout)
-    assert report["problems"] == []
+    assert report["problems"] == [] and report["fps"] == 20.0  # the default: a 20 fps video
     assert report["cameras"][0]["calibration"] == "homography"
     assert report["cameras"][0]["source"] == str(tmp_path / "north.mp4")
     rules = report["paths"]

@@ -6,7 +6,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import cv2
 import msgpack
+import numpy as np
 import pytest
 
 from tests.helpers import vtwin
@@ -189,8 +191,9 @@ def test_malformed_messages_are_counted_and_the_tracker_keeps_serving(
 
 
 def test_up_checks_every_input_before_starting(bus_suite: Path, tmp_path: Path) -> None:
-    """A missing video, an unreadable one, no path map: one line naming it (and, for the path
-    map, the commands that make one), exit 1, nothing started."""
+    """A missing video, an unreadable one, one recorded at another rate than the site's
+    cameras, no path map: one line naming it (and, for the path map, the commands that make
+    one), exit 1, nothing started."""
     site = bus_suite / "site.yaml"
     cams = [f"{bus_suite}/s000/cam{k}.mp4" for k in (1, 2, 3)]
     res = vtwin("up", "--site", str(site), "--sources", *cams, str(tmp_path / "gone.mp4"))
@@ -200,6 +203,16 @@ def test_up_checks_every_input_before_starting(bus_suite: Path, tmp_path: Path) 
     junk.write_bytes(b"\x00\x00\x00\x18ftypmp42 not a video")
     res = vtwin("up", "--site", str(site), "--sources", *cams, str(junk))
     assert res.returncode == 1 and "OpenCV cannot read a frame" in res.stderr
+    slow = tmp_path / "slow.mp4"  # a camera recorded at 10 fps on a 20 fps site
+    writer = cv2.VideoWriter(str(slow), cv2.VideoWriter.fourcc(*"mp4v"), 10.0, (1280, 720))
+    for _ in range(5):
+        writer.write(np.zeros((720, 1280, 3), dtype=np.uint8))
+    writer.release()
+    res = vtwin("up", "--site", str(site), "--sources", *cams, str(slow))
+    assert res.returncode == 1
+    assert f"camera cam4: source {slow}: recorded at 10 fps, but the site's cameras run at 20" in (
+        res.stderr
+    )
     bare = tmp_path / "site.yaml"
     bare.write_text(site.read_text())
     res = vtwin("up", "--site", str(bare), "--sources", str(bus_suite / "s000"))
