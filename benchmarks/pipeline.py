@@ -1,8 +1,8 @@
-"""``vtwin bench pipeline``: a 4-camera twin scenario replayed at 20 fps (``--fps``) in real time
-through the
-whole distributed pipeline (router, detector processes running the committed ONNX model, one
-per camera unless ``--detectors`` says fewer, tracker, collision service, logger), measuring
-capture-to-collision-publish latency per tick (the collision service's own measurement),
+"""``vtwin bench pipeline``: a 4-camera twin scenario replayed at 20 fps (``--fps``) in real
+time through the whole distributed pipeline (router, detector processes running the committed
+ONNX model, one per camera unless ``--detectors`` says fewer, tracker, collision service,
+logger), measuring capture-to-collision-publish latency per tick (the collision service's own
+measurement),
 frames dropped by the detectors, frames too late for the tracker, each process's CPU time over
 the replay (``cpu_share``: the pipeline's share of all the machine's cores) and its memory.
 Then the same again with one core kept busy by a competing process (``loaded``), as on an edge

@@ -126,7 +126,7 @@ class Thresholds:
         span = (self.history_l - 1) * self.history_k(fps) + 1
         return max(round(self.accel_s * fps), span, 3)
 
-    def prediction(self, fps: float = DEFAULT_FPS) -> PredictionConfig:
+    def prediction(self, fps: float) -> PredictionConfig:
         """Settings for :class:`vtwin.common.prediction.Predictor` on cameras at ``fps``
         frames a second (the predictor counts ticks; the site file says seconds)."""
         return PredictionConfig(
@@ -138,7 +138,7 @@ class Thresholds:
             accel_ticks=self.accel_ticks(fps),
         )
 
-    def alarm(self, fps: float = DEFAULT_FPS) -> AlarmRule:
+    def alarm(self, fps: float) -> AlarmRule:
         """The alarm rule (:class:`vtwin.common.risk.AlarmRule`) at ``fps``: ``alarm_p`` held
         for ``1 + alarm_hold_s * fps`` consecutive ticks."""
         return AlarmRule(self.alarm_p, 1 + round(self.alarm_hold_s * fps))

@@ -131,7 +131,7 @@ def test_unreadable_and_invalid_yaml_are_clear_errors(tmp_path: Path) -> None:
 
 def test_thresholds_configure_every_stage() -> None:
     thr = SiteConfig.load(EXAMPLE).thresholds
-    assert thr.prediction().d_path == thr.d_path
+    assert thr.prediction(20.0).d_path == thr.d_path
     assert thr.collision().dt == thr.dt
     assert thr.tracker().min_hits == thr.min_hits
 
