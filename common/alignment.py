@@ -12,11 +12,13 @@ waited for. Wall time is passed in, so this module does no I/O and tests need no
 from __future__ import annotations
 
 import math
+import statistics
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
-__all__ = ["AlignConfig", "FrameAligner", "Tick"]
+__all__ = ["AlignConfig", "FrameAligner", "FrameRates", "Tick"]
 
 P = TypeVar("P")
 
@@ -128,3 +130,47 @@ class FrameAligner(Generic[P]):
     def flush(self) -> list[Tick[P]]:
         """Every pending slot, as at the end of a replay."""
         return self.ready(math.inf)
+
+
+class FrameRates:
+    """Each camera's frame rate, measured from its capture times, against the site's ``fps``:
+    the median interval of its last ``window`` frames (a dropped frame or a late one moves it
+    little). A camera whose rate is off the site's by more than ``tolerance`` of it is fed
+    into ticks of the wrong length: faster, its extra frames are replaced; slower, every slot
+    without its frame waits ``max_wait_s`` for it."""
+
+    def __init__(self, fps: float, window: int = 40, tolerance: float = 0.1) -> None:
+        if not fps > 0:
+            raise ValueError(f"fps must be > 0, got {fps!r}")
+        if window < 4:
+            raise ValueError(f"window must be >= 4, got {window!r}")
+        self.fps = fps
+        self.window = window
+        self.tolerance = tolerance
+        self._last: dict[str, float] = {}
+        self._gaps: dict[str, deque[float]] = {}
+
+    def add(self, cam: str, t: float) -> None:
+        """A frame of ``cam`` captured at ``t`` (one no newer than its last is ignored)."""
+        last = self._last.get(cam)
+        if last is not None and t <= last:
+            return
+        self._last[cam] = t
+        if last is not None:
+            self._gaps.setdefault(cam, deque(maxlen=self.window)).append(t - last)
+
+    def rate(self, cam: str) -> float | None:
+        """Frames a second, once half a window of intervals is in; else None."""
+        gaps = self._gaps.get(cam)
+        if gaps is None or len(gaps) < self.window // 2:
+            return None
+        return 1.0 / statistics.median(gaps)
+
+    def off(self) -> dict[str, float]:
+        """The cameras whose measured rate is not the site's, with their rates."""
+        out = {}
+        for cam in sorted(self._gaps):
+            r = self.rate(cam)
+            if r is not None and abs(r - self.fps) > self.tolerance * self.fps:
+                out[cam] = r
+        return out

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import zenoh
 
-from vtwin.common.alignment import AlignConfig, FrameAligner, Tick
+from vtwin.common.alignment import AlignConfig, FrameAligner, FrameRates, Tick
 from vtwin.common.clock import CameraClocks, ClockConfig
 from vtwin.common.messages import (
     DetectionsMessage,
@@ -192,6 +192,8 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             max_wait_s=opts.max_wait_s,
         )
     )
+    rates = FrameRates(site.fps)  # each camera's rate against the site's fps
+    wrong_rate: set[str] = set()  # cameras warned about (again once back in line and off)
     inbox: BoundedQueue[tuple[float, bytes]] = BoundedQueue(opts.queue)
     clocks = CameraClocks(ClockConfig(max_offset_s=opts.max_clock_offset_s))
     clock_off = 0  # frames not used: their camera's clock too far off to correct
@@ -287,6 +289,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                     clock_corrected += 1
                     msg = replace(msg, t=t)
                 aligner.add(msg.cam, t, msg, arrived)
+                rates.add(msg.cam, msg.t)
                 last_frame[msg.cam] = arrived
             with live_lock:
                 alive = {c for c, inst in live.items() if inst}
@@ -321,6 +324,21 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
             # Once a second, and at once when a camera changes state.
             if time.time() - last_status >= opts.status_period_s or cams != last_cams:
                 last_status, last_cams = time.time(), cams
+                off = rates.off()
+                for c in sorted(set(off) - wrong_rate):
+                    log.warning(
+                        "camera %s sends %.1f frames a second, but the site's cameras run at "
+                        "%g (the site file's fps): set the camera's stream to %g fps, or fps to "
+                        "its rate",
+                        c,
+                        off[c],
+                        site.fps,
+                        site.fps,
+                    )
+                wrong_rate = set(off)
+                info = {} if turns is None else {"turn_counts": turns.state}
+                if off:
+                    info["frame_rates_off"] = ", ".join(f"{c} {r:.1f}" for c, r in off.items())
                 status_pub.put(
                     encode(
                         StatusMessage(
@@ -328,7 +346,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                             service="tracker",
                             instance=instance,
                             cams=cams,
-                            info={} if turns is None else {"turn_counts": turns.state},
+                            info=info,
                             counts={
                                 "received": inbox.put_count,
                                 "dropped": inbox.dropped,

@@ -221,3 +221,49 @@ def test_up_checks_every_input_before_starting(bus_suite: Path, tmp_path: Path) 
     assert "vtwin paths learn" in res.stderr
     for r in (res,):
         assert "Traceback" not in r.stderr and "router" not in r.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_a_camera_at_another_rate_than_the_sites_is_named_by_the_tracker(
+    bus_suite: Path, tmp_path: Path
+) -> None:
+    """A live camera whose stream runs at 10 fps on a site whose cameras run at 20 (its file's
+    fps): the tracker's log names it, its rate and the fix, once, and its status says so
+    (``info.frame_rates_off``); a camera at the site's rate is not named."""
+    from vtwin.common.messages import DetectionsMessage, decode_status, encode
+    from vtwin.services.bus import ZenohOptions, open_session
+
+    log_file = tmp_path / "tracker.log"
+    with router_and_tracker(bus_suite / "site.yaml", log_file) as (endpoint, tracker):
+        statuses = []
+        with open_session(ZenohOptions("client", (endpoint,))) as s:
+            s.declare_subscriber(
+                "vtwin/twin/status", lambda x: statuses.append(decode_status(x.payload.to_bytes()))
+            )
+            deadline = time.time() + 20
+            while not statuses and time.time() < deadline:
+                time.sleep(0.1)
+            now = time.time()
+            for k in range(30):  # cam1 at 10 fps, cam2 at the site's 20
+                s.put(
+                    "vtwin/twin/cam/cam1/detections",
+                    encode(DetectionsMessage("cam1", k, now + 0.1 * k, (1280, 720))),
+                )
+                for j in (2 * k, 2 * k + 1):
+                    s.put(
+                        "vtwin/twin/cam/cam2/detections",
+                        encode(DetectionsMessage("cam2", j, now + 0.05 * j, (1280, 720))),
+                    )
+            deadline = time.time() + 10
+            while time.time() < deadline:
+                told = [st for st in statuses if "frame_rates_off" in st.info]
+                if told:
+                    break
+                time.sleep(0.2)
+        assert tracker.poll() is None
+    assert told and told[-1].info["frame_rates_off"] == "cam1 10.0"
+    log = log_file.read_text()
+    named = "camera cam1 sends 10.0 frames a second, but the site's cameras run at 20"
+    assert log.count(named) == 1
+    assert "camera cam2 sends" not in log

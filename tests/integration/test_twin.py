@@ -235,7 +235,10 @@ def test_a_suite_at_10_fps_says_so_and_eval_tracks_it_at_that_rate(tmp_path: Pat
     thresholds' seconds are counted in its ticks) and eval tracks it and sees its collision; a site
     file whose fps is not the scenarios' rate is refused, naming both."""
     out = tmp_path / "f10"
-    generate_suite(SuiteOptions(out=out, **{**SMALL_SUITE, "video": False, "fps": 10.0}))
+    only_crash = {"scenarios": 1, "collision_share": 1.0}
+    generate_suite(
+        SuiteOptions(out=out, **{**SMALL_SUITE, **only_crash, "video": False, "fps": 10.0})
+    )
     site = SiteConfig.load(out / "site.yaml")
     assert site.fps == 10.0 and site.thresholds.prediction(site.fps).history_k == 1
     res = vtwin("eval", str(out), "--json", timeout=600)

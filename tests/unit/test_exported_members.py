@@ -31,6 +31,7 @@ EXPECTED = {
     "vtwin.common.alignment": [
         "AlignConfig",
         "FrameAligner",
+        "FrameRates",
         "Tick",
     ],
     "vtwin.common.calibration": [

@@ -1,11 +1,15 @@
-"""Frame alignment across cameras: complete slots, the bounded wait, late frames."""
+"""Frame alignment across cameras: complete slots, the bounded wait, late frames; each
+camera's frame rate against the site's."""
 
 from __future__ import annotations
 
+import random
+
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vtwin.common.alignment import AlignConfig, FrameAligner
+from vtwin.common.alignment import AlignConfig, FrameAligner, FrameRates
 
 
 def _aligner(wait: float = 0.1) -> FrameAligner[str]:
@@ -92,3 +96,37 @@ def test_ticks_come_in_time_order_and_no_frame_is_lost_or_used_twice(
     used = sum(len(t.frames) for t in emitted)
     assert used + a.replaced == accepted
     assert accepted + a.late + a.stale == len(frames)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    fps=st.sampled_from([10.0, 15.0, 20.0, 25.0, 30.0]),
+    jitter=st.floats(0.0, 0.004),
+    dropped=st.integers(0, 5),
+)
+def test_a_cameras_rate_is_measured_through_jitter_and_dropped_frames(
+    fps: float, jitter: float, dropped: int
+) -> None:
+    """The median interval of the last frames: a few frames dropped and a few milliseconds of
+    capture jitter leave the rate where it is; it is off the site's exactly when it differs."""
+    rates = FrameRates(20.0)
+    rng = random.Random(int(fps * 1000 + dropped))
+    gone = set(rng.sample(range(5, 60), dropped))
+    for k in range(60):
+        if k not in gone:
+            rates.add("c1", 100.0 + k / fps + rng.uniform(-jitter, jitter))
+    assert rates.rate("c1") == pytest.approx(fps, rel=0.1)
+    assert ("c1" in rates.off()) == (fps != 20.0)
+
+
+def test_a_rate_needs_half_a_window_and_ignores_repeated_frames() -> None:
+    rates = FrameRates(20.0, window=10)
+    for k in range(5):
+        rates.add("c1", k * 0.1)
+        rates.add("c1", k * 0.1)  # the same frame again (a replay, a flaky link)
+    assert rates.rate("c1") is None and rates.off() == {}
+    rates.add("c1", 0.5)
+    assert rates.rate("c1") == pytest.approx(10.0)
+    assert rates.off() == {"c1": pytest.approx(10.0)}
+    with pytest.raises(ValueError, match="fps"):
+        FrameRates(0.0)
