@@ -12,11 +12,12 @@ waited for. Wall time is passed in, so this module does no I/O and tests need no
 from __future__ import annotations
 
 import math
-import statistics
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
+
+import numpy as np
 
 __all__ = ["AlignConfig", "FrameAligner", "FrameRates", "Tick"]
 
@@ -164,7 +165,7 @@ class FrameRates:
         gaps = self._gaps.get(cam)
         if gaps is None or len(gaps) < self.window // 2:
             return None
-        return 1.0 / statistics.median(gaps)
+        return 1.0 / float(np.median(gaps))
 
     def off(self) -> dict[str, float]:
         """The cameras whose measured rate is not the site's, with their rates."""
