@@ -48,11 +48,13 @@ def test_bench_pipeline_replays_the_sub_streams_through_two_detector_processes()
     )
 
 
-def test_bench_pipeline_names_a_bad_stream_process_count_or_model(tmp_path: Path) -> None:
+def test_bench_pipeline_names_a_bad_stream_process_count_rate_or_model(tmp_path: Path) -> None:
     res = vtwin("bench", "pipeline", "--stream", "hd")
     assert res.returncode != 0 and "must be main, sub or main,sub" in res.stderr
     res = vtwin("bench", "pipeline", "--detectors", "5")
     assert res.returncode == 1 and "--detectors must be 1 to 4 processes, got 5" in res.stderr
+    res = vtwin("bench", "pipeline", "--fps", "0")
+    assert res.returncode == 1 and "--fps must be 1 to 120 frames a second, got 0" in res.stderr
     assert "Traceback" not in res.stderr
     # A model is checked before anything starts: a missing file, then one that is not ONNX.
     res = vtwin("bench", "pipeline", "--model", str(tmp_path / "gone.onnx"))

@@ -41,6 +41,7 @@ SITE = REPO / "deploy" / "example-site" / "site.yaml"
          "nope-users: zenoh users file not found"),
         (["tracker", "--site", str(SITE), "--max-clock-offset-s", "0"],
          "--max-clock-offset-s must be more than 0.02 s"),
+        (["tracker", "--site", str(SITE), "--tick-s", "0"], "--tick-s must be > 0 seconds, got 0"),
         (["detector", "--site", str(SITE), "--camera", "cam1", "--source", "x.mp4",
           "--clock-offset-s", "nan"], "--clock-offset-s and --clock-drift must be finite"),
         (["up", "--site", str(SITE), "--max-wait-ms", "-5"], "--max-wait-ms must be >= 0"),
