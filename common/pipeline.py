@@ -81,7 +81,7 @@ class SitePipeline:
         # Only tracks detected lately are predicted (see PredictionConfig.max_coast_s); the
         # others coast, keeping their history.
         live = snap.confirmed
-        coasting = t - snap.last_hit > self.predictor.config.max_coast_s + 1e-9
+        coasting = self.predictor.config.coasting(t, snap.last_hit)
         pred = self.predictor.predict(
             t, snap.ids[live], snap.xy[live], snap.velocity[live], coasting[live]
         )

@@ -159,9 +159,9 @@ class PredictionConfig:
             raise ValueError(f"reverse_tol must be >= 0, got {self.reverse_tol!r}")
         if self.min_age is not None and self.min_age < 1:
             raise ValueError(f"min_age must be >= 1, got {self.min_age!r}")
-        if self.accel_ticks < 0 or (0 < self.accel_ticks < max(self.span, 3)):
+        if self.accel_ticks < 0 or (0 < self.accel_ticks < self.min_accel_ticks):
             raise ValueError(
-                f"accel_ticks must be 0 or >= max(span, 3) = {max(self.span, 3)}, "
+                f"accel_ticks must be 0 or >= max(span, 3) = {self.min_accel_ticks}, "
                 f"got {self.accel_ticks!r}"
             )
         if self.evidence_s is not None and not self.evidence_s > 0:
@@ -177,6 +177,17 @@ class PredictionConfig:
     def span(self) -> int:
         """History ticks the downsampled window covers."""
         return (self.history_l - 1) * self.history_k + 1
+
+    @property
+    def min_accel_ticks(self) -> int:
+        """The fewest ticks an acceleration is fitted over (other than 0, none): the window,
+        and at least 3."""
+        return max(self.span, 3)
+
+    def coasting(self, t: float, last_hit: ArrayLike) -> NDArray[np.bool_]:
+        """Which tracks, last detected at ``last_hit`` (s), coast at ``t``: not detected within
+        ``max_coast_s``, so not predicted."""
+        return np.asarray(t - np.asarray(last_hit) > self.max_coast_s + 1e-9)
 
     def future_times(self) -> FloatArray:
         """``(n_future,)`` seconds ahead of now."""

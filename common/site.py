@@ -118,25 +118,22 @@ class Thresholds:
         """``history_step_s`` in ticks at ``fps`` frames a second [K], at least 1."""
         return max(1, round(self.history_step_s * fps))
 
-    def accel_ticks(self, fps: float) -> int:
-        """``accel_s`` in ticks at ``fps``; 0 where it is 0, else at least the history window
-        (:attr:`PredictionConfig.span`) and 3 ticks."""
-        if self.accel_s == 0:
-            return 0
-        span = (self.history_l - 1) * self.history_k(fps) + 1
-        return max(round(self.accel_s * fps), span, 3)
-
     def prediction(self, fps: float) -> PredictionConfig:
         """Settings for :class:`vtwin.common.prediction.Predictor` on cameras at ``fps``
-        frames a second (the predictor counts ticks; the site file says seconds)."""
-        return PredictionConfig(
+        frames a second (the predictor counts ticks; the site file says seconds): ``accel_s``
+        is at least :attr:`PredictionConfig.min_accel_ticks`, or 0 (none)."""
+        cfg = PredictionConfig(
             d_path=self.d_path,
             history_l=self.history_l,
             history_k=self.history_k(fps),
             horizon_s=self.horizon_s,
             n_future=self.n_future,
-            accel_ticks=self.accel_ticks(fps),
+            accel_ticks=0,
         )
+        if self.accel_s == 0:
+            return cfg
+        ticks = max(round(self.accel_s * fps), cfg.min_accel_ticks)
+        return dataclasses.replace(cfg, accel_ticks=ticks)
 
     def alarm(self, fps: float) -> AlarmRule:
         """The alarm rule (:class:`vtwin.common.risk.AlarmRule`) at ``fps``: ``alarm_p`` held

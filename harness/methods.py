@@ -66,7 +66,7 @@ class TtcPipeline:
         tick = self.pipe.step(t, centroids, collisions=False)
         t0 = time.perf_counter()
         snap = tick.tracks
-        live = snap.confirmed & (t - snap.last_hit <= self.pipe.predictor.config.max_coast_s + 1e-9)
+        live = snap.confirmed & ~self.pipe.predictor.config.coasting(t, snap.last_hit)
         risks = ttc_risks(
             snap.ids[live], snap.xy[live], snap.velocity[live], self.thr.d, self.thr.horizon_s
         )

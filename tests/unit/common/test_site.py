@@ -157,7 +157,8 @@ def test_a_short_acceleration_window_is_the_history_window_at_least() -> None:
     thr = SiteConfig.from_dict({"thresholds": {"accel_s": 0.05}}).thresholds
     pred = thr.prediction(20.0)
     assert pred.accel_ticks == pred.span == 9
-    assert SiteConfig.from_dict({"thresholds": {"accel_s": 0}}).thresholds.accel_ticks(20) == 0
+    none = SiteConfig.from_dict({"thresholds": {"accel_s": 0}}).thresholds
+    assert none.prediction(20.0).accel_ticks == 0
 
 
 @pytest.mark.parametrize("fps", [10, 20, 25])
