@@ -9,79 +9,143 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from vtwin.common.geometry import box_ground_points, boxes_truncated
+from vtwin.common.geometry import box_ground_rays, boxes_truncated
 
-__all__ = ["CameraView", "ground_observations", "merge_observations"]
+__all__ = ["CameraView", "FusionConfig", "ground_observations", "merge_observations"]
 
 FloatArray = NDArray[np.float64]
 
 
+@dataclass(frozen=True)
+class FusionConfig:
+    """How boxes become ground points and when points of two cameras are one vehicle.
+
+    A camera's ground point of a vehicle errs mostly along the camera's viewing ray on the
+    ground (where the box's bottom edge falls, how deep the vehicle is seen from there) and
+    little across it. Measured on the twin's renders through the committed detector (our town,
+    seed 41 tuning suite, 33,258 boxes matched to their vehicles): 0.9-1.0 m along (one standard
+    deviation; 5-95% -1.9 to 1.4 m), 0.4 m across. Two points of different cameras are one
+    vehicle when their difference, measured against the sum of the two cameras' errors, is
+    within ``gate`` standard deviations: seen from two sides, a vehicle's points may lie 3-4 m
+    apart along the rays and still be one, while two cars side by side, 3 m apart across the
+    rays, stay two. docs/design.md, "Fusion".
+
+    Attributes:
+        depth_m: box bottom-centre to vehicle centre on the ground, m
+            (:func:`vtwin.common.geometry.box_ground_points`).
+        min_box_px: boxes less tall than this are dropped, px (far away, a pixel of box error
+            is metres on the ground: small boxes are left to a nearer camera).
+        along_m: a point's error along its camera's viewing ray, one standard deviation, m.
+        across_m: its error across the ray, m.
+        gate: points closer than this many standard deviations merge (3: 99% of one
+            vehicle's pairs of points, for errors as measured).
+    """
+
+    depth_m: float = 2.0
+    min_box_px: float = 0.0
+    along_m: float = 1.0
+    across_m: float = 0.4
+    gate: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("along_m", "across_m", "gate"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        if self.depth_m < 0 or self.min_box_px < 0:
+            raise ValueError(
+                f"depth_m and min_box_px must be >= 0, got {self.depth_m!r}, {self.min_box_px!r}"
+            )
+
+    def covariances(self, rays: ArrayLike) -> FloatArray:
+        """``(M, 2, 2)`` error covariance of points seen along unit ``rays`` ``(M, 2)``."""
+        r = np.asarray(rays, dtype=np.float64).reshape(-1, 2)
+        rr = r[:, :, None] * r[:, None, :]
+        return np.asarray(self.along_m**2 * rr + self.across_m**2 * (np.eye(2) - rr))
+
+
 def merge_observations(
-    points: ArrayLike, cameras: ArrayLike, radius: float
+    points: ArrayLike,
+    cameras: ArrayLike,
+    rays: ArrayLike,
+    config: FusionConfig | None = None,
 ) -> tuple[FloatArray, NDArray[np.int64]]:
     """Merge detections of one vehicle by overlapping cameras into one point.
 
-    Two points from *different* cameras within ``radius`` metres are the same vehicle; groups
-    are the connected components of that relation, and each group's points are averaged. Two
-    points of the same camera are never merged (a camera sees two vehicles there), so a group
-    that would hold two points of one camera is split back into singletons.
+    Every pair of points of *different* cameras within the gate
+    (:class:`FusionConfig`: their difference against the sum of both error covariances) is a
+    candidate; candidates join groups closest first, and a join that would put one camera
+    twice in a group is skipped (a camera sees two vehicles there, so each of its points finds
+    its own partner from the other camera). A group's point is the error-weighted mean of its
+    points: each camera contributes its accuracy across its ray.
 
     Args:
         points: ``(M, 2)`` ground positions, metres.
         cameras: ``(M,)`` camera index of each point.
-        radius: merge radius, metres.
+        rays: ``(M, 2)`` unit viewing ray on the ground at each point
+            (:func:`vtwin.common.geometry.box_ground_rays`).
+        config: the errors and gate (default :class:`FusionConfig`).
 
     Returns:
-        ``(K, 2)`` merged points and, per input point, the index of its merged point.
+        ``(K, 2)`` merged points (groups in the order of their first point) and, per input
+        point, the index of its merged point.
     """
+    cfg = config or FusionConfig()
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     cam = np.asarray(cameras).reshape(-1)
-    if len(p) != len(cam):
-        raise ValueError(f"cameras has {len(cam)} entries, points has {len(p)}")
+    r = np.asarray(rays, dtype=np.float64).reshape(-1, 2)
+    if len(p) != len(cam) or len(p) != len(r):
+        raise ValueError(f"cameras has {len(cam)} entries, rays {len(r)}, points {len(p)}")
     if len(p) == 0:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
-    pairs = pairs[cam[pairs[:, 0]] != cam[pairs[:, 1]]] if len(pairs) else pairs
-    label = _components(len(p), pairs)
-    # A group holding one camera twice is ambiguous: keep its points apart (its first point
-    # keeps the group's label, the others become groups of their own, in order).
-    _, cam_k = np.unique(cam, return_inverse=True)
-    ncam = int(cam_k.max()) + 1
-    members = np.bincount(label)
-    cameras_in = np.bincount(np.unique(label * ncam + cam_k) // ncam, minlength=len(members))
-    ambiguous = (cameras_in < members)[label]
-    first = np.zeros(len(p), dtype=bool)
-    first[np.unique(label, return_index=True)[1]] = True
-    split = np.flatnonzero(ambiguous & ~first)
-    if len(split):
-        split = split[np.lexsort((split, label[split]))]
-        label = label.copy()
-        label[split] = int(label.max()) + 1 + np.arange(len(split))
-    _, label = np.unique(label, return_inverse=True)
+    cov = cfg.covariances(r)
+    # No pair further apart than the gate over the largest error can pass it.
+    reach = cfg.gate * np.sqrt(2.0) * max(cfg.along_m, cfg.across_m)
+    pairs = cKDTree(p).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
+    pairs = pairs[cam[pairs[:, 0]] != cam[pairs[:, 1]]]
+    d2 = _mahalanobis2(p[pairs[:, 0]] - p[pairs[:, 1]], cov[pairs[:, 0]] + cov[pairs[:, 1]])
+    ok = d2 <= cfg.gate**2
+    pairs, d2 = pairs[ok], d2[ok]
+    order = np.lexsort((pairs[:, 1], pairs[:, 0], d2))  # closest first; ties in index order
+    root = np.arange(len(p))
+    members: dict[int, set[int]] = {}
+    for i, j in pairs[order]:
+        a, b = _root(root, int(i)), _root(root, int(j))
+        if a == b:
+            continue
+        ca, cb = members.get(a, {int(cam[a])}), members.get(b, {int(cam[b])})
+        if ca & cb:
+            continue
+        lo, hi = min(a, b), max(a, b)
+        root[hi] = lo
+        members[lo] = ca | cb
+        members.pop(hi, None)
+    groups = np.array([_root(root, k) for k in range(len(p))])
+    _, label = np.unique(groups, return_inverse=True)
     k = int(label.max()) + 1
-    merged = np.zeros((k, 2))
-    np.add.at(merged, label, p)
-    merged /= np.bincount(label, minlength=k)[:, None]
-    return merged, label.astype(np.int64)
+    info = np.linalg.inv(cov)
+    info_sum = np.zeros((k, 2, 2))
+    np.add.at(info_sum, label, info)
+    weighted = np.zeros((k, 2))
+    np.add.at(weighted, label, np.einsum("nij,nj->ni", info, p))
+    merged = np.linalg.solve(info_sum, weighted[:, :, None])[:, :, 0]
+    return np.asarray(merged, dtype=np.float64), label.astype(np.int64)
 
 
-def _components(n: int, pairs: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Connected components of ``n`` nodes joined by ``pairs`` ``(E, 2)``: each node's label
-    is its component's rank by lowest node (as scipy's ``connected_components`` numbers them),
-    without building a sparse graph for the few points of one frame."""
-    root = np.arange(n, dtype=np.int64)
-    if len(pairs):
-        a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
-        while True:  # each node takes the lowest root of its neighbours until none changes
-            low = np.minimum(root[a], root[b])
-            new = root.copy()
-            np.minimum.at(new, a, low)
-            np.minimum.at(new, b, low)
-            new = new[new]
-            if np.array_equal(new, root):
-                break
-            root = new
-    return np.unique(root, return_inverse=True)[1].astype(np.int64)
+def _mahalanobis2(d: FloatArray, s: FloatArray) -> FloatArray:
+    """``d_k^T s_k^-1 d_k`` for ``(N, 2)`` differences and ``(N, 2, 2)`` covariances."""
+    a, b, c = s[:, 0, 0], s[:, 0, 1], s[:, 1, 1]
+    det = a * c - b * b
+    x, y = d[:, 0], d[:, 1]
+    return np.asarray((c * x * x - 2 * b * x * y + a * y * y) / det)
+
+
+def _root(root: NDArray[np.int64], k: int) -> int:
+    """Union-find: the root of ``k``, halving the path on the way."""
+    while root[k] != k:
+        root[k] = root[root[k]]
+        k = int(root[k])
+    return k
 
 
 @dataclass(frozen=True)
@@ -97,42 +161,40 @@ class CameraView:
 def ground_observations(
     views: Sequence[CameraView],
     boxes: Sequence[ArrayLike],
-    depth_m: float = 2.0,
-    merge_radius: float = 2.5,
-    min_box_px: float = 0.0,
+    config: FusionConfig | None = None,
 ) -> tuple[FloatArray, list[tuple[str, ...]]]:
     """One frame of all cameras: boxes to ground points, duplicates merged.
 
     Boxes cut by the image border are dropped: their bottom centre is not on the vehicle.
+    So are boxes less tall than ``config.min_box_px``.
 
     Args:
         views: the cameras, in the order of ``boxes``.
         boxes: per camera ``(M_i, >=4)`` boxes in pixels.
-        depth_m: see :func:`vtwin.common.geometry.box_ground_points`.
-        merge_radius: points of different cameras closer than this are one vehicle, metres.
-        min_box_px: boxes less tall than this (pixels) are dropped.
+        config: see :class:`FusionConfig` (default: its defaults).
 
     Returns:
         ``(K, 2)`` ground points and, for each, the ids of the cameras that saw it.
     """
-    pts, cams = [], []
+    cfg = config or FusionConfig()
+    pts, cams, rays = [], [], []
     for c, (view, b) in enumerate(zip(views, boxes, strict=True)):
         arr = np.asarray(b, dtype=np.float64)
         if arr.size == 0:
             continue
         arr = np.atleast_2d(arr)
         arr = arr[~boxes_truncated(arr, view.width, view.height)]
-        # Far away, a pixel of box error is metres on the ground: small boxes are left to a
-        # nearer camera.
-        arr = arr[(arr[:, 3] - arr[:, 1]) >= min_box_px]
+        arr = arr[(arr[:, 3] - arr[:, 1]) >= cfg.min_box_px]
         if not len(arr):
             continue
-        pts.append(box_ground_points(arr, view.image_to_world, depth_m))
+        foot, ray = box_ground_rays(arr, view.image_to_world)
+        pts.append(foot + cfg.depth_m * ray)
+        rays.append(ray)
         cams.append(np.full(len(arr), c))
     if not pts:
         return np.zeros((0, 2)), []
     p, cam = np.vstack(pts), np.concatenate(cams)
-    merged, label = merge_observations(p, cam, merge_radius)
+    merged, label = merge_observations(p, cam, np.vstack(rays), cfg)
     seen_by: list[tuple[str, ...]] = [() for _ in range(len(merged))]
     for k, g in enumerate(label):
         name = views[int(cam[k])].id

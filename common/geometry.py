@@ -15,6 +15,7 @@ __all__ = [
     "apply_homography",
     "as_points",
     "box_ground_points",
+    "box_ground_rays",
     "boxes_truncated",
     "cumulative_arc_length",
     "fit_homography",
@@ -143,6 +144,30 @@ def apply_homography(h: ArrayLike, points: ArrayLike) -> FloatArray:
         return ph[:, :2] / w
 
 
+def box_ground_rays(boxes: ArrayLike, image_to_world: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Where each box's bottom centre meets the ground, and the camera's viewing ray there.
+
+    The ray is the unit ground direction of moving up the image from that point: away from the
+    camera. A vehicle's centre lies along it (:func:`box_ground_points`), and a ground point
+    from a box errs mostly along it (the box's bottom edge and the vehicle's unknown depth),
+    which fusion weighs (:class:`vtwin.common.fusion.FusionConfig`).
+
+    Args:
+        boxes: ``(M, >=4)`` pixels ``x1, y1, x2, y2, ...``.
+        image_to_world: 3x3 homography, pixels to ground metres.
+
+    Returns:
+        ``(M, 2)`` ground points, metres, and ``(M, 2)`` unit ray directions.
+    """
+    b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
+    foot = np.stack([(b[:, 0] + b[:, 2]) / 2, b[:, 3]], axis=1)
+    g = apply_homography(image_to_world, foot)
+    up = apply_homography(image_to_world, foot - [0.0, 8.0])
+    ray = up - g
+    norm = np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-9)
+    return np.asarray(g, dtype=np.float64), np.asarray(ray / norm[:, None], dtype=np.float64)
+
+
 def box_ground_points(
     boxes: ArrayLike, image_to_world: ArrayLike, depth_m: float = 2.0
 ) -> FloatArray:
@@ -151,8 +176,9 @@ def box_ground_points(
     The bottom centre of a box is where the vehicle's nearest side meets the road; its centre
     lies about ``depth_m`` further from the camera (measured on twin renders: 1.7-2.6 m for cars
     and vans seen from 18 m up). "Further from the camera" is the ground direction of moving up
-    the image from that point, so the homography alone is enough. The box centre itself is a
-    poor choice on an oblique view: the body's height pushes it 1.5-4 m beyond the vehicle.
+    the image from that point (:func:`box_ground_rays`), so the homography alone is enough. The
+    box centre itself is a poor choice on an oblique view: the body's height pushes it 1.5-4 m
+    beyond the vehicle.
 
     Args:
         boxes: ``(M, >=4)`` pixels ``x1, y1, x2, y2, ...``.
@@ -162,13 +188,8 @@ def box_ground_points(
     Returns:
         ``(M, 2) float64`` metres.
     """
-    b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
-    foot = np.stack([(b[:, 0] + b[:, 2]) / 2, b[:, 3]], axis=1)
-    g = apply_homography(image_to_world, foot)
-    up = apply_homography(image_to_world, foot - [0.0, 8.0])
-    ray = up - g
-    norm = np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-9)
-    return np.asarray(g + depth_m * ray / norm[:, None], dtype=np.float64)
+    g, ray = box_ground_rays(boxes, image_to_world)
+    return np.asarray(g + depth_m * ray, dtype=np.float64)
 
 
 def boxes_truncated(

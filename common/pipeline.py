@@ -208,6 +208,7 @@ class FusionStage:
         self.site = site
         self.views = camera_views(site)
         self._index = {v.id: k for k, v in enumerate(self.views)}
+        self.fusion = thr.fusion()
         prediction = thr.prediction(site.fps)
         if previous:
             prediction = replace(
@@ -244,7 +245,6 @@ class FusionStage:
         self, frames: Mapping[str, DetectionsMessage]
     ) -> tuple[np.ndarray, list[tuple[str, ...]]]:
         """Ground points of one tick's frames, and the cameras that saw each."""
-        thr = self.site.thresholds
         boxes: list[np.ndarray] = [np.zeros((0, 6)) for _ in self.views]
         for cam, msg in frames.items():
             k = self._index.get(cam)
@@ -255,7 +255,7 @@ class FusionStage:
                     b[:, [0, 2]] *= v.width / msg.size[0]
                     b[:, [1, 3]] *= v.height / msg.size[1]
                 boxes[k] = b
-        return ground_observations(self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px)
+        return ground_observations(self.views, boxes, self.fusion)
 
 
 class CollisionStage:

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from vtwin.common.calibration import GroundFrame
 from vtwin.common.collision import CollisionConfig
 from vtwin.common.conflicts import JunctionRules, StopLine, rules_from_hand
+from vtwin.common.fusion import FusionConfig
 from vtwin.common.geometry import PinholeCamera
 from vtwin.common.paths import PathMap
 from vtwin.common.prediction import PredictionConfig
@@ -105,8 +106,34 @@ class Thresholds:
         0,
         60,
     )
-    ground_depth_m: float = _f(2.0, "box bottom-centre to vehicle centre on the ground, m", 0, 10)
+    ground_depth_m: float = _f(
+        FusionConfig.depth_m, "box bottom-centre to vehicle centre on the ground, m", 0, 10
+    )
     min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
+    ground_along_m: float = _f(
+        FusionConfig.along_m,
+        "a camera's ground point error along its viewing ray (one sd), m: fusion merges two "
+        "cameras' points within 3 sd",
+        0,
+        20,
+        lo_open=True,
+    )
+    ground_across_m: float = _f(
+        FusionConfig.across_m,
+        "a camera's ground point error across its viewing ray (one sd), m",
+        0,
+        20,
+        lo_open=True,
+    )
+
+    def fusion(self) -> FusionConfig:
+        """Settings for :func:`vtwin.common.fusion.ground_observations`."""
+        return FusionConfig(
+            depth_m=self.ground_depth_m,
+            min_box_px=self.min_box_px,
+            along_m=self.ground_along_m,
+            across_m=self.ground_across_m,
+        )
 
     def tracker(self) -> TrackerConfig:
         """Settings for :class:`vtwin.common.tracking.Tracker`."""

@@ -45,9 +45,9 @@ class TrackerConfig:
             m/s), for ``dup_ticks`` ticks in a row are one vehicle: the younger is dropped.
             Real moving vehicles are not that close (a follower keeps a car length plus a gap:
             6.5 m centre to centre in SUMO at a standstill, more when moving);
-            overlapping cameras that project one vehicle to points further apart than the
-            fusion radius (far-field boxes err metres along the viewing ray) otherwise leave a
-            twin track that "collides" with it.
+            overlapping cameras that project one vehicle to points further apart than
+            fusion's gate (:class:`vtwin.common.fusion.FusionConfig`) otherwise leave a twin
+            track that "collides" with it.
         dup_width: see ``dup_length``, m.
         dup_speed: see ``dup_length``, m/s.
         dup_ticks: see ``dup_length``; 0 turns duplicate removal off.

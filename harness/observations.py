@@ -138,7 +138,7 @@ def observations(
     """A scenario's frames from its source: noised truth boxes, or the detector on the videos
     (scored against the truth boxes into ``det_scorer``, and per camera into ``per_camera``
     when given)."""
-    thr = site.thresholds
+    fusion = site.thresholds.fusion()
     if src.source == "video":
         model = src.model or default_model()
         frames: Iterator[DetectedFrame]
@@ -185,8 +185,6 @@ def observations(
             keep = cam_boxes[:, 4] >= src.min_visible
             noise = rng.normal(0.0, src.noise_px, (int(keep.sum()), 4))
             boxes.append(cam_boxes[keep, :4] + noise)
-        pts, seen_by = ground_observations(
-            views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
-        )
+        pts, seen_by = ground_observations(views, boxes, fusion)
         ms = {"fusion": (time.perf_counter() - t0) * 1e3}
         yield Observation(k, float(t), pts, seen_by, ms)

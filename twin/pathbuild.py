@@ -134,7 +134,7 @@ class _VideoObserver:
         ]
         car = TYPE_BY_ID["car"]
         out: list[list[np.ndarray]] = [[] for _ in range(poses.shape[1])]
-        thr = self.site.thresholds
+        fusion = self.site.thresholds.fusion()
         for f in range(0, len(poses), self.every):
             here = np.flatnonzero(~np.isnan(poses[f, :, 0]))
             rows = [
@@ -150,9 +150,7 @@ class _VideoObserver:
                     continue
                 d = self.detector(np.asarray(r.render(rows).image, dtype=np.uint8))
                 boxes.append(np.asarray(d.boxes, dtype=np.float64))
-            pts, _ = ground_observations(
-                self.views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px
-            )
+            pts, _ = ground_observations(self.views, boxes, fusion)
             ri, ci = assign_frame(poses[f, here, :2], pts, MATCH_M)
             for a, b in zip(ri, ci, strict=True):
                 out[int(here[a])].append(pts[b])

@@ -123,7 +123,7 @@ def test_overlapping_views_put_one_vehicle_in_one_place(crossing_suite: Path) ->
                 g = box_ground_points(b[keep, :4], view.image_to_world, thr.ground_depth_m)
                 for v, p in zip(bv[keep], g, strict=True):
                     by_vehicle.setdefault(int(v), []).append(p)
-        pts, _ = ground_observations(views, boxes, thr.ground_depth_m, min_box_px=thr.min_box_px)
+        pts, _ = ground_observations(views, boxes, thr.fusion())
         for v, ps in by_vehicle.items():
             if len(ps) < 2:
                 continue

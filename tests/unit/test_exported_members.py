@@ -76,6 +76,7 @@ EXPECTED = {
     ],
     "vtwin.common.fusion": [
         "CameraView",
+        "FusionConfig",
         "ground_observations",
         "merge_observations",
     ],
@@ -84,6 +85,7 @@ EXPECTED = {
         "apply_homography",
         "as_points",
         "box_ground_points",
+        "box_ground_rays",
         "boxes_truncated",
         "cumulative_arc_length",
         "fit_homography",

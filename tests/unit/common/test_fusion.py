@@ -1,76 +1,112 @@
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
-from vtwin.common.fusion import CameraView, ground_observations, merge_observations
+from vtwin.common.fusion import CameraView, FusionConfig, ground_observations, merge_observations
 from vtwin.common.geometry import PinholeCamera, apply_homography
+
+EAST, NORTH = [1.0, 0.0], [0.0, 1.0]
 
 
 def test_points_of_different_cameras_merge_and_of_one_camera_do_not() -> None:
     pts = [[0, 0], [0.6, 0], [10, 10], [10.4, 10], [0.2, 0.2]]
-    merged, label = merge_observations(pts, [0, 1, 0, 0, 2], 1.5)
+    merged, label = merge_observations(pts, [0, 1, 0, 0, 2], [NORTH] * 5)
     assert label[0] == label[1] == label[4]
     assert label[2] != label[3]  # one camera sees two vehicles there
-    np.testing.assert_allclose(merged[label[0]], [0.8 / 3, 0.2 / 3])
+    np.testing.assert_allclose(merged[label[0]], [0.8 / 3, 0.2 / 3])  # equal errors: the mean
     assert len(merged) == 3
 
 
-def test_a_chain_holding_one_camera_twice_is_not_merged() -> None:
-    """cam0 sees two vehicles 2 m apart; cam1's point between them is within reach of both."""
-    merged, label = merge_observations([[0, 0], [2, 0], [1, 0]], [0, 0, 1], 1.5)
-    assert len(merged) == 3
+def test_a_vehicle_seen_from_two_sides_is_one_though_its_points_lie_metres_apart() -> None:
+    """Camera 0 looks east, camera 1 north; each places the car at (0, 0) 2 m too deep along
+    its own ray. 2.8 m apart, the points are one vehicle, and the fused point takes each
+    camera's accuracy across its ray: far nearer the car than their mean."""
+    merged, label = merge_observations([[2.0, 0.0], [0.0, 2.0]], [0, 1], [EAST, NORTH])
+    assert label[0] == label[1]
+    info_along, info_across = 1 / 1.0**2, 1 / 0.4**2
+    want = 2.0 * info_along / (info_along + info_across)
+    np.testing.assert_allclose(merged[0], [want, want])
+    assert np.hypot(*merged[0]) < 0.4
 
 
-def _merge_by_scipy(p: np.ndarray, cam: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """The merge as first written, on scipy's sparse connected components, one group at a time."""
-    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
-    pairs = pairs[cam[pairs[:, 0]] != cam[pairs[:, 1]]] if len(pairs) else pairs
-    n = len(p)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    label = connected_components(graph, directed=False)[1].astype(np.int64)
-    next_label = int(label.max()) + 1
-    for g in np.unique(label):
-        members = np.flatnonzero(label == g)
-        if len(np.unique(cam[members])) < len(members):
-            for m in members[1:]:
-                label[m] = next_label
-                next_label += 1
-    _, label = np.unique(label, return_inverse=True)
-    merged = np.zeros((int(label.max()) + 1, 2))
-    np.add.at(merged, label, p)
-    return merged / np.bincount(label)[:, None], label
+def test_two_cars_side_by_side_stay_two() -> None:
+    """Two cameras looking north, each seeing one of two cars 3 m apart across the rays (the
+    other hidden): across the rays points err by 0.4 m, so they are not one vehicle."""
+    merged, label = merge_observations([[0.0, 0.0], [3.0, 0.5]], [0, 1], [NORTH, NORTH])
+    assert len(merged) == 2 and label[0] != label[1]
+
+
+def test_two_cars_side_by_side_seen_by_both_cameras_pair_each_with_its_own() -> None:
+    """Both cameras see both cars 3 m apart: each point joins the other camera's point of the
+    same car, not a chain of all four (which holds each camera twice)."""
+    pts = [[0.0, 0.0], [3.0, 0.0], [0.3, 1.2], [3.2, 1.5]]
+    merged, label = merge_observations(pts, [0, 0, 1, 1], [NORTH, NORTH, EAST, EAST])
+    assert len(merged) == 2
+    assert label[0] == label[2] and label[1] == label[3]
+
+
+def _partition(label: np.ndarray, index: np.ndarray) -> set[frozenset[int]]:
+    return {frozenset(int(i) for i in index[label == g]) for g in np.unique(label)}
 
 
 @settings(max_examples=200, deadline=None)
-@given(
-    st.integers(1, 40),
-    st.integers(1, 6),
-    st.floats(0.5, 4.0),
-    st.integers(0, 2**31 - 1),
-)
-def test_merge_groups_as_sparse_connected_components_do(
-    n: int, cameras: int, radius: float, seed: int
+@given(st.integers(1, 40), st.integers(1, 6), st.integers(0, 2**31 - 1))
+def test_groups_hold_each_camera_once_are_joined_within_the_gate_and_ignore_order(
+    n: int, cameras: int, seed: int
 ) -> None:
-    """The same groups, labels and points, in the same order, as scipy's connected components
-    (crowded scenes: chains across cameras, one camera twice in a group)."""
+    """Crowded scenes: no group holds one camera twice; each group is connected by pairs of
+    different cameras within the gate; a point with no such pair is alone; the same groups
+    whatever the order of the points."""
+    cfg = FusionConfig()
     rng = np.random.default_rng(seed)
     p = rng.uniform(0.0, 12.0, (n, 2))
     cam = rng.integers(0, cameras, n)
-    merged, label = merge_observations(p, cam, radius)
-    want_merged, want_label = _merge_by_scipy(p, cam, radius)
-    np.testing.assert_array_equal(label, want_label)
-    np.testing.assert_allclose(merged, want_merged)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    rays = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    merged, label = merge_observations(p, cam, rays, cfg)
+    cov = cfg.covariances(rays)
+    within = np.zeros((n, n), dtype=bool)
+    for i, j in itertools.combinations(range(n), 2):
+        d = p[i] - p[j]
+        within[i, j] = within[j, i] = (
+            cam[i] != cam[j] and d @ np.linalg.solve(cov[i] + cov[j], d) <= cfg.gate**2
+        )
+    for g in np.unique(label):
+        members = np.flatnonzero(label == g)
+        assert len(set(cam[members])) == len(members)
+        reached, todo = {int(members[0])}, [int(members[0])]
+        while todo:
+            k = todo.pop()
+            for m in members[within[k, members]]:
+                if int(m) not in reached:
+                    reached.add(int(m))
+                    todo.append(int(m))
+        assert reached == set(members.tolist())
+        if len(members) == 1:
+            assert np.allclose(merged[g], p[members[0]])
+    lonely = ~within.any(axis=1)
+    assert all(np.sum(label == label[k]) == 1 for k in np.flatnonzero(lonely))
+    order = rng.permutation(n)
+    _, label2 = merge_observations(p[order], cam[order], rays[order], cfg)
+    assert _partition(label2, order) == _partition(label, np.arange(n))
 
 
 def test_merge_rejects_mismatched_inputs() -> None:
     with pytest.raises(ValueError, match="cameras has 1 entries"):
-        merge_observations([[0, 0], [1, 1]], [0], 1.0)
+        merge_observations([[0, 0], [1, 1]], [0], [NORTH, NORTH])
+    with pytest.raises(ValueError, match="rays 1"):
+        merge_observations([[0, 0], [1, 1]], [0, 1], [NORTH])
+
+
+@pytest.mark.parametrize("field", ["along_m", "across_m", "gate", "depth_m", "min_box_px"])
+def test_fusion_config_rejects_impossible_values(field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        FusionConfig(**{field: -1.0})
 
 
 def test_ground_observations_drop_truncated_boxes_and_name_cameras() -> None:
@@ -90,7 +126,7 @@ def test_ground_observations_drop_truncated_boxes_and_name_cameras() -> None:
     good = [px[0] - 20, px[1] - 40, px[0] + 20, px[1]]
     cut = [0.0, 100.0, 30.0, 150.0]
     pts, seen = ground_observations(
-        [view, view], [np.array([good, cut]), np.array([good])], depth_m=0.0
+        [view, view], [np.array([good, cut]), np.array([good])], FusionConfig(depth_m=0.0)
     )
     assert len(pts) == 1  # the truncated box is gone; the two views merged
     assert seen == [("c1",)]

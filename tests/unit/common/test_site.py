@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -134,6 +135,9 @@ def test_thresholds_configure_every_stage() -> None:
     assert thr.prediction(20.0).d_path == thr.d_path
     assert thr.collision().dt == thr.dt
     assert thr.tracker().min_hits == thr.min_hits
+    fusion = dataclasses.replace(thr, ground_along_m=2.0, ground_across_m=0.6).fusion()
+    assert (fusion.along_m, fusion.across_m) == (2.0, 0.6)
+    assert (fusion.depth_m, fusion.min_box_px) == (thr.ground_depth_m, thr.min_box_px)
 
 
 @pytest.mark.parametrize("fps", [10.0, 20.0, 25.0, 30.0])
