@@ -106,22 +106,23 @@ def merge_observations(
     d2 = _mahalanobis2(p[pairs[:, 0]] - p[pairs[:, 1]], cov[pairs[:, 0]] + cov[pairs[:, 1]])
     ok = d2 <= cfg.gate**2
     pairs, d2 = pairs[ok], d2[ok]
-    order = np.lexsort((pairs[:, 1], pairs[:, 0], d2))  # closest first; ties in index order
-    root = np.arange(len(p))
-    members: dict[int, set[int]] = {}
-    for i, j in pairs[order]:
-        a, b = _root(root, int(i)), _root(root, int(j))
-        if a == b:
-            continue
-        ca, cb = members.get(a, {int(cam[a])}), members.get(b, {int(cam[b])})
-        if ca & cb:
-            continue
-        lo, hi = min(a, b), max(a, b)
-        root[hi] = lo
-        members[lo] = ca | cb
-        members.pop(hi, None)
-    groups = np.array([_root(root, k) for k in range(len(p))])
-    _, label = np.unique(groups, return_inverse=True)
+    # Joining closest first ends in the connected components of the candidates wherever a
+    # component holds each camera once (nearly always); only the others need the joins one by
+    # one.
+    comp = _components(len(p), pairs)
+    n_comp = int(comp.max()) + 1
+    _, cam_k = np.unique(cam, return_inverse=True)
+    ncam = int(cam_k.max()) + 1
+    cameras_in = np.bincount(np.unique(comp * ncam + cam_k) // ncam, minlength=n_comp)
+    first = np.full(n_comp, len(p))
+    np.minimum.at(first, comp, np.arange(len(p)))
+    root = first[comp]
+    ambiguous = (cameras_in < np.bincount(comp, minlength=n_comp))[comp]
+    if ambiguous.any():
+        root[ambiguous] = np.flatnonzero(ambiguous)
+        inside = ambiguous[pairs[:, 0]]
+        root = _join_closest_first(root, cam_k, ncam, pairs[inside], d2[inside])
+    _, label = np.unique(root, return_inverse=True)
     k = int(label.max()) + 1
     info = np.linalg.inv(cov)
     info_sum = np.zeros((k, 2, 2))
@@ -132,20 +133,72 @@ def merge_observations(
     return np.asarray(merged, dtype=np.float64), label.astype(np.int64)
 
 
+def _join_closest_first(
+    root: NDArray[np.int64],
+    cam: NDArray[np.int64],
+    ncam: int,
+    pairs: NDArray[np.int64],
+    d2: FloatArray,
+) -> NDArray[np.int64]:
+    """Join the points of ``pairs`` into groups, closest pair first (ties in index order),
+    skipping a join that would hold one camera twice; ``root`` gives each point its group's
+    lowest point (a point of no pair is its own). Returns the new ``root``.
+
+    In rounds, all at once: every pair of groups joined by the closest pair either group can
+    still take joins. That is the one-by-one order's result: a group only grows, so a join it
+    could not take stays impossible, and no closer join can reach either group first.
+    """
+    n = len(root)
+    rank = np.empty(len(pairs), dtype=np.int64)
+    rank[np.lexsort((pairs[:, 1], pairs[:, 0], d2))] = np.arange(len(pairs))
+    # The cameras of each group (by its root), 64 to a word.
+    holds = np.zeros((n, (ncam + 63) // 64), dtype=np.uint64)
+    np.bitwise_or.at(
+        holds, (root, cam // 64), np.left_shift(np.uint64(1), (cam % 64).astype(np.uint64))
+    )
+    while len(pairs):
+        ga, gb = root[pairs[:, 0]], root[pairs[:, 1]]
+        live = (ga != gb) & ~np.any(holds[ga] & holds[gb] != 0, axis=1)
+        pairs, rank, ga, gb = pairs[live], rank[live], ga[live], gb[live]
+        if not len(pairs):
+            break
+        best = np.full(n, np.iinfo(np.int64).max)
+        np.minimum.at(best, ga, rank)
+        np.minimum.at(best, gb, rank)
+        take = (best[ga] == rank) & (best[gb] == rank)
+        lo, hi = np.minimum(ga[take], gb[take]), np.maximum(ga[take], gb[take])
+        holds[lo] |= holds[hi]
+        root[hi] = lo
+        while not np.array_equal(root[root], root):  # every point straight to its root
+            root = root[root]
+    return root
+
+
+def _components(n: int, pairs: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Connected components of ``n`` nodes joined by ``pairs`` ``(E, 2)``: each node's label
+    is its component's rank by lowest node (as scipy's ``connected_components`` numbers them),
+    without building a sparse graph for the few points of one frame."""
+    root = np.arange(n, dtype=np.int64)
+    if len(pairs):
+        a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+        while True:  # each node takes the lowest root of its neighbours until none changes
+            low = np.minimum(root[a], root[b])
+            new = root.copy()
+            np.minimum.at(new, a, low)
+            np.minimum.at(new, b, low)
+            new = new[new]
+            if np.array_equal(new, root):
+                break
+            root = new
+    return np.unique(root, return_inverse=True)[1].astype(np.int64)
+
+
 def _mahalanobis2(d: FloatArray, s: FloatArray) -> FloatArray:
     """``d_k^T s_k^-1 d_k`` for ``(N, 2)`` differences and ``(N, 2, 2)`` covariances."""
     a, b, c = s[:, 0, 0], s[:, 0, 1], s[:, 1, 1]
     det = a * c - b * b
     x, y = d[:, 0], d[:, 1]
     return np.asarray((c * x * x - 2 * b * x * y + a * y * y) / det)
-
-
-def _root(root: NDArray[np.int64], k: int) -> int:
-    """Union-find: the root of ``k``, halving the path on the way."""
-    while root[k] != k:
-        root[k] = root[root[k]]
-        k = int(root[k])
-    return k
 
 
 @dataclass(frozen=True)

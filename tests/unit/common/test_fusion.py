@@ -50,6 +50,20 @@ def test_two_cars_side_by_side_seen_by_both_cameras_pair_each_with_its_own() -> 
     assert label[0] == label[2] and label[1] == label[3]
 
 
+def test_seventy_cameras_on_one_vehicle_make_one_point() -> None:
+    """More cameras than one word of the camera sets holds (64): two cars queued 4 m apart,
+    within the gate along the rays, each seen by all 70 cameras, are two points, each camera
+    once in each."""
+    rng = np.random.default_rng(3)
+    cars = np.array([[0.0, 0.0], [0.0, 4.0]])
+    p = np.vstack([cars + rng.normal(0, 0.3, cars.shape) for _ in range(70)])
+    cam = np.repeat(np.arange(70), 2)
+    merged, label = merge_observations(p, cam, [NORTH] * len(p))
+    assert len(merged) == 2
+    assert np.array_equal(label, np.tile([0, 1], 70))
+    np.testing.assert_allclose(merged, cars, atol=0.15)
+
+
 def _partition(label: np.ndarray, index: np.ndarray) -> set[frozenset[int]]:
     return {frozenset(int(i) for i in index[label == g]) for g in np.unique(label)}
 
@@ -94,6 +108,46 @@ def test_groups_hold_each_camera_once_are_joined_within_the_gate_and_ignore_orde
     order = rng.permutation(n)
     _, label2 = merge_observations(p[order], cam[order], rays[order], cfg)
     assert _partition(label2, order) == _partition(label, np.arange(n))
+
+
+def _merge_one_by_one(p: np.ndarray, cam: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """The merge as its docstring says it, in plain Python: every pair of different cameras
+    within the gate, closest first (ties in index order), joined unless that puts one camera
+    twice in a group; per point, the lowest point of its group."""
+    cfg = FusionConfig()
+    cov = cfg.covariances(rays)
+    pairs = []
+    for i, j in itertools.combinations(range(len(p)), 2):
+        d = p[i] - p[j]
+        d2 = float(d @ np.linalg.solve(cov[i] + cov[j], d))
+        if cam[i] != cam[j] and d2 <= cfg.gate**2:
+            pairs.append((d2, i, j))
+    group = {k: {k} for k in range(len(p))}
+    for _, i, j in sorted(pairs):
+        a, b = group[i], group[j]
+        if a is b or {int(cam[k]) for k in a} & {int(cam[k]) for k in b}:
+            continue
+        joined = a | b
+        for k in joined:
+            group[k] = joined
+    return np.array([min(group[k]) for k in range(len(p))])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 5), st.floats(2.0, 12.0), st.integers(0, 2**31 - 1))
+def test_merge_joins_as_the_one_by_one_closest_first_order_does(
+    n: int, cameras: int, extent: float, seed: int
+) -> None:
+    """The joins made in rounds give the groups the closest-first order gives one join at a
+    time, in crowded scenes where groups would hold one camera twice."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0.0, extent, (n, 2))
+    cam = rng.integers(0, cameras, n)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    rays = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    _, label = merge_observations(p, cam, rays)
+    want = _merge_one_by_one(p, cam, rays)
+    assert _partition(label, np.arange(n)) == _partition(want, np.arange(n))
 
 
 def test_merge_rejects_mismatched_inputs() -> None:
