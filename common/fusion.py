@@ -109,14 +109,12 @@ def merge_observations(
     # Joining closest first ends in the connected components of the candidates wherever a
     # component holds each camera once (nearly always); only the others need the joins one by
     # one.
-    comp = _components(len(p), pairs)
+    root = _lowest_in_component(len(p), pairs)
+    _, comp = np.unique(root, return_inverse=True)
     n_comp = int(comp.max()) + 1
     _, cam_k = np.unique(cam, return_inverse=True)
     ncam = int(cam_k.max()) + 1
     cameras_in = np.bincount(np.unique(comp * ncam + cam_k) // ncam, minlength=n_comp)
-    first = np.full(n_comp, len(p))
-    np.minimum.at(first, comp, np.arange(len(p)))
-    root = first[comp]
     ambiguous = (cameras_in < np.bincount(comp, minlength=n_comp))[comp]
     if ambiguous.any():
         root[ambiguous] = np.flatnonzero(ambiguous)
@@ -174,10 +172,10 @@ def _join_closest_first(
     return root
 
 
-def _components(n: int, pairs: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Connected components of ``n`` nodes joined by ``pairs`` ``(E, 2)``: each node's label
-    is its component's rank by lowest node (as scipy's ``connected_components`` numbers them),
-    without building a sparse graph for the few points of one frame."""
+def _lowest_in_component(n: int, pairs: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Connected components of ``n`` nodes joined by ``pairs`` ``(E, 2)``: for each node, the
+    lowest node of its component, without building a sparse graph for the few points of one
+    frame."""
     root = np.arange(n, dtype=np.int64)
     if len(pairs):
         a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
@@ -190,7 +188,7 @@ def _components(n: int, pairs: NDArray[np.int64]) -> NDArray[np.int64]:
             if np.array_equal(new, root):
                 break
             root = new
-    return np.unique(root, return_inverse=True)[1].astype(np.int64)
+    return root
 
 
 def _mahalanobis2(d: FloatArray, s: FloatArray) -> FloatArray:

@@ -113,7 +113,7 @@ class Thresholds:
     ground_along_m: float = _f(
         FusionConfig.along_m,
         "a camera's ground point error along its viewing ray (one sd), m: fusion merges two "
-        "cameras' points within 3 sd",
+        f"cameras' points within {FusionConfig.gate:g} sd",
         0,
         20,
         lo_open=True,
