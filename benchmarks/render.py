@@ -52,6 +52,7 @@ def measure(
         renderer = CameraRenderer(cam.model, scene, LIGHTINGS["day"], seed=seed)
         rng = np.random.default_rng(seed)
         in_zone = [world.paths[m.id] for m in layout.manoeuvres if m.zone == cam.zone]
+        rows: list[tuple[int, str, tuple[int, int, int], float, float, float, float, float, float]]
         rows = []
         for k in range(n_vehicles):
             path = in_zone[k % len(in_zone)]
@@ -60,17 +61,17 @@ def measure(
             tan = path.tangent(s)
             vt = VEHICLE_TYPES[k % len(VEHICLE_TYPES)]
             rows.append(
-                [
+                (
                     k,
                     vt.id,
                     (90, 140, 200),
-                    xy[0],
-                    xy[1],
+                    float(xy[0]),
+                    float(xy[1]),
                     float(np.arctan2(tan[1], tan[0])),
                     vt.length,
                     vt.width,
                     vt.height,
-                ]
+                )
             )
         speed = rng.uniform(8, 12, n_vehicles)
         render_t, encode_t, visible = [], [], []
@@ -78,11 +79,12 @@ def measure(
             str(Path(tmp) / "bench.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), 20.0, (width, height)
         )
         for _ in range(frames):
-            for r, v in zip(rows, speed, strict=True):
-                r[3] += v / 20.0 * np.cos(r[5])
-                r[4] += v / 20.0 * np.sin(r[5])
+            rows = [
+                (*r[:3], r[3] + v / 20.0 * np.cos(r[5]), r[4] + v / 20.0 * np.sin(r[5]), *r[5:])
+                for r, v in zip(rows, speed.tolist(), strict=True)
+            ]
             t0 = time.perf_counter()
-            fr = renderer.render([tuple(r) for r in rows])
+            fr = renderer.render(rows)
             t1 = time.perf_counter()
             writer.write(fr.image)
             t2 = time.perf_counter()

@@ -385,8 +385,8 @@ class Predictor:
         self._times = self.config.future_times()
         self._curves: tuple[FloatArray, IntArray, IntArray] | None = None
         counts = path_map.rules.turn_counts if path_map.rules is not None else {}
-        self.built = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
-        self.seen = np.zeros(len(path_map))  # tracks seen finishing on each path
+        self.built: FloatArray = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
+        self.seen: FloatArray = np.zeros(len(path_map))  # tracks seen finishing on each path
         self._last_t: float | None = None
         self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
         # _continues[x, y]: path y passes by the end of path x (the road on, e.g. the next
