@@ -345,7 +345,8 @@ class CollisionStage:
         pred = predictions_from_tracks(msg)
         if self.model is not None:
             self._apply_signals(msg.t)
-            risks = self._unseen_hold(msg, self.model.assess(pred))
+            positions = {tr.id: tr.xy for tr in msg.tracks}
+            risks = self._unseen_hold(msg, self.model.assess(pred, positions))
         else:
             risks = assess_collisions(pred, self.config)
         out: list[CollisionMessage] = []

@@ -22,12 +22,16 @@ Same-way conflicts (following) are not judged by the forecast but by the rear-en
 follower could no longer stop behind the leader's stopping point without braking harder than it
 does by ``comply_decel`` .. ``hard_decel`` (DRAC against what the follower shows).
 
+Two tracks that may be one vehicle seen twice (:class:`TwinPairs`: the younger confirmed next
+to the other, and never apart since) raise no risk against each other.
+
 The alarm decision (:class:`AlarmRule`) is one explicit rule: a pair's ``p`` held at or above
 the threshold for ``hold`` consecutive ticks.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -45,7 +49,7 @@ from vtwin.common.collision import (
 from vtwin.common.prediction import Predictions
 from vtwin.common.rules import PathConflict, SiteRules
 
-__all__ = ["AlarmRule", "RiskConfig", "RiskModel", "p_goes", "rear_end_risks"]
+__all__ = ["AlarmRule", "RiskConfig", "RiskModel", "TwinPairs", "p_goes", "rear_end_risks"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -110,6 +114,14 @@ class RiskConfig:
             overlap on the road between them, an opposite lane, a forecast extrapolated past
             a path's end); 1 counts it as the forecast says. Paths without rules always
             count as the forecast says.
+        twin_m: two tracks, the younger confirmed less than this far (centre to centre) from
+            the other and never this far apart since, may be one vehicle seen twice
+            (:class:`TwinPairs`): no risk between them. Measured on the tuning suite's video
+            (docs/risk.md, "Twins born beside their vehicle"): the twins warned against their
+            own vehicle were confirmed 3.5-7.7 m from it and stayed within 8.1 m, the real
+            pairs warned were confirmed at least 12.4 m apart. Vehicles queued in SUMO stand
+            7.5 m apart (a 5 m car and a 2.5 m gap), but standing vehicles raise no risk, and
+            moving off they part beyond this. 0 turns it off.
     """
 
     floor: float = 0.02
@@ -127,6 +139,7 @@ class RiskConfig:
     ppet_hold: bool = True
     merge_follow: bool = False
     unruled: float = 0.0
+    twin_m: float = 8.5
 
     def __post_init__(self) -> None:
         if not 0 < self.floor <= 1:
@@ -142,6 +155,8 @@ class RiskConfig:
             )
         if not 0 <= self.unruled <= 1:
             raise ValueError(f"unruled must be in [0, 1], got {self.unruled!r}")
+        if not 0 <= self.twin_m < np.inf:
+            raise ValueError(f"twin_m must be finite and >= 0, got {self.twin_m!r}")
 
 
 def _ramp(missing: Any, lo: float, hi: float) -> Any:
@@ -330,6 +345,53 @@ class AlarmRule:
         return {ids: (min(h) if len(h) >= self.hold else 0.0) for ids, h in now.items()}
 
 
+@dataclass
+class TwinPairs:
+    """Pairs of tracks that may be one vehicle seen twice: the younger was confirmed less
+    than ``radius_m`` from the other, and the two have not been that far apart since. A
+    vehicle the fusion leaves as two points (two cameras' errors beyond its gate) gets a
+    second track born beside its own, which then follows it a few metres ahead or behind;
+    two vehicles come into view apart. Tracks present at the first update are not taken to
+    be born then (a service starting on a busy site)."""
+
+    radius_m: float = 8.5
+    _known: set[int] | None = field(default=None, repr=False)
+    _pairs: set[tuple[int, int]] = field(default_factory=set, repr=False)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.radius_m < np.inf:
+            raise ValueError(f"radius_m must be finite and >= 0, got {self.radius_m!r}")
+
+    def update(self, positions: Mapping[int, tuple[float, float]]) -> set[tuple[int, int]]:
+        """This tick's tracks (id -> position, m) -> the pairs (smaller id first) that may
+        be one vehicle."""
+        ids = list(positions)
+        xy = np.array([positions[i] for i in ids], dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(xy).all():
+            raise ValueError("track positions must be finite")
+        index = {int(i): k for k, i in enumerate(ids)}
+        pairs = set()
+        for a, b in self._pairs:
+            ka, kb = index.get(a), index.get(b)
+            if ka is not None and kb is not None and _dist(xy[ka], xy[kb]) < self.radius_m:
+                pairs.add((a, b))
+        if self._known is not None and self.radius_m > 0:
+            new = [k for k, i in enumerate(ids) if int(i) not in self._known]
+            if new:
+                d = np.linalg.norm(xy[new][:, None, :] - xy[None, :, :], axis=2)
+                for r, c in zip(*np.nonzero(d < self.radius_m), strict=True):
+                    a, b = int(ids[new[int(r)]]), int(ids[int(c)])
+                    if a != b:
+                        pairs.add((min(a, b), max(a, b)))
+        self._known = set(index)
+        self._pairs = pairs
+        return set(pairs)
+
+
+def _dist(a: FloatArray, b: FloatArray) -> float:
+    return float(np.hypot(*(a - b)))
+
+
 class RiskModel:
     """Rules-aware collision risk for one site, tick by tick (the collision service's)."""
 
@@ -345,6 +407,7 @@ class RiskModel:
         self.config = config or RiskConfig()
         self.alarm = alarm or AlarmRule()
         self.signals: dict[str, str] = {}
+        self.twins = TwinPairs(self.config.twin_m)
 
     def set_signal(self, tls: str, state: str) -> None:
         """The latest state string of traffic light ``tls``."""
@@ -495,9 +558,13 @@ class RiskModel:
             return comb
         return _union(pred, comb, h1[new], h2[new], first[new])
 
-    def assess(self, pred: Predictions) -> list[CollisionRisk]:
+    def assess(
+        self, pred: Predictions, positions: Mapping[int, tuple[float, float]] | None = None
+    ) -> list[CollisionRisk]:
         """This tick's risks (crossing and merging by expectation, rear-end by the rule), each
-        with its alarm level."""
+        with its alarm level. ``positions``: every track's position now (id -> m), which lets
+        the model leave out pairs that may be one vehicle (:class:`TwinPairs`); without them,
+        every pair counts."""
         comb = colliding_combinations(pred, self.collision)
         if not self.rules:
             risks = risks_of(pred, comb)
@@ -526,6 +593,7 @@ class RiskModel:
             other = by_ids.get(r.ids)
             if other is None or r.p > other.p:
                 by_ids[r.ids] = r
-        merged = sorted(by_ids.values(), key=lambda r: r.ids)
+        twins = self.twins.update(positions) if positions is not None else set()
+        merged = sorted((r for r in by_ids.values() if r.ids not in twins), key=lambda r: r.ids)
         levels = self.alarm.update(merged)
         return [replace(r, level=levels[r.ids]) for r in merged]

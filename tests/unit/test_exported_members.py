@@ -163,6 +163,7 @@ EXPECTED = {
         "AlarmRule",
         "RiskConfig",
         "RiskModel",
+        "TwinPairs",
         "p_goes",
         "rear_end_risks",
     ],

@@ -16,7 +16,14 @@ from vtwin.common.messages import TracksMessage, decode_tracks, encode
 from vtwin.common.paths import PathMap, RoutePath
 from vtwin.common.pipeline import CollisionStage, predictions_from_tracks, tracks_message
 from vtwin.common.prediction import Predictions, travel
-from vtwin.common.risk import AlarmRule, RiskConfig, RiskModel, p_goes, rear_end_risks
+from vtwin.common.risk import (
+    AlarmRule,
+    RiskConfig,
+    RiskModel,
+    TwinPairs,
+    p_goes,
+    rear_end_risks,
+)
 from vtwin.common.rules import PathConflict, PathLink, RulesError, SiteRules
 
 TIMES = 3.0 * np.arange(1, 31) / 30
@@ -412,3 +419,92 @@ def test_a_merge_on_red_is_judged_by_stopping() -> None:
     model.set_signal("T", "G")
     r = _risk(model, pred)
     assert r is None or r.p <= 0.05
+
+
+def test_twin_pairs_are_born_beside_each_other_and_released_once_apart() -> None:
+    twins = TwinPairs(8.5)
+    # Tracks there at the first update were not born then (a service starting on a busy site).
+    assert twins.update({1: (0.0, 0.0), 2: (5.0, 0.0)}) == set()
+    # 3 is confirmed 4 m behind 1 (and 9 m from 2): a twin of 1; 4 comes into view 30 m away.
+    assert twins.update({1: (1.0, 0.0), 2: (6.0, 0.0), 3: (-3.0, 0.0), 4: (31.0, 0.0)}) == {(1, 3)}
+    assert twins.update({1: (2.0, 0.0), 2: (7.0, 0.0), 3: (-5.0, 0.0), 4: (30.0, 0.0)}) == {(1, 3)}
+    # Once 8.5 m apart they are two vehicles, and coming close again does not make them twins.
+    assert twins.update({1: (3.0, 0.0), 2: (8.0, 0.0), 3: (-5.5, 0.0), 4: (29.0, 0.0)}) == set()
+    assert twins.update({1: (4.0, 0.0), 2: (9.0, 0.0), 3: (0.0, 0.0), 4: (28.0, 0.0)}) == set()
+    # Two born together beside each other; a pair is dropped when one of its tracks ends.
+    assert twins.update({1: (5.0, 0.0), 5: (40.0, 0.0), 6: (40.0, 3.0)}) == {(5, 6)}
+    assert twins.update({5: (41.0, 0.0)}) == set()
+    # Off: nothing is a twin.
+    off = TwinPairs(0.0)
+    off.update({1: (0.0, 0.0)})
+    assert off.update({1: (0.0, 0.0), 2: (0.0, 0.0)}) == set()
+
+
+def test_twin_pairs_reject_bad_input() -> None:
+    with pytest.raises(ValueError, match="radius_m"):
+        TwinPairs(-1.0)
+    with pytest.raises(ValueError, match="twin_m"):
+        RiskConfig(twin_m=float("nan"))
+    twins = TwinPairs()
+    with pytest.raises(ValueError, match="finite"):
+        twins.update({1: (float("nan"), 0.0)})
+    assert twins.update({}) == set()
+
+
+@given(
+    st.lists(
+        st.dictionaries(
+            st.integers(0, 12),
+            st.tuples(st.floats(-30, 30), st.floats(-30, 30)),
+            max_size=8,
+        ),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_twin_pairs_are_live_close_and_born_close(ticks) -> None:
+    """Every pair given is of two tracks live now, closer than the radius now, and the younger
+    was born closer than the radius to the other, which was live then; the pairs are exactly
+    those that have stayed within the radius every tick since."""
+    twins, radius = TwinPairs(8.5), 8.5
+    expected: set[tuple[int, int]] = set()
+    previous: set[int] | None = None
+    for positions in ticks:
+        got = twins.update(positions)
+        close = {
+            (a, b)
+            for a in positions
+            for b in positions
+            if a < b and np.hypot(*np.subtract(positions[a], positions[b])) < radius
+        }
+        expected &= close
+        if previous is not None:
+            expected |= {(a, b) for a, b in close if (a in previous) != (b in previous)}
+            expected |= {(a, b) for a, b in close if a not in previous and b not in previous}
+        previous = set(positions)
+        assert got == expected
+
+
+def test_a_track_born_beside_a_braking_vehicle_raises_no_risk_against_it() -> None:
+    """A second track of one vehicle (born a few metres behind it) closing on it looks like a
+    follower that cannot stop; it raises no risk against its own vehicle, while a vehicle
+    coming into view far behind the same leader does, and so does the twin once it is as far
+    apart as two vehicles."""
+    leader = (2, "ns", 50.0, 0.0, 0.0)
+
+    def stage() -> CollisionStage:
+        s = CollisionStage(CollisionConfig(), lambda xy: "J", RiskModel(CollisionConfig(), RULES))
+        s.step(_as_message(_pred([leader]), 1.0))
+        return s
+
+    twin = stage()
+    _, risks = twin.step(_as_message(_pred([(1, "ns", 43.5, 13.0, 0.0), leader]), 1.05))
+    assert risks == []
+    _, apart = twin.step(_as_message(_pred([(1, "ns", 34.0, 13.0, 0.0), leader]), 1.1))
+    assert [r.ids for r in apart] == [(1, 2)] and apart[0].kind == "rear-end"
+    far = stage()
+    _, risks = far.step(_as_message(_pred([(1, "ns", 34.0, 13.0, 0.0), leader]), 1.05))
+    assert [r.ids for r in risks] == [(1, 2)] and risks[0].p > 0.5
+    # Without positions (the model alone) every pair counts, as before.
+    model = RiskModel(CollisionConfig(), RULES)
+    assert _risk(model, _pred([(1, "ns", 43.5, 13.0, 0.0), leader])) is not None
