@@ -34,6 +34,8 @@ from vtwin.twin.truth import MIN_VISIBLE, ScenarioTruth, contact_radius
 
 __all__ = [
     "BRIEF",
+    "GHOST_KINDS",
+    "GHOST_M",
     "MATCH_M",
     "SWEEP",
     "MethodTotals",
@@ -56,6 +58,10 @@ PET_M = 1.5
 # ``false_alarm_rate_without_conflicts`` leaves such pairs out. The targets count them all.
 CONFLICT_TTC_S = 2.1
 CONFLICT_PET_S = 1.0
+# A track of no vehicle within this of a true vehicle is taken to be that vehicle's (m).
+GHOST_M = 6.0
+# What a track of no true vehicle was, when first warned (see ScenarioRun.ghost_kind).
+GHOST_KINDS = ("twin", "off", "unseen", "phantom")
 
 
 def _visible(site: SiteConfig, xy: tuple[float, float]) -> bool:
@@ -87,6 +93,8 @@ class ScenarioRun:
     warn_kind: dict[tuple[int, int], str] = field(default_factory=dict)
     # Per truth vehicle, the first time a camera saw it (``min_visible``).
     first_seen: dict[int, float] = field(default_factory=dict)
+    # Per falsely warned pair with a track of no vehicle: what each such track was then.
+    ghosts: dict[tuple[int, int], list[str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         vindex = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
@@ -165,7 +173,38 @@ class ScenarioRun:
                 if pair not in out.contacts:
                     out.false_warnings += 1
                     out.false_pairs.add(pair)
+                    if min(pair) < 0 and pair not in self.ghosts:
+                        at = {int(i): xy for i, xy in zip(t_ids, t_xy, strict=True)}
+                        self.ghosts[pair] = [
+                            self.ghost_kind(at[i], vi, pose[:, :2], observable, to_truth)
+                            for i in risk.ids
+                            if i not in to_truth and i in at
+                        ]
         return to_truth
+
+    @staticmethod
+    def ghost_kind(
+        xy: np.ndarray,
+        vehicles: np.ndarray,
+        vehicles_xy: np.ndarray,
+        observable: set[int],
+        to_truth: dict[int, int],
+    ) -> str:
+        """What a track at ``xy`` that the scorer matched to no vehicle was, by the nearest
+        true vehicle: ``twin`` (within ``GHOST_M`` of a vehicle another track follows),
+        ``off`` (of a vehicle no track follows: dragged off it), ``unseen`` (of a vehicle
+        under the scorer's visibility floor), ``phantom`` (no vehicle within ``GHOST_M``: a
+        false detection that lasted)."""
+        if not len(vehicles):
+            return "phantom"
+        d = np.hypot(*(vehicles_xy - xy).T)
+        near = int(np.argmin(d))
+        if d[near] > GHOST_M:
+            return "phantom"
+        v = int(vehicles[near])
+        if v in to_truth.values():
+            return "twin"
+        return "off" if v in observable else "unseen"
 
     @property
     def kind(self) -> str:
@@ -236,6 +275,8 @@ class ScenarioRun:
             "true_min_ttc_s": ttc,
             # A near collision (the scenario's own pair, its PET under 1 s) is one too.
             "conflict": met or cause == "near-collision",
+            # Spurious: what each track of no vehicle was when first warned (GHOST_KINDS).
+            "ghosts": self.ghosts.get(pair, []),
         }
 
     def report(self) -> dict[str, Any]:
@@ -319,7 +360,8 @@ FALSE_CAUSES = ("background", "following", "near-miss", "near-collision", "spuri
 def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     """Share of safe scenarios with a false warning of each cause (a scenario can count under
     several; ``background`` also split into pairs whose true courses never met, ``apart``,
-    and those that did, ``crossed``), the false-alarm rate without near collisions (the
+    and those that did, ``crossed``; ``spurious`` by what the track of no vehicle was,
+    :data:`GHOST_KINDS`), the false-alarm rate without near collisions (the
     scenario's own pair with a true PET under 1 s), and without any pair that was a serious
     conflict (``conflict``: courses met, true PET under ``CONFLICT_PET_S`` or smallest time to
     collision under ``CONFLICT_TTC_S``; or a near collision). A warning there is defensible;
@@ -333,6 +375,19 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
         / n
         for c in FALSE_CAUSES
     }
+    # The spurious pairs split by what their track of no vehicle was.
+    for kind in GHOST_KINDS:
+        out[f"false_alarm_spurious_{kind}"] = (
+            sum(
+                1
+                for s in safe
+                if any(
+                    f.get("cause") == "spurious" and kind in f.get("ghosts", [])
+                    for f in s["false_pairs"]
+                )
+            )
+            / n
+        )
     # The background pairs split: courses that never met (a route not taken) or that did
     # (one driver gave way).
     for name, apart in (("apart", True), ("crossed", False)):

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 
-from vtwin.harness.scoring import false_alarm_causes, seen_in_time
+from vtwin.harness.scoring import GHOST_M, ScenarioRun, false_alarm_causes, seen_in_time
 
 
 def _col(seen_s: float, lead_s: float | None) -> dict[str, Any]:
@@ -71,3 +72,44 @@ def test_the_rate_without_conflicts_leaves_out_only_safe_scenarios_whose_every_p
     got = false_alarm_causes(per)
     assert got["false_alarm_rate_without_conflicts"] == pytest.approx(2 / 4)
     assert got["false_alarm_rate_without_near_collisions"] == pytest.approx(3 / 4)
+
+
+def test_a_track_of_no_vehicle_is_named_by_the_nearest_true_vehicle() -> None:
+    """Twin of a followed vehicle, dragged off one no track follows, beside one under the
+    visibility floor, or no vehicle near (a false detection that lasted)."""
+    vehicles = np.array([10, 11, 12])
+    xy = np.array([[0.0, 0.0], [30.0, 0.0], [60.0, 0.0]])
+    observable = {10, 11}
+    to_truth = {1: 10}  # track 1 follows vehicle 10; none follows 11 or 12
+
+    def kind(at: tuple[float, float]) -> str:
+        return ScenarioRun.ghost_kind(np.array(at), vehicles, xy, observable, to_truth)
+
+    assert kind((4.0, 0.0)) == "twin"
+    assert kind((30.0, 3.0)) == "off"
+    assert kind((61.0, 0.0)) == "unseen"
+    assert kind((15.0, 0.0)) == "phantom"
+    assert kind((GHOST_M + 0.5, 0.0)) == "phantom"
+    assert ScenarioRun.ghost_kind(np.zeros(2), np.zeros(0), np.zeros((0, 2)), set(), {}) == (
+        "phantom"
+    )
+
+
+def test_spurious_false_alarms_split_by_what_the_track_was() -> None:
+    per = [
+        {"label": "safe", "false_pairs": [{**_fp("spurious", None), "ghosts": ["twin"]}]},
+        {
+            "label": "safe",
+            "false_pairs": [
+                {**_fp("spurious", None), "ghosts": ["twin", "phantom"]},
+                _fp("background", None),
+            ],
+        },
+        {"label": "safe", "false_pairs": [_fp("spurious", None)]},  # from an older report
+        {"label": "collision", "false_pairs": [{**_fp("spurious", None), "ghosts": ["off"]}]},
+    ]
+    got = false_alarm_causes(per)
+    assert got["false_alarm_spurious"] == pytest.approx(3 / 3)
+    assert got["false_alarm_spurious_twin"] == pytest.approx(2 / 3)
+    assert got["false_alarm_spurious_phantom"] == pytest.approx(1 / 3)
+    assert got["false_alarm_spurious_off"] == 0 and got["false_alarm_spurious_unseen"] == 0
