@@ -194,7 +194,7 @@ class ScenarioRun:
         true vehicle: ``twin`` (within ``GHOST_M`` of a vehicle another track follows),
         ``off`` (of a vehicle no track follows: dragged off it), ``unseen`` (of a vehicle
         under the scorer's visibility floor), ``phantom`` (no vehicle within ``GHOST_M``: a
-        false detection that lasted)."""
+        false detection that lasted, or a track that went on without its vehicle)."""
         if not len(vehicles):
             return "phantom"
         d = np.hypot(*(vehicles_xy - xy).T)
