@@ -23,7 +23,7 @@ from vtwin.common.paths import PathMap
 from vtwin.common.site import SiteConfig
 from vtwin.harness.annotate import mosaic, render_scenario
 from vtwin.harness.observations import ObservationSource, observations
-from vtwin.harness.scoring import ScenarioRun
+from vtwin.harness.scoring import GHOST_KINDS, ScenarioRun
 from vtwin.twin.truth import ScenarioTruth
 
 __all__ = ["TARGETS", "ReportInputs", "worst_cases", "write_report"]
@@ -270,6 +270,13 @@ def write_report(
             "(true PET < 1 s or TTC < 2.1 s; docs/risk.md) | | "
             f"{_fmt(causes['false_alarm_rate_without_near_collisions'])} / "
             f"{_fmt(causes['false_alarm_rate_without_conflicts'])} | |"
+        )
+        ghosts = " / ".join(_fmt(causes.get(f"false_alarm_spurious_{k}")) for k in GHOST_KINDS)
+        lines.append(
+            "| false-alarm rate by cause: background / following / near miss / spurious "
+            f"({', '.join(GHOST_KINDS)}) | | {_fmt(causes['false_alarm_background'])} / "
+            f"{_fmt(causes['false_alarm_following'])} / {_fmt(causes['false_alarm_near_miss'])} "
+            f"/ {_fmt(causes['false_alarm_spurious'])} ({ghosts}) | |"
         )
     if "det_map50" in first:
         lines.append(

@@ -360,6 +360,7 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
         <= got["false_alarm_rate"]
     )
     assert "without serious conflicts" in report
+    assert "spurious (twin, off, unseen, phantom)" in report
     for png in ("detection_vs_lead", "detection_vs_false_alarms", "latency_per_stage"):
         img = cv2.imread(str(out / f"{png}.png"))
         assert img is not None and img.shape[0] > 200, png
