@@ -119,9 +119,9 @@ class RiskConfig:
             (:class:`TwinPairs`): no risk between them. Measured on the tuning suite's video
             (docs/risk.md, "Twins born beside their vehicle"): the twins warned against their
             own vehicle were confirmed 3.5-7.7 m from it and stayed within 8.1 m, the real
-            pairs warned were confirmed at least 12.4 m apart. Vehicles queued in SUMO stand
-            7.5 m apart (a 5 m car and a 2.5 m gap), but standing vehicles raise no risk, and
-            moving off they part beyond this. 0 turns it off.
+            pairs warned were confirmed at least 12.4 m apart. The twin's cars queue 6.5 m
+            apart centre to centre (a 4.5 m car and a 2 m gap; a van 7.6 m), but standing
+            vehicles raise no risk, and moving off they part beyond this. 0 turns it off.
     """
 
     floor: float = 0.02
