@@ -271,7 +271,7 @@ def write_report(
             f"{_fmt(causes['false_alarm_rate_without_near_collisions'])} / "
             f"{_fmt(causes['false_alarm_rate_without_conflicts'])} | |"
         )
-        ghosts = " / ".join(_fmt(causes.get(f"false_alarm_spurious_{k}")) for k in GHOST_KINDS)
+        ghosts = " / ".join(_fmt(causes[f"false_alarm_spurious_{k}"]) for k in GHOST_KINDS)
         lines.append(
             "| false-alarm rate by cause: background / following / near miss / spurious "
             f"({', '.join(GHOST_KINDS)}) | | {_fmt(causes['false_alarm_background'])} / "
