@@ -50,7 +50,18 @@ class TrackerConfig:
             track that "collides" with it.
         dup_width: see ``dup_length``, m.
         dup_speed: see ``dup_length``, m/s.
-        dup_ticks: see ``dup_length``; 0 turns duplicate removal off.
+        dup_ticks: see ``dup_length``; 0 turns duplicate handling off (this rule and the
+            ``spawn_length`` one).
+        spawn_length: no track starts on a detection less than this along a confirmed moving
+            track's travel from it (m) and less than ``spawn_width`` across it (a circle of
+            ``spawn_width`` round a standing one): that is the vehicle seen twice, a twin that
+            would otherwise follow it a few metres ahead or behind. Larger than
+            ``dup_length``, since a twin is born where the two views' errors put it, before
+            the duplicate rule can compare velocities. Measured on the tuning suite's video
+            (docs/risk.md, "Where no track starts"): the twins were born 3.3-8.1 m from their
+            vehicle; a real follower comes into view further back than that.
+        spawn_width: see ``spawn_length``, m; less than a lane (3.2 m), so a vehicle in the
+            next lane still gets its track.
     """
 
     d_trk: float = 3.0
@@ -64,6 +75,8 @@ class TrackerConfig:
     dup_width: float = 1.8
     dup_speed: float = 3.0
     dup_ticks: int = 4
+    spawn_length: float = 8.5
+    spawn_width: float = 2.5
 
     def __post_init__(self) -> None:
         for name in ("d_trk", "accel_sigma", "meas_sigma", "init_speed_sigma"):
@@ -76,6 +89,10 @@ class TrackerConfig:
             raise ValueError(f"min_hits must be >= 1, got {self.min_hits!r}")
         if self.history_len < 2:
             raise ValueError(f"history_len must be >= 2, got {self.history_len!r}")
+        for name in ("dup_length", "dup_width", "dup_speed", "spawn_length", "spawn_width"):
+            value = getattr(self, name)
+            if not 0 <= value < np.inf:
+                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -258,8 +275,8 @@ class Tracker:
         dist = np.hypot(rel[..., 0], rel[..., 1])
         inside = np.where(
             speed[None, :] > 0.5,
-            (along < cfg.dup_length) & (across < cfg.dup_width),
-            dist < cfg.dup_width,
+            (along < cfg.spawn_length) & (across < cfg.spawn_width),
+            dist < cfg.spawn_width,
         )
         return np.asarray(inside.any(axis=1), dtype=bool)
 

@@ -102,6 +102,9 @@ def test_time_going_backwards_is_rejected() -> None:
         ({"min_hits": 0}, "min_hits"),
         ({"max_missed_s": -1}, "max_missed_s"),
         ({"history_len": 1}, "history_len"),
+        ({"spawn_length": -1.0}, "spawn_length"),
+        ({"spawn_width": float("nan")}, "spawn_width"),
+        ({"dup_length": float("inf")}, "dup_length"),
     ],
 )
 def test_bad_tracker_config_names_the_argument(kwargs: dict, name: str) -> None:
@@ -156,3 +159,28 @@ def test_standing_vehicles_side_by_side_are_not_merged() -> None:
     for k in range(10):
         snap = trk.update(k / FPS, [[0.0, 0.0], [0.0, 3.2]])
     assert snap.confirmed.sum() == 2
+
+
+@pytest.mark.parametrize(
+    ("offset", "starts"),
+    [
+        ((-7.5, 0.3), False),  # a twin born behind its vehicle, within its footprint
+        ((6.0, -1.0), False),  # ... or ahead of it
+        ((-9.5, 0.0), True),  # a follower a car length and a gap back
+        ((0.0, 3.2), True),  # a vehicle beside it in the next lane
+    ],
+)
+def test_no_track_starts_inside_a_moving_vehicles_footprint(
+    offset: tuple[float, float], starts: bool
+) -> None:
+    """Regression: on the tuning video, twins were born 3.3-8.1 m ahead of or behind their
+    vehicle, where the duplicate rule (6 m) did not reach them, and warned against it."""
+    trk = Tracker(TrackerConfig(min_hits=2))
+    for k in range(10):
+        trk.update(k / FPS, [[10.0 * k / FPS, 0.0]])
+    for k in range(10, 20):
+        x = 10.0 * k / FPS
+        snap = trk.update(k / FPS, [[x, 0.0], [x + offset[0], offset[1]]])
+    assert (len(snap.ids) == 2) is starts
+    if not starts:
+        assert snap.det.tolist() == [0]  # the vehicle kept its track, nothing else started
