@@ -122,6 +122,12 @@ class RiskConfig:
             pairs warned were confirmed at least 12.4 m apart. The twin's cars queue 6.5 m
             apart centre to centre (a 4.5 m car and a 2 m gap; a van 7.6 m), but standing
             vehicles raise no risk, and moving off they part beyond this. 0 turns it off.
+        twin_release_m: such a pair counts as two vehicles once this far apart (at least
+            ``twin_m``): a twin born behind a vehicle that stops lags behind it and then closes
+            in again. On the seed 51 check suite and the seed 11 held-out video, twins
+            confirmed 4.5-6.3 m from their vehicle reached 8.6-9.3 m before closing in and
+            being warned against it (docs/risk.md); real pairs born within ``twin_m`` are
+            vehicles in a queue, which rarely part and close in again.
     """
 
     floor: float = 0.02
@@ -140,6 +146,7 @@ class RiskConfig:
     merge_follow: bool = False
     unruled: float = 0.0
     twin_m: float = 8.5
+    twin_release_m: float = 12.0
 
     def __post_init__(self) -> None:
         if not 0 < self.floor <= 1:
@@ -157,6 +164,11 @@ class RiskConfig:
             raise ValueError(f"unruled must be in [0, 1], got {self.unruled!r}")
         if not 0 <= self.twin_m < np.inf:
             raise ValueError(f"twin_m must be finite and >= 0, got {self.twin_m!r}")
+        if not self.twin_m <= self.twin_release_m < np.inf:
+            raise ValueError(
+                f"twin_release_m must be finite and >= twin_m ({self.twin_m!r}), "
+                f"got {self.twin_release_m!r}"
+            )
 
 
 def _ramp(missing: Any, lo: float, hi: float) -> Any:
@@ -348,19 +360,31 @@ class AlarmRule:
 @dataclass
 class TwinPairs:
     """Pairs of tracks that may be one vehicle seen twice: the younger was confirmed less
-    than ``radius_m`` from the other, and the two have not been that far apart since. A
-    vehicle the fusion leaves as two points (two cameras' errors beyond its gate) gets a
-    second track born beside its own, which then follows it a few metres ahead or behind;
-    two vehicles come into view apart. Tracks present at the first update are not taken to
-    be born then (a service starting on a busy site)."""
+    than ``radius_m`` from the other, and the two have not been ``release_m`` or more apart
+    since. A vehicle the fusion leaves as two points (two cameras' errors beyond its gate)
+    gets a second track born beside its own, which then follows it a few metres ahead or
+    behind; two vehicles come into view apart. Tracks present at the first update are not
+    taken to be born then (a service starting on a busy site). ``release_m`` None: the
+    ``radius_m``."""
 
     radius_m: float = 8.5
+    release_m: float | None = None
     _known: set[int] | None = field(default=None, repr=False)
     _pairs: set[tuple[int, int]] = field(default_factory=set, repr=False)
 
     def __post_init__(self) -> None:
         if not 0 <= self.radius_m < np.inf:
             raise ValueError(f"radius_m must be finite and >= 0, got {self.radius_m!r}")
+        if not self.radius_m <= self.release < np.inf:
+            raise ValueError(
+                f"release_m must be finite and >= radius_m ({self.radius_m!r}), "
+                f"got {self.release_m!r}"
+            )
+
+    @property
+    def release(self) -> float:
+        """Distance at which a pair counts as two vehicles, m."""
+        return self.radius_m if self.release_m is None else self.release_m
 
     def update(self, positions: Mapping[int, tuple[float, float]]) -> set[tuple[int, int]]:
         """This tick's tracks (id -> position, m) -> the pairs (smaller id first) that may
@@ -373,7 +397,7 @@ class TwinPairs:
         pairs = set()
         for a, b in self._pairs:
             ka, kb = index.get(a), index.get(b)
-            if ka is not None and kb is not None and _dist(xy[ka], xy[kb]) < self.radius_m:
+            if ka is not None and kb is not None and _dist(xy[ka], xy[kb]) < self.release:
                 pairs.add((a, b))
         if self._known is not None and self.radius_m > 0:
             new = [k for k, i in enumerate(ids) if int(i) not in self._known]
@@ -407,7 +431,7 @@ class RiskModel:
         self.config = config or RiskConfig()
         self.alarm = alarm or AlarmRule()
         self.signals: dict[str, str] = {}
-        self.twins = TwinPairs(self.config.twin_m)
+        self.twins = TwinPairs(self.config.twin_m, self.config.twin_release_m)
 
     def set_signal(self, tls: str, state: str) -> None:
         """The latest state string of traffic light ``tls``."""

@@ -57,9 +57,9 @@ class TrackerConfig:
             ``spawn_width`` round a standing one): that is the vehicle seen twice, a twin that
             would otherwise follow it a few metres ahead or behind. Larger than
             ``dup_length``, since a twin is born where the two views' errors put it, before
-            the duplicate rule can compare velocities. Measured on the tuning suite's video
+            the duplicate rule can compare velocities. Measured on the tuning suites' video
             (docs/risk.md, "Where no track starts"): the twins were born 3.3-8.1 m from their
-            vehicle; a real follower comes into view further back than that.
+            vehicle, the real pairs warned 9.9 m or more apart.
         spawn_width: see ``spawn_length``, m; less than a lane (3.2 m), so a vehicle in the
             next lane still gets its track.
     """

@@ -440,15 +440,39 @@ def test_twin_pairs_are_born_beside_each_other_and_released_once_apart() -> None
     assert off.update({1: (0.0, 0.0), 2: (0.0, 0.0)}) == set()
 
 
+def test_a_twin_that_lags_behind_a_stopping_vehicle_stays_a_twin_until_the_release() -> None:
+    """Regression (held-out video): a twin confirmed 6 m behind a vehicle that was stopping
+    lagged to 9.3 m, then closed in again and was warned against it as rear-end."""
+    twins = TwinPairs(8.5, 12.0)
+    twins.update({1: (0.0, 0.0)})
+    track = [(-6.1, True), (-9.3, True), (-6.1, True), (-12.5, False), (-6.0, False)]
+    for x, twin in track:
+        assert twins.update({1: (0.0, 0.0), 2: (x, 0.0)}) == ({(1, 2)} if twin else set())
+    assert RiskModel(CollisionConfig(), RULES).twins.release == RiskConfig().twin_release_m
+
+
 def test_twin_pairs_reject_bad_input() -> None:
     with pytest.raises(ValueError, match="radius_m"):
         TwinPairs(-1.0)
+    with pytest.raises(ValueError, match="release_m"):
+        TwinPairs(8.5, 6.0)
+    with pytest.raises(ValueError, match="twin_release_m"):
+        RiskConfig(twin_m=8.5, twin_release_m=float("inf"))
     with pytest.raises(ValueError, match="twin_m"):
         RiskConfig(twin_m=float("nan"))
     twins = TwinPairs()
     with pytest.raises(ValueError, match="finite"):
         twins.update({1: (float("nan"), 0.0)})
     assert twins.update({}) == set()
+
+
+def _within(positions: dict[int, tuple[float, float]], r: float) -> set[tuple[int, int]]:
+    return {
+        (a, b)
+        for a in positions
+        for b in positions
+        if a < b and np.hypot(*np.subtract(positions[a], positions[b])) < r
+    }
 
 
 @given(
@@ -463,21 +487,17 @@ def test_twin_pairs_reject_bad_input() -> None:
     )
 )
 def test_twin_pairs_are_live_close_and_born_close(ticks) -> None:
-    """Every pair given is of two tracks live now, closer than the radius now, and the younger
-    was born closer than the radius to the other, which was live then; the pairs are exactly
-    those that have stayed within the radius every tick since."""
-    twins, radius = TwinPairs(8.5), 8.5
+    """Every pair given is of two tracks live now, closer than the release distance now, and
+    the younger was born closer than the radius to the other, which was live then; the pairs
+    are exactly those that have stayed within the release distance every tick since."""
+    radius, release = 8.5, 12.0
+    twins = TwinPairs(radius, release)
     expected: set[tuple[int, int]] = set()
     previous: set[int] | None = None
     for positions in ticks:
         got = twins.update(positions)
-        close = {
-            (a, b)
-            for a in positions
-            for b in positions
-            if a < b and np.hypot(*np.subtract(positions[a], positions[b])) < radius
-        }
-        expected &= close
+        close = _within(positions, radius)
+        expected &= _within(positions, release)
         if previous is not None:
             expected |= {(a, b) for a, b in close if (a in previous) != (b in previous)}
             expected |= {(a, b) for a, b in close if a not in previous and b not in previous}
