@@ -125,9 +125,9 @@ class RiskConfig:
         twin_release_m: such a pair counts as two vehicles once this far apart (at least
             ``twin_m``): a twin born behind a vehicle that stops lags behind it and then closes
             in again. On the seed 51 check suite and the seed 11 held-out video, twins
-            confirmed 4.5-6.3 m from their vehicle reached 8.6-9.3 m before closing in and
+            confirmed within 8.5 m of their vehicle reached 8.6-9.3 m before closing in and
             being warned against it (docs/risk.md); real pairs born within ``twin_m`` are
-            vehicles in a queue, which rarely part and close in again.
+            vehicles in a queue, which seldom part and close in again.
     """
 
     floor: float = 0.02
