@@ -9,6 +9,7 @@ when its pair was warned before first contact; lead time is contact time minus f
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -367,49 +368,38 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     collision under ``CONFLICT_TTC_S``; or a near collision). A warning there is defensible;
     the targets count them all."""
     safe = [s for s in per_scenario if s["label"] == "safe"]
-    n = max(len(safe), 1)
-    out = {
-        f"false_alarm_{c.replace('-', '_')}": sum(
-            1 for s in safe if any(f.get("cause") == c for f in s["false_pairs"])
-        )
-        / n
-        for c in FALSE_CAUSES
-    }
-    # The spurious pairs split by what their track of no vehicle was.
-    for kind in GHOST_KINDS:
-        out[f"false_alarm_spurious_{kind}"] = (
-            sum(
-                1
-                for s in safe
-                if any(
-                    f.get("cause") == "spurious" and kind in f.get("ghosts", [])
-                    for f in s["false_pairs"]
-                )
-            )
-            / n
-        )
-    # The background pairs split: courses that never met (a route not taken) or that did
-    # (one driver gave way).
-    for name, apart in (("apart", True), ("crossed", False)):
-        out[f"false_alarm_background_{name}"] = (
-            sum(
-                1
-                for s in safe
-                if any(
-                    f.get("cause") == "background" and (f.get("true_pet_s") is None) == apart
-                    for f in s["false_pairs"]
-                )
-            )
-            / n
-        )
-    out["false_alarm_rate_without_near_collisions"] = (
-        sum(1 for s in safe if any(f.get("cause") != "near-collision" for f in s["false_pairs"]))
-        / n
+    keys = [
+        *(f"false_alarm_{c.replace('-', '_')}" for c in FALSE_CAUSES),
+        *(f"false_alarm_spurious_{k}" for k in GHOST_KINDS),
+        "false_alarm_background_apart",
+        "false_alarm_background_crossed",
+        "false_alarm_rate_without_near_collisions",
+        "false_alarm_rate_without_conflicts",
+    ]
+    # Each safe scenario counts once under every key one of its false pairs counts under.
+    counts = Counter(
+        key for s in safe for key in set().union(*map(_false_pair_keys, s["false_pairs"]))
     )
-    out["false_alarm_rate_without_conflicts"] = (
-        sum(1 for s in safe if any(not f.get("conflict") for f in s["false_pairs"])) / n
-    )
-    return out
+    return {key: counts[key] / max(len(safe), 1) for key in keys}
+
+
+def _false_pair_keys(f: dict[str, Any]) -> set[str]:
+    """The :func:`false_alarm_causes` keys one false pair counts under."""
+    cause = f.get("cause")
+    keys = set()
+    if cause in FALSE_CAUSES:
+        keys.add(f"false_alarm_{cause.replace('-', '_')}")
+    if cause == "spurious":
+        # Split by what its track of no vehicle was.
+        keys |= {f"false_alarm_spurious_{k}" for k in f.get("ghosts", []) if k in GHOST_KINDS}
+    if cause == "background":
+        # Courses that never met (a route not taken) or that did (one driver gave way).
+        keys.add(f"false_alarm_background_{'apart' if f.get('true_pet_s') is None else 'crossed'}")
+    if cause != "near-collision":
+        keys.add("false_alarm_rate_without_near_collisions")
+    if not f.get("conflict"):
+        keys.add("false_alarm_rate_without_conflicts")
+    return keys
 
 
 SEEN_S = 3.0  # collisions whose pair was in view this long before contact
