@@ -162,13 +162,17 @@ class RiskConfig:
             )
         if not 0 <= self.unruled <= 1:
             raise ValueError(f"unruled must be in [0, 1], got {self.unruled!r}")
-        if not 0 <= self.twin_m < np.inf:
-            raise ValueError(f"twin_m must be finite and >= 0, got {self.twin_m!r}")
-        if not self.twin_m <= self.twin_release_m < np.inf:
-            raise ValueError(
-                f"twin_release_m must be finite and >= twin_m ({self.twin_m!r}), "
-                f"got {self.twin_release_m!r}"
-            )
+        _check_twin_distances(self.twin_m, self.twin_release_m, ("twin_m", "twin_release_m"))
+
+
+def _check_twin_distances(radius: float, release: float, names: tuple[str, str]) -> None:
+    """A twin pair's birth radius and release distance (named ``names`` in the error): finite,
+    the radius >= 0, the release at least the radius."""
+    r, q = names
+    if not 0 <= radius < np.inf:
+        raise ValueError(f"{r} must be finite and >= 0, got {radius!r}")
+    if not radius <= release < np.inf:
+        raise ValueError(f"{q} must be finite and >= {r} ({radius!r}), got {release!r}")
 
 
 def _ramp(missing: Any, lo: float, hi: float) -> Any:
@@ -373,13 +377,7 @@ class TwinPairs:
     _pairs: set[tuple[int, int]] = field(default_factory=set, repr=False)
 
     def __post_init__(self) -> None:
-        if not 0 <= self.radius_m < np.inf:
-            raise ValueError(f"radius_m must be finite and >= 0, got {self.radius_m!r}")
-        if not self.radius_m <= self.release < np.inf:
-            raise ValueError(
-                f"release_m must be finite and >= radius_m ({self.radius_m!r}), "
-                f"got {self.release_m!r}"
-            )
+        _check_twin_distances(self.radius_m, self.release, ("radius_m", "release_m"))
 
     @property
     def release(self) -> float:
