@@ -94,7 +94,9 @@ class LiveRun:
     """What one scenario's live run got: its start (epoch), the tracks and collision messages
     as received (arrival time, message), and the frames that did not reach the tracker's
     ticks as in a replay: dropped by a detector, late at the tracker, or moved by a clock
-    correction (the tracker measured a camera's clock off ours)."""
+    correction (the tracker measured a camera's clock off ours); ``not_in_ticks`` counts every
+    camera frame of the scenario that no published tick held, whatever the cause (0: the
+    tracker saw what a replay of the same detections sees)."""
 
     start_at: float
     tracks: list[Any]
@@ -102,6 +104,7 @@ class LiveRun:
     dropped: int
     late: int
     clock_corrected: int
+    not_in_ticks: int
 
 
 def _bus_run(
@@ -126,7 +129,7 @@ def _bus_run(
         start_services(group, opts)
         with Recorder(site.site, listen) as rec:
             rec.wait_for_services(("tracker", "collision", "logger"))
-            before = {"late": 0, "clock_corrected": 0}
+            before = {"late": 0, "clock_corrected": 0, "frames_in_ticks": 0}
             for info in manifest["scenarios"]:
                 sid, label = info["id"], info["label"]
                 pairs = [(c.id, str(suite / sid / f"{c.id}.mp4")) for c in site.cameras]
@@ -169,10 +172,10 @@ def _bus_run(
                     raise RuntimeError(f"detector(s) {names} failed; see {out / 'logs'}")
                 group.stop(["detector"])
                 time.sleep(1.2)  # the last tick reaches the collision service; final status
+                tracker = _tracker_counts_since(rec, time.time())
                 tracks, cols = rec.take()
                 det = rec.status.counts("detector")
                 rec.status.forget("detector")
-                tracker = rec.status.counts("tracker")
                 now = {k: tracker.get(k, 0) for k in before}
                 recorded[sid] = LiveRun(
                     start_at,
@@ -181,6 +184,7 @@ def _bus_run(
                     det.get("dropped", 0),
                     now["late"] - before["late"],
                     now["clock_corrected"] - before["clock_corrected"],
+                    n * len(site.cameras) - (now["frames_in_ticks"] - before["frames_in_ticks"]),
                 )
                 before = now
             time.sleep(0.5)  # the logger commits every 100 ms
@@ -190,6 +194,18 @@ def _bus_run(
     finally:
         group.stop_all()
     return recorded, history
+
+
+def _tracker_counts_since(rec: Recorder, t: float, timeout_s: float = 5.0) -> dict[str, int]:
+    """The tracker's counters from a status it sent at ``t`` (wall time) or later, waited for
+    up to ``timeout_s`` (it sends one a second); the latest held if none came by then."""
+    end = time.time() + timeout_s
+    while time.time() < end:
+        sent = [st.t for st in rec.status.statuses() if st.service == "tracker"]
+        if sent and min(sent) >= t:
+            break
+        time.sleep(0.05)
+    return rec.status.counts("tracker")
 
 
 def stills_to_show(
@@ -323,6 +339,7 @@ def run_demo(
                 "dropped_frames": live.dropped,
                 "late_frames": live.late,
                 "clock_corrected_frames": live.clock_corrected,
+                "frames_not_in_ticks": live.not_in_ticks,
                 "frames": len(truth.frame_times),
                 "collision_messages": len(cols),
                 "stored_in_logger": stored,

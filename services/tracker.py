@@ -234,6 +234,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
         )
 
         tick_times = TickTimes()
+        in_ticks = [0]  # camera frames in the ticks published (a replay compares it)
 
         def publish(tick: Tick[DetectionsMessage]) -> None:
             t0 = time.perf_counter()
@@ -244,6 +245,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                 log.exception("tick at %.3f failed; skipped", tick.t)
                 return
             pub.put(encode(tracks))
+            in_ticks[0] += len(tick.frames)
             tick_times.add(time.perf_counter() - t0)
 
         log.info("tracker for site %s: %d cameras, %d paths", site.site, len(known), len(path_map))
@@ -359,6 +361,7 @@ def run_tracker(opts: TrackerOptions, stop: StopFlag | None = None) -> int:
                                 "clock_off": clock_off,
                                 "clock_corrected": clock_corrected,
                                 "ticks": published,
+                                "frames_in_ticks": in_ticks[0],
                                 "turns_seen": round(float(predictor.seen.sum())),
                                 **tick_times.counts(),
                                 "rejected": sum(rejected.values()),

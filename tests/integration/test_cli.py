@@ -65,8 +65,10 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(
     assert ev.returncode == 0, ev.stderr
     scored = {s["id"]: s for s in json.loads(ev.stdout)["per_scenario"]}
     for sc in summary["scenarios"]:
-        if sc["dropped_frames"] or sc["late_frames"]:
-            continue  # a busy machine dropped frames: the runs saw different inputs
+        # Every frame a detector dropped or the tracker got late is one no tick held.
+        assert sc["frames_not_in_ticks"] >= sc["dropped_frames"] + sc["late_frames"], sc
+        if sc["frames_not_in_ticks"] or sc["ticks"] != sc["frames"]:
+            continue  # a busy machine lost frames or ticks: the runs saw different inputs
         mine, theirs = sc["collisions"], scored[sc["id"]]["collisions"]
         assert [c["warned_before"] for c in mine] == [c["warned_before"] for c in theirs]
         assert scored[sc["id"]]["idf1"] == pytest.approx(sc["idf1"], abs=1e-6)
