@@ -87,6 +87,16 @@ class PredictionConfig:
             by ``exp(-(unexplained / brake_sigma)^2 / 2)`` (a car slowing hard before a
             junction is turning, or stopping; a stop leaves every path unexplained, so the
             weight moves only by what each path's curves explain). None turns it off.
+        cue_s: the speed-profile cue's memory. Not None: the cue's log factor
+            ``-(z_curve^2 + z_brake^2) / 2`` of each hypothesis is smoothed over the ticks
+            (exponentially, each tick moving it ``dt / cue_s`` of the way to this tick's), so
+            one tick's braking estimate, noisy on video, cannot swing a vehicle's route weights
+            from one path to another and back; a hypothesis new to a track starts at its
+            tick's factor. None: this tick's factor alone.
+        cue_se: how much the speed-profile cue trusts the braking it is given. Not None: the
+            fitted acceleration's standard error times ``cue_se`` is added in quadrature to
+            ``turn_sigma`` and ``brake_sigma``, so a braking estimate the samples barely show
+            moves the weights less than one they show clearly. None: every estimate alike.
         weight_floor: no hypothesis weighs less than this share of its best one before
             normalising (a rare manoeuvre keeps some weight).
         evidence_s: the route posterior's memory. Not None: each hypothesis's lateral-offset
@@ -135,6 +145,8 @@ class PredictionConfig:
     turn_sigma: float = 1.0
     brake_slack: float | None = 1.0
     brake_sigma: float = 1.0
+    cue_s: float | None = None
+    cue_se: float | None = 2.0
     weight_floor: float = 0.05
     evidence_s: float | None = None
     evidence_tol: float = 0.5
@@ -164,6 +176,10 @@ class PredictionConfig:
                 f"accel_ticks must be 0 or >= max(span, 3) = {self.min_accel_ticks}, "
                 f"got {self.accel_ticks!r}"
             )
+        if self.cue_s is not None and not self.cue_s > 0:
+            raise ValueError(f"cue_s must be > 0 or None, got {self.cue_s!r}")
+        if self.cue_se is not None and not self.cue_se >= 0:
+            raise ValueError(f"cue_se must be >= 0 or None, got {self.cue_se!r}")
         if self.evidence_s is not None and not self.evidence_s > 0:
             raise ValueError(f"evidence_s must be > 0 or None, got {self.evidence_s!r}")
         if not 0.0 < self.finish_share <= 1.0:
@@ -323,6 +339,7 @@ class AssociationHistory:
         self.ids = np.zeros(0, dtype=np.int64)
         self.age = np.zeros(0, dtype=np.int64)  # ticks recorded per track
         self.evidence = np.full((0, n_paths), np.nan)
+        self.cue = np.full((0, n_paths), np.nan)  # smoothed speed-profile cue (cue_s)
         self.head = -1  # slot of the newest tick
         self.ticks = 0
 
@@ -351,8 +368,20 @@ class AssociationHistory:
         age[old] += self.age[rows[old]]
         evidence = np.full((len(ids), self.n_paths), np.nan)
         evidence[old] = self.evidence[rows[old]]
+        cue = np.full((len(ids), self.n_paths), np.nan)
+        cue[old] = self.cue[rows[old]]
         self.s, self.index, self.dist, self.ids, self.age = s, index, dist, ids, age
-        self.evidence = evidence
+        self.evidence, self.cue = evidence, cue
+
+    def smooth_cue(
+        self, rows: IntArray, paths: IntArray, cue: FloatArray, alpha: float
+    ) -> FloatArray:
+        """Each hypothesis's cue moved ``alpha`` of the way from its smoothed value to ``cue``
+        (a hypothesis without one starts at ``cue``); stored, and returned."""
+        old = self.cue[rows, paths]
+        out = np.where(np.isnan(old), cue, old + alpha * (cue - old))
+        self.cue[rows, paths] = out
+        return np.asarray(out)
 
     def add_evidence(self, loglik: FloatArray, cap: float, weight: float) -> None:
         """Add one tick's route log-likelihood ``(V, P)`` (NaN: not associated now) times
@@ -388,6 +417,7 @@ class Predictor:
         self.built: FloatArray = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
         self.seen: FloatArray = np.zeros(len(path_map))  # tracks seen finishing on each path
         self._last_t: float | None = None
+        self._cue_t: float | None = None
         self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
         # _continues[x, y]: path y passes by the end of path x (the road on, e.g. the next
         # zone's path), unlike a turn of x's own zone that parted from it before its end.
@@ -487,11 +517,13 @@ class Predictor:
         c = np.maximum(counts, cfg.weight_floor * counts.max())
         return np.asarray(np.log(c[paths] / counts.max()))
 
-    def _acceleration(self, t: float, rows: IntArray, paths: IntArray) -> FloatArray:
+    def _acceleration(
+        self, t: float, rows: IntArray, paths: IntArray
+    ) -> tuple[FloatArray, FloatArray]:
         """Least-squares acceleration (m/s^2) of arc length over the last ``accel_ticks`` ticks,
         per hypothesis, clipped; 0 where it is within twice its standard error of 0; NaN
         (unknown) where fewer than half the ticks, or under 0.3 s, were associated with that
-        path."""
+        path. And its standard error (0 where unknown)."""
         cfg, hist = self.config, self.history
         n = min(cfg.accel_ticks, hist.ticks, hist.capacity)
         slots = (hist.head - np.arange(n)) % hist.capacity
@@ -514,7 +546,7 @@ class Predictor:
                 m[:, i, j] = (cols[i] * cols[j]).sum(axis=1)
         rhs = np.stack([(c * y).sum(axis=1) for c in cols], axis=1)
         ok = (cnt >= max(3, n // 2)) & (-span >= 0.3)
-        accel = np.full(len(rows), np.nan)
+        accel, se = np.full(len(rows), np.nan), np.zeros(len(rows))
         sel = np.flatnonzero(ok)
         sel = sel[np.abs(np.linalg.det(m[sel])) > 1e-12]
         if len(sel):
@@ -527,7 +559,8 @@ class Predictor:
             # Only an acceleration the samples show (beyond twice its standard error) bends
             # the forecast: position noise would otherwise curve every steady vehicle's path.
             accel[sel] = np.where(np.abs(a) > 2.0 * sigma_a, a, 0.0)
-        return np.asarray(np.clip(accel, -cfg.max_decel, cfg.max_accel))  # NaN stays NaN
+            se[sel] = sigma_a
+        return np.asarray(np.clip(accel, -cfg.max_decel, cfg.max_accel)), se  # NaN stays NaN
 
     def _curve_speeds(self, p: int) -> FloatArray:
         """Curve speed (m/s) of path ``p`` every metre of arc length (:meth:`_curve_table`
@@ -662,9 +695,9 @@ class Predictor:
             ok &= ~self._handed_on(rows, paths, s_now, np.maximum(speed, 0.0), ok)
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
-        accel = np.full(len(rows), np.nan)
+        accel, accel_se = np.full(len(rows), np.nan), np.zeros(len(rows))
         if cfg.accel_ticks and len(rows):
-            accel = self._acceleration(t, rows, paths)
+            accel, accel_se = self._acceleration(t, rows, paths)
             fitted = np.nan_to_num(accel)  # unknown: forecast at constant speed
             # The linear slope is the speed at the window's mean time; move it to now.
             speed = np.maximum(speed - fitted * tm[rows, paths], 0.0)
@@ -687,12 +720,18 @@ class Predictor:
             need = self._curve_need(paths, s_now, speed)
             braking = np.maximum(-np.nan_to_num(accel), 0.0)
             # A path whose curves ask for more braking than the vehicle shows is unlikely...
-            z = np.maximum(need - braking - cfg.turn_slack, 0.0) / cfg.turn_sigma
+            se = 0.0 if cfg.cue_se is None else cfg.cue_se * accel_se
+            z = np.maximum(need - braking - cfg.turn_slack, 0.0) / np.hypot(cfg.turn_sigma, se)
             if cfg.brake_slack is not None:
                 # ... and so, the other way round, is one that leaves its braking unexplained.
                 unexplained = np.maximum(braking - need - cfg.brake_slack, 0.0)
-                z = np.hypot(z, unexplained / cfg.brake_sigma)
-            weight = np.maximum(weight * np.exp(-0.5 * z**2), 1e-12)
+                z = np.hypot(z, unexplained / np.hypot(cfg.brake_sigma, se))
+            cue = -0.5 * z**2
+            if cfg.cue_s is not None:
+                dt = 0.0 if self._cue_t is None else min(max(t - self._cue_t, 0.0), cfg.cue_s)
+                cue = self.history.smooth_cue(rows, paths, cue, dt / cfg.cue_s)
+            weight = np.maximum(weight * np.exp(cue), 1e-12)
+        self._cue_t = t
         # What the track showed, without the prior, decides what a finished track counts for
         # (with it, the counts would feed themselves).
         shown = weight / np.bincount(rows, weights=weight, minlength=len(ids))[rows]

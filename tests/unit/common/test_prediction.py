@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from tests.helpers import straight_path
 from vtwin.common.geometry import resample_polyline
 from vtwin.common.paths import PathMap, RoutePath
-from vtwin.common.prediction import PredictionConfig, Predictor, travel
+from vtwin.common.prediction import AssociationHistory, PredictionConfig, Predictor, travel
 from vtwin.common.reference import associate_reference, build_reference_trees, predict_reference
 from vtwin.twin.synthetic import crossroads
 
@@ -120,6 +120,8 @@ def test_default_matches_the_reference_where_the_papers_assumptions_hold() -> No
         ({"n_future": 1}, "n_future"),
         ({"horizon_s": 0}, "horizon_s"),
         ({"history_l": 0}, "history_l"),
+        ({"cue_s": 0.0}, "cue_s"),
+        ({"cue_se": -1.0}, "cue_se"),
     ],
 )
 def test_bad_prediction_config_names_the_argument(kwargs: dict, name: str) -> None:
@@ -298,6 +300,61 @@ def test_braking_before_a_junction_that_only_a_turn_explains_weights_the_turn() 
     assert w["cue"]["S_right"] > 1.5 * w["cue"]["S_straight"], w["cue"]
     for name in ("off", "steady"):
         assert w[name]["S_right"] == pytest.approx(w[name]["S_straight"], rel=0.05), w[name]
+
+
+def _turn_shares(cfg: PredictionConfig, seed: int) -> np.ndarray:
+    """The right turn's share, tick by tick over its last 1.2 s, of a car holding 11 m/s on
+    the shared approach of the crossroads, its position noisy along the lane as a tracked
+    video box is (0.3 m; each tick's error 0.8 of the last one's plus a fresh part): the
+    noise makes its fitted acceleration swing."""
+    route = {r.id: r for r in CROSS.paths}["S_straight"]
+    rng = np.random.default_rng(seed)
+    pred, err, shares = Predictor(CROSS, cfg), 0.0, []
+    for k in range(50):
+        err = 0.8 * err + 0.6 * 0.3 * rng.normal()
+        p = pred.predict(k / FPS, [1], route.at(5.0 + 11.0 * k / FPS + err)[None, :])
+        if k >= 25 and len(p):
+            shares.append(_share(p, CROSS, "S_right"))
+    return np.array(shares)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize(
+    "option", [{"cue_s": 0.25}, {"cue_se": 2.0}], ids=["smoothed", "standard error"]
+)
+def test_a_noisy_braking_estimate_does_not_swing_the_route_weights(option: dict, seed: int) -> None:
+    """With the speed-profile cue taken from each tick's braking estimate as it is, one noisy
+    estimate moves the right turn's share by 0.48-0.50 in a tick; smoothed over ``cue_s``, or
+    discounted by the estimate's standard error (``cue_se``), by at most a third of that."""
+    plain = {"d_path": 1.0, "cue_s": None, "cue_se": None}
+    alone = np.abs(np.diff(_turn_shares(PredictionConfig(**plain), seed)))
+    eased = np.abs(np.diff(_turn_shares(PredictionConfig(**{**plain, **option}), seed)))
+    assert alone.max() > 0.3
+    assert eased.max() < alone.max() / 3
+
+
+def test_clear_braking_still_weights_the_turn_with_both_eased_cues() -> None:
+    """The braking of the test above (3.5 m/s^2 before the junction, noise-free): with the cue
+    smoothed and discounted by its standard error, the right turn still takes the weight."""
+    routes = {r.id: r for r in CROSS.paths}
+    v0, a, t_end = 12.0, -3.5, 29 / FPS
+    s0 = 35.0 - (v0 * t_end + 0.5 * a * t_end**2)
+    cfg = PredictionConfig(d_path=1.0, cue_s=0.25, cue_se=2.0)
+    p, _ = _run_braking(Predictor(CROSS, cfg), routes["S_straight"], v0, a, 30, s0)
+    assert _share(p, CROSS, "S_right") > 1.5 * _share(p, CROSS, "S_straight")
+
+
+def test_the_smoothed_cue_starts_at_a_new_hypothesis_own_and_moves_part_way() -> None:
+    hist = AssociationHistory(len(CROSS), 4)
+    assoc = CROSS.associate(np.zeros((1, 2)), 1.0)
+    rows, paths = np.array([0, 0]), np.array([0, 1])
+    hist.record(0.0, [5], assoc)
+    np.testing.assert_allclose(hist.smooth_cue(rows, paths, np.array([-2.0, 0.0]), 0.25), [-2, 0])
+    np.testing.assert_allclose(
+        hist.smooth_cue(rows, paths, np.array([0.0, -4.0]), 0.25), [-1.5, -1]
+    )
+    hist.record(0.05, [6], assoc)  # another track: nothing carried over
+    np.testing.assert_allclose(hist.smooth_cue(rows, paths, np.array([-3.0, 0.0]), 0.25), [-3, 0])
 
 
 def _share(p, path_map: PathMap, path: str) -> float:
