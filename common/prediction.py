@@ -416,8 +416,7 @@ class Predictor:
         counts = path_map.rules.turn_counts if path_map.rules is not None else {}
         self.built: FloatArray = np.array([float(counts.get(p, 0.0)) for p in path_map.ids])
         self.seen: FloatArray = np.zeros(len(path_map))  # tracks seen finishing on each path
-        self._last_t: float | None = None
-        self._cue_t: float | None = None
+        self._last_t: float | None = None  # the previous tick's time
         self._lengths = np.array([p.length for p in path_map.paths], dtype=np.float64)
         # _continues[x, y]: path y passes by the end of path x (the road on, e.g. the next
         # zone's path), unlike a turn of x's own zone that parted from it before its end.
@@ -493,8 +492,8 @@ class Predictor:
         for v, p in zip(owner[settled].tolist(), path[settled].tolist(), strict=True):
             self._decided[v] = p
 
-    def _route_evidence(self, t: float, assoc: Association) -> None:
-        """Whole-life route evidence (``evidence_s``)."""
+    def _route_evidence(self, dt: float, assoc: Association) -> None:
+        """Whole-life route evidence (``evidence_s``); ``dt`` the time since the last tick."""
         cfg, hist = self.config, self.history
         if cfg.evidence_s is None or cfg.weight_sigma is None:
             return
@@ -502,12 +501,10 @@ class Predictor:
         loglik = np.full(hist.evidence.shape, np.nan)
         off = np.maximum(np.minimum(assoc.dist, cfg.d_path) - cfg.evidence_tol, 0.0)
         loglik[assoc.det, assoc.path] = -(off**2) / two_s2
-        dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 1.0)
-        self._last_t = t
         # The first tick of the first track has no dt: it counts as one typical tick would not;
         # it only starts the evidence (level for all paths of a track).
         cap = -(max(cfg.d_path - cfg.evidence_tol, 0.0) ** 2) / two_s2
-        hist.add_evidence(loglik, cap, dt / cfg.evidence_s)
+        hist.add_evidence(loglik, cap, min(dt, 1.0) / cfg.evidence_s)
 
     def _prior(self, paths: IntArray) -> FloatArray:
         """Log turn-ratio prior per hypothesis (0 where the site has no counts)."""
@@ -650,7 +647,9 @@ class Predictor:
             assoc = Association(a.det[keep], a.path[keep], a.index[keep], a.dist[keep], a.arc[keep])
         hist = self.history
         hist.record(t, ids, assoc)
-        self._route_evidence(t, assoc)
+        dt = 0.0 if self._last_t is None else max(t - self._last_t, 0.0)
+        self._last_t = t
+        self._route_evidence(dt, assoc)
         if not len(ids) or not len(self.path_map):
             self._count_finished(ids, ids[:0], ids[:0], np.zeros(0))
             return Predictions.empty(self._times, self.path_map.ids)
@@ -728,10 +727,8 @@ class Predictor:
                 z = np.hypot(z, unexplained / np.hypot(cfg.brake_sigma, se))
             cue = -0.5 * z**2
             if cfg.cue_s is not None:
-                dt = 0.0 if self._cue_t is None else min(max(t - self._cue_t, 0.0), cfg.cue_s)
-                cue = self.history.smooth_cue(rows, paths, cue, dt / cfg.cue_s)
+                cue = self.history.smooth_cue(rows, paths, cue, min(dt, cfg.cue_s) / cfg.cue_s)
             weight = np.maximum(weight * np.exp(cue), 1e-12)
-        self._cue_t = t
         # What the track showed, without the prior, decides what a finished track counts for
         # (with it, the counts would feed themselves).
         shown = weight / np.bincount(rows, weights=weight, minlength=len(ids))[rows]
