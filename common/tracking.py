@@ -5,7 +5,10 @@ Differences from the paper's greedy tracker (kept as written in :mod:`vtwin.comm
 * global assignment (Hungarian, :func:`scipy.optimize.linear_sum_assignment`) with a gate of
   ``d_trk`` metres, so two detections never claim the same track;
 * a constant-velocity Kalman filter per track (batched over all tracks), so a track coasts
-  through missed frames for up to ``max_missed_s`` without changing its ID;
+  through missed frames for up to ``max_missed_s`` without changing its ID; after a gap with
+  no frames at all (every camera down, the tracker fed again after a pause) a track unseen for
+  longer than that, a frame's interval aside, is gone before the new frame's detections are
+  matched: it cannot catch a vehicle that arrives where it was left;
 * IDs are never reused (a recycled ID would splice two vehicles' histories together);
 * a track is confirmed only after ``min_hits`` hits, and a tentative track that misses a frame
   is dropped, so one false detection spawns nothing;
@@ -25,6 +28,7 @@ __all__ = ["Track", "Tracker", "TrackerConfig", "TrackSnapshot"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+_GAP_SLACK_S = 1e-3  # capture times on an epoch clock carry float rounding of ~1e-7 s
 _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 
 
@@ -169,6 +173,7 @@ class Tracker:
         self._history: dict[int, deque[tuple[float, float, float]]] = {}
         self._next_id = 1
         self._t: float | None = None
+        self._dt_prev: float | None = None  # the interval before the last update, s
         self._dup_count: dict[tuple[int, int], int] = {}
 
     @property
@@ -193,6 +198,14 @@ class Tracker:
             raise ValueError(f"time went backwards: {t!r} < {self._t!r}")
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
+        if len(self._ids) and self._dt_prev is not None:
+            # Unseen for longer than coasting allows, beyond one frame's interval (the last
+            # one's): a gap in the frames, whose tracks ticks in it would have dropped.
+            fresh = t - self._t_hit <= cfg.max_missed_s + self._dt_prev + _GAP_SLACK_S
+            for tid in self._ids[~fresh]:
+                self._history.pop(int(tid), None)
+            self._select(fresh)
+        self._dt_prev = dt if dt > 0 else self._dt_prev
         self._predict(dt)
 
         n_trk = len(self._ids)

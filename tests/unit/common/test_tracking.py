@@ -53,6 +53,34 @@ def test_track_lost_for_longer_than_max_missed_gets_a_new_id_never_reused() -> N
     assert min(after) > max(before)
 
 
+def test_a_gap_with_no_frames_ends_the_tracks_a_vehicle_arriving_there_gets_a_new_one() -> None:
+    """No frame at all for 30 s (every camera down, or the demo's next scenario): the standing
+    vehicle's track is not matched to the one that later stands where it stood."""
+    trk = Tracker(TrackerConfig(max_missed_s=0.5, min_hits=2))
+    before = _drive(trk, np.array([[10.0, 0.0]]), np.array([[0.0, 0.0]]), range(20))
+    after = _drive(trk, np.array([[10.5, 0.0]]), np.array([[0.0, 0.0]]), range(600, 620))
+    old, new = {i for f in before for i in f}, {i for f in after for i in f}
+    assert len(old) == len(new) == 1
+    assert min(new) > max(old)
+    assert after[0] == {}  # the old track is not reported on the first frame after the gap
+
+
+@pytest.mark.parametrize(("max_missed_s", "period_s"), [(0.0, 0.05), (0.5, 1.0), (0.5, 0.05)])
+def test_frames_at_any_steady_interval_keep_their_track(
+    max_missed_s: float, period_s: float
+) -> None:
+    """Frames further apart than coasting allows (a 1 s tick), or no coasting at all: a vehicle
+    seen in every frame keeps one track."""
+    trk = Tracker(TrackerConfig(max_missed_s=max_missed_s, min_hits=2))
+    ids = set()
+    t0 = 1.766e9  # an epoch clock, as the services stamp frames
+    for k in range(30):
+        t = t0 + k * period_s
+        snap = trk.update(t, [[2.0 * (t - t0), 0.0]])
+        ids |= {int(i) for i, c in zip(snap.ids, snap.confirmed, strict=True) if c}
+    assert len(ids) == 1
+
+
 def test_one_false_detection_spawns_no_confirmed_track() -> None:
     trk = Tracker(TrackerConfig(min_hits=3))
     for k in range(10):
