@@ -34,7 +34,8 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(
 ) -> None:
     """The demo runs the distributed pipeline (router, detectors, tracker, collision, logger as
     processes) on the twin's videos; its figures are those of the same code in one process
-    (vtwin eval --from video) when no frame was dropped or late. Run as a second demo into
+    (vtwin eval --from video) when no frame was dropped, late or moved by a clock correction.
+    Run as a second demo into
     one folder is: on the suite its own code built before (``bus_suite``, copied), reused."""
     pytest.importorskip("libsumo")
     from tests.integration.conftest import free_endpoint
@@ -67,11 +68,14 @@ def test_demo_runs_the_twin_and_writes_videos_pictures_and_summary(
     for sc in summary["scenarios"]:
         # Every frame a detector dropped or the tracker got late is one no tick held.
         assert sc["frames_not_in_ticks"] >= sc["dropped_frames"] + sc["late_frames"], sc
-        if sc["frames_not_in_ticks"] or sc["ticks"] != sc["frames"]:
-            continue  # a busy machine lost frames or ticks: the runs saw different inputs
+        # A busy machine lost frames or ticks, or its transit delays were taken for a camera
+        # clock off ours (frames moved in time): the runs saw different inputs.
+        lost = sc["frames_not_in_ticks"] or sc["ticks"] != sc["frames"]
+        if lost or sc["clock_corrected_frames"]:
+            continue
         mine, theirs = sc["collisions"], scored[sc["id"]]["collisions"]
-        assert [c["warned_before"] for c in mine] == [c["warned_before"] for c in theirs]
-        assert scored[sc["id"]]["idf1"] == pytest.approx(sc["idf1"], abs=1e-6)
+        assert [c["warned_before"] for c in mine] == [c["warned_before"] for c in theirs], sc
+        assert scored[sc["id"]]["idf1"] == pytest.approx(sc["idf1"], abs=1e-6), sc
 
 
 @pytest.mark.slow
