@@ -14,7 +14,12 @@ far behind (and moves its frames between slots); one quick message in five secon
 
 A frame's capture time on the tracker's clock is then ``t - offset``. Offsets within
 ``deadband_s`` are left alone (NTP-synchronised hosts, transit jitter), so a site whose clocks
-agree sees its capture times unchanged.
+agree sees its capture times unchanged. In a camera's first ``warmup_s`` (at first, or after a
+silence longer than the window, as when its detector restarts) the window holds a handful of
+messages, all of which may have waited while a busy host started its processes together; then
+only offsets beyond ``warmup_deadband_s`` (0.1 s) are corrected: a clock off by more is
+corrected at once, and a 25 ms wait at start-up is not taken for a clock behind (which would
+move frames half a slot).
 Offsets beyond ``max_offset_s`` are not corrected: such a camera is *flagged* and its frames
 should not be used until its host's clock is fixed. A clock that drifts ahead is followed at
 once, one that drifts behind within the window. A clock set back (by more than ``setback_s``
@@ -39,6 +44,9 @@ class ClockConfig:
     max_offset_s: float = 1.0  # beyond this a camera is flagged, not corrected
     setback_s: float = 0.25  # a whole setback_window_s this far below: the clock was set back
     setback_window_s: float = 1.0
+    warmup_s: float = 1.0  # a camera's first second (or after window_s of silence): the
+    # wider deadband below
+    warmup_deadband_s: float = 0.1
 
     def __post_init__(self) -> None:
         if not self.window_s > 0:
@@ -47,6 +55,11 @@ class ClockConfig:
             raise ValueError(
                 "need setback_s > 0 and 0 < setback_window_s <= window_s, got "
                 f"{self.setback_s!r} and {self.setback_window_s!r}"
+            )
+        if not 0 <= self.warmup_s or not self.deadband_s <= self.warmup_deadband_s:
+            raise ValueError(
+                "need warmup_s >= 0 and deadband_s <= warmup_deadband_s, got "
+                f"{self.warmup_s!r} and {self.warmup_deadband_s!r}"
             )
         if not 0 <= self.deadband_s < self.max_offset_s:
             raise ValueError(
@@ -64,6 +77,7 @@ class CameraClocks:
         # the left: the window's largest is the first (a sliding-window maximum).
         self._window: dict[str, deque[tuple[float, float]]] = {}
         self._recent: dict[str, deque[tuple[float, float]]] = {}  # the same, setback_window_s
+        self._heard: dict[str, tuple[float, float]] = {}  # first (since silence), latest arrival
 
     @staticmethod
     def _push(q: deque[tuple[float, float]], arrived: float, d: float, window_s: float) -> None:
@@ -81,6 +95,9 @@ class CameraClocks:
         q = self._window.setdefault(cam, deque())
         recent = self._recent.setdefault(cam, deque())
         d = sent - arrived
+        first, latest = self._heard.get(cam, (arrived, arrived))
+        # Heard afresh after a silence the window no longer covers (a detector restarted).
+        self._heard[cam] = (arrived if arrived - latest > cfg.window_s else first, arrived)
         self._push(q, arrived, d, cfg.window_s)
         self._push(recent, arrived, d, cfg.setback_window_s)
         # Set back: every message of the short window far below the long window's largest.
@@ -104,10 +121,14 @@ class CameraClocks:
 
     def correct(self, cam: str, t: float) -> float | None:
         """Capture time ``t`` by ``cam``'s clock on ours; ``t`` itself while its offset is
-        unknown or within the deadband; None while the camera is flagged."""
-        o = self.offset(cam)
-        if o is None or abs(o) <= self.config.deadband_s:
+        unknown or within the deadband (the wider one in its first ``warmup_s``); None while
+        the camera is flagged."""
+        o, cfg = self.offset(cam), self.config
+        if o is None:
             return t
-        if abs(o) > self.config.max_offset_s:
+        if abs(o) > cfg.max_offset_s:
             return None
+        first, latest = self._heard[cam]
+        if abs(o) <= (cfg.deadband_s if latest - first >= cfg.warmup_s else cfg.warmup_deadband_s):
+            return t
         return t - o

@@ -129,3 +129,26 @@ def test_settings_are_checked() -> None:
         ClockConfig(window_s=0.5)
     with pytest.raises(ValueError, match="deadband_s < max_offset_s"):
         ClockConfig(max_offset_s=0.01)
+    with pytest.raises(ValueError, match="deadband_s <= warmup_deadband_s"):
+        ClockConfig(warmup_deadband_s=0.01)
+    with pytest.raises(ValueError, match="warmup_s >= 0"):
+        ClockConfig(warmup_s=-1.0)
+
+
+def test_a_slow_start_is_not_taken_for_a_clock_behind_but_a_clock_off_is_corrected_at_once() -> (
+    None
+):
+    """A busy host's first messages all wait 25-40 ms: within the first second that is left
+    alone (later, a whole window of such waits is still a clock 25 ms behind); a clock 0.3 s
+    ahead is corrected from its first message; a detector heard afresh after a silence longer
+    than the window gets the first second's allowance again."""
+    clocks = CameraClocks()
+    _feed(clocks, "cam1", 0.0, [0.025, 0.04, 0.03, 0.035] * 4)  # 0.75 s of messages
+    assert clocks.offset("cam1") == pytest.approx(-0.025)
+    assert clocks.correct("cam1", 1000.0) == 1000.0
+    _feed(clocks, "cam1", 0.0, [0.025] * 30, t0=1001.0)  # a second later: still 25 ms each
+    assert clocks.correct("cam1", 1002.0) == pytest.approx(1002.025)
+    clocks.observe("cam2", 1000.3, 1000.001)
+    assert clocks.correct("cam2", 1000.3) == pytest.approx(1000.001)
+    _feed(clocks, "cam1", 0.0, [0.03] * 4, t0=1010.0)  # restarted after 7 s of silence
+    assert clocks.correct("cam1", 1010.0) == 1010.0
