@@ -173,7 +173,7 @@ class Tracker:
         self._history: dict[int, deque[tuple[float, float, float]]] = {}
         self._next_id = 1
         self._t: float | None = None
-        self._dt_prev: float | None = None  # the interval before the last update, s
+        self._intervals: deque[float] = deque(maxlen=9)  # the last updates' intervals, s
         self._dup_count: dict[tuple[int, int], int] = {}
 
     @property
@@ -198,14 +198,17 @@ class Tracker:
             raise ValueError(f"time went backwards: {t!r} < {self._t!r}")
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
-        if len(self._ids) and self._dt_prev is not None:
-            # Unseen for longer than coasting allows, beyond one frame's interval (the last
-            # one's): a gap in the frames, whose tracks ticks in it would have dropped.
-            fresh = t - self._t_hit <= cfg.max_missed_s + self._dt_prev + _GAP_SLACK_S
+        if len(self._ids) and self._intervals:
+            # Unseen for longer than coasting allows, beyond one frame's interval (the median
+            # of the last few, so a gap does not stretch the next one's): a gap in the
+            # frames, whose tracks ticks in it would have dropped.
+            frame_s = float(np.median(self._intervals))
+            fresh = t - self._t_hit <= cfg.max_missed_s + frame_s + _GAP_SLACK_S
             for tid in self._ids[~fresh]:
                 self._history.pop(int(tid), None)
             self._select(fresh)
-        self._dt_prev = dt if dt > 0 else self._dt_prev
+        if dt > 0:
+            self._intervals.append(dt)
         self._predict(dt)
 
         n_trk = len(self._ids)

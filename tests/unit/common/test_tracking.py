@@ -65,6 +65,16 @@ def test_a_gap_with_no_frames_ends_the_tracks_a_vehicle_arriving_there_gets_a_ne
     assert after[0] == {}  # the old track is not reported on the first frame after the gap
 
 
+def test_a_second_gap_soon_after_the_first_ends_the_tracks_too() -> None:
+    """Two gaps of 30 s and 20 s with one frame between them: the allowance for a frame's
+    interval stays one frame's, not the first gap's."""
+    trk = Tracker(TrackerConfig(max_missed_s=0.5, min_hits=1))
+    _drive(trk, np.array([[10.0, 0.0]]), np.array([[0.0, 0.0]]), range(20))
+    (mid,) = _drive(trk, np.array([[10.0, 0.0]]), np.array([[0.0, 0.0]]), range(600, 601))
+    after = _drive(trk, np.array([[10.5, 0.0]]), np.array([[0.0, 0.0]]), range(1000, 1001))
+    assert set(after[0]).isdisjoint(mid)
+
+
 @pytest.mark.parametrize(("max_missed_s", "period_s"), [(0.0, 0.05), (0.5, 1.0), (0.5, 0.05)])
 def test_frames_at_any_steady_interval_keep_their_track(
     max_missed_s: float, period_s: float
