@@ -77,7 +77,7 @@ class CameraClocks:
         # the left: the window's largest is the first (a sliding-window maximum).
         self._window: dict[str, deque[tuple[float, float]]] = {}
         self._recent: dict[str, deque[tuple[float, float]]] = {}  # the same, setback_window_s
-        self._heard: dict[str, tuple[float, float]] = {}  # first (since silence), latest arrival
+        self._since: dict[str, float] = {}  # first arrival since the camera was silent
 
     @staticmethod
     def _push(q: deque[tuple[float, float]], arrived: float, d: float, window_s: float) -> None:
@@ -95,9 +95,10 @@ class CameraClocks:
         q = self._window.setdefault(cam, deque())
         recent = self._recent.setdefault(cam, deque())
         d = sent - arrived
-        first, latest = self._heard.get(cam, (arrived, arrived))
-        # Heard afresh after a silence the window no longer covers (a detector restarted).
-        self._heard[cam] = (arrived if arrived - latest > cfg.window_s else first, arrived)
+        # Heard afresh after a silence the window no longer covers (a detector restarted);
+        # the window's last entry is always its newest message.
+        if not q or arrived - q[-1][0] > cfg.window_s:
+            self._since[cam] = arrived
         self._push(q, arrived, d, cfg.window_s)
         self._push(recent, arrived, d, cfg.setback_window_s)
         # Set back: every message of the short window far below the long window's largest.
@@ -128,7 +129,7 @@ class CameraClocks:
             return t
         if abs(o) > cfg.max_offset_s:
             return None
-        first, latest = self._heard[cam]
-        if abs(o) <= (cfg.deadband_s if latest - first >= cfg.warmup_s else cfg.warmup_deadband_s):
+        heard_s = self._window[cam][-1][0] - self._since[cam]
+        if abs(o) <= (cfg.deadband_s if heard_s >= cfg.warmup_s else cfg.warmup_deadband_s):
             return t
         return t - o

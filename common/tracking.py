@@ -203,10 +203,7 @@ class Tracker:
             # of the last few, so a gap does not stretch the next one's): a gap in the
             # frames, whose tracks ticks in it would have dropped.
             frame_s = float(np.median(self._intervals))
-            fresh = t - self._t_hit <= cfg.max_missed_s + frame_s + _GAP_SLACK_S
-            for tid in self._ids[~fresh]:
-                self._history.pop(int(tid), None)
-            self._select(fresh)
+            self._select(t - self._t_hit <= cfg.max_missed_s + frame_s + _GAP_SLACK_S)
         if dt > 0:
             self._intervals.append(dt)
         self._predict(dt)
@@ -229,8 +226,6 @@ class Tracker:
         confirmed = self._hits >= cfg.min_hits
         keep = matched | (confirmed & (t - self._t_hit <= cfg.max_missed_s + 1e-9))
         keep &= ~self._duplicates(confirmed)
-        for tid in self._ids[~keep]:
-            self._history.pop(int(tid), None)
         self._select(keep)
         det_of = det_of[keep]
 
@@ -368,6 +363,9 @@ class Tracker:
         self._t_hit = np.concatenate([self._t_hit, np.full(n, t)])
 
     def _select(self, keep: NDArray[np.bool_]) -> None:
+        """Keep the tracks where ``keep``; the others' histories go with them."""
+        for tid in self._ids[~keep]:
+            self._history.pop(int(tid), None)
         self._x = self._x[keep]
         self._p = self._p[keep]
         self._ids = self._ids[keep]
