@@ -1,7 +1,8 @@
 """``vtwin bench detector``: frames per second of our detector and of a YOLO11n-shaped network
 at the same input size, and of our INT8 version and the lite detector (float and INT8), all on
 onnxruntime with one intra-op thread, measured in one run on the same rendered 1280x720 frames
-(letterbox + inference + decode + NMS); and mAP@0.5 of each on held-out renders."""
+(letterbox + inference + decode + NMS); and mAP@0.5 and input size of each on held-out
+renders."""
 
 from __future__ import annotations
 
@@ -75,7 +76,8 @@ def measure(
         ref = Detector(build_yolo11n(Path(tmp) / "yolo11n.onnx", ours.height, ours.width), cfg)
         fps, ms = _fps(ours, imgs, frames)
         ref_fps, ref_ms = _fps(ref, imgs, frames)
-        timed = {k: _fps(Detector(p, cfg), imgs, frames) for k, p in others.items()}
+        dets = {k: Detector(p, cfg) for k, p in others.items()}
+        timed = {k: _fps(d, imgs, frames) for k, d in dets.items()}
     scores = score_detector(model, held)
     extra: dict[str, Any] = {}
     for key, path in others.items():
@@ -83,6 +85,7 @@ def measure(
         o_scores = score_detector(path, held)
         extra[key] = {
             "model": path.name,
+            "input": [dets[key].height, dets[key].width],
             "fps_1thread": round(o_fps, 1),
             "inference_ms": round(o_ms, 2),
             "speedup_vs_float": round(o_fps / fps, 2),

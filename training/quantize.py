@@ -257,11 +257,15 @@ def run(args: argparse.Namespace) -> int:
         out = model.with_name(beside)
     else:
         raise SystemExit(f"vtwin train quantize: give --out for the INT8 version of {model}")
+    # Calibration renders letterboxed as the model sees frames (its own input size).
+    det = Detector(model)
+    calibration = QUICK_CALIBRATION if args.quick else CALIBRATION
+    calibration = dataclasses.replace(calibration, input_hw=(det.height, det.width))
     card = run_quantize(
         model,
         out,
         cache,
-        calibration=QUICK_CALIBRATION if args.quick else CALIBRATION,
+        calibration=calibration,
         held_out=QUICK_HELD_OUT if args.quick else HELD_OUT,
         images=args.images,
         frames=20 if args.quick else args.frames,

@@ -6,14 +6,14 @@ from __future__ import annotations
 import argparse
 import platform
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 from vtwin.common.jsonio import dumps
 from vtwin.training.dataset import HELD_OUT, TRAINING, build_dataset
 
-__all__ = ["add_parser", "run", "train_detector"]
+__all__ = ["add_parser", "input_size", "run", "train_detector"]
 
 
 STEPS = 3500  # of 16 images each
@@ -28,8 +28,11 @@ def train_detector(
     workers: int = WORKERS,
     progress: bool = True,
     lite: bool = False,
+    input_hw: tuple[int, int] = TRAINING.input_hw,
 ) -> dict[str, Any]:
-    """Reproduce the committed model at ``out`` (``.onnx``) with its card (``.md``, ``.json``)."""
+    """Reproduce the committed model at ``out`` (``.onnx``) with its card (``.md``, ``.json``).
+    ``input_hw``: the model's input (height, width), the training renders letterboxed to it;
+    the held-out set stays the cards' (each model letterboxes it to its own input)."""
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -41,7 +44,8 @@ def train_detector(
 
     cache = cache or Path.home() / ".cache" / "vtwin" / "detector"
     t0 = time.perf_counter()
-    data = build_dataset(TRAINING, cache, workers, progress)
+    spec = replace(TRAINING, input_hw=input_hw)
+    data = build_dataset(spec, cache, workers, progress)
     t_data = time.perf_counter() - t0
     config = TrainConfig(steps=steps, seed=seed, **(LITE if lite else {}))
     log: list[dict[str, float]] = []
@@ -54,7 +58,7 @@ def train_detector(
         out,
         h,
         w,
-        metadata={"train_steps": steps, "seed": seed, "data": TRAINING.key()},
+        metadata={"train_steps": steps, "seed": seed, "data": spec.key()},
     )
     held = build_dataset(HELD_OUT, cache, workers, progress)
     scores = score_detector(out, held)
@@ -68,7 +72,7 @@ def train_detector(
             **asdict(config),
             "images": len(data.images),
             "boxes": len(data.boxes),
-            "spec": {**asdict(TRAINING), "key": TRAINING.key()},
+            "spec": {**asdict(spec), "key": spec.key()},
             "render_s": round(t_data, 1),
             "train_s": round(t_train, 1),
             "final_loss": round(log[-1]["loss"], 4) if log else None,
@@ -96,6 +100,8 @@ def model_card(card: dict[str, Any]) -> str:
     lite = (neck, lateral) != (64, 3)
     what = "vtwin's lite vehicle detector" if lite else "vtwin's vehicle detector"
     command = "vtwin train detector" + (" --lite" if lite else "")
+    if tuple(card["input_hw"]) != TRAINING.input_hw:
+        command += f" --input {card['input_hw'][0]}x{card['input_hw'][1]}"
     return f"""# {card["model"]}: {what}
 
 A small anchor-free single-stage detector (`training/detector.py`) trained from scratch on
@@ -151,6 +157,18 @@ downloaded at run time.
 """
 
 
+def input_size(text: str) -> tuple[int, int]:
+    """``--input``'s value, ``HxW``: both positive multiples of 32 (the detector's coarsest
+    stride)."""
+    try:
+        h, w = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 192x320") from None
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise argparse.ArgumentTypeError(f"{text!r}: height and width must be multiples of 32")
+    return h, w
+
+
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "detector",
@@ -170,6 +188,15 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="the lite detector: a 48-channel pyramid with 1x1 laterals (a third fewer "
         "multiply-adds; models/vtwin-detector-lite.onnx)",
     )
+    p.add_argument(
+        "--input",
+        type=input_size,
+        default=TRAINING.input_hw,
+        metavar="HxW",
+        help="the model's input, height x width, each a multiple of 32 (default: "
+        f"{TRAINING.input_hw[0]}x{TRAINING.input_hw[1]}); a smaller one costs less and finds "
+        "fewer far vehicles (192x320 is measured in README, 'Headroom and scale')",
+    )
     p.add_argument("--workers", type=int, default=WORKERS, help="render processes")
     p.add_argument(
         "--cache", type=Path, default=None, help="rendered data cache (~/.cache/vtwin/detector)"
@@ -188,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
         cache=args.cache,
         workers=args.workers,
         lite=args.lite,
+        input_hw=args.input,
     )
     print(f"wrote {out} and its model card {out.with_suffix('.md')}")
     print(dumps(card["held_out"] | {"spec": None}))

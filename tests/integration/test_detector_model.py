@@ -89,6 +89,7 @@ def test_bench_detector_prints_the_documented_json() -> None:
     # The INT8 model and the lite detector (float and INT8) beside it, in the same run.
     for key, name in (("int8", INT8), ("lite", LITE), ("lite_int8", LITE_INT8)):
         assert out[key]["model"] == name and out[key]["fps_1thread"] > 0
+        assert out[key]["input"] == [256, 416]
         assert out[key]["map50_loss"] == round(out["map50"] - out[key]["map50"], 4)
         # The ratio of the unrounded rates: from the printed (rounded) ones within a percent.
         speedup = out[key]["fps_1thread"] / out["fps_1thread"]
