@@ -92,8 +92,10 @@ class ScenarioRun:
     ticks: dict[int, TickResult] = field(default_factory=dict)
     # The conflict kind the method gave each pair when first warned.
     warn_kind: dict[tuple[int, int], str] = field(default_factory=dict)
-    # Per truth vehicle, the first time a camera saw it (``min_visible``).
+    # Per truth vehicle, the first time a camera saw it (``min_visible``), and the first time
+    # a confirmed track was matched to it.
     first_seen: dict[int, float] = field(default_factory=dict)
+    first_tracked: dict[int, float] = field(default_factory=dict)
     # Per falsely warned pair with a track of no vehicle: what each such track was then.
     ghosts: dict[tuple[int, int], list[str]] = field(default_factory=dict)
 
@@ -159,6 +161,8 @@ class ScenarioRun:
         out.vehicle_minutes += len(g_ids) / truth.fps / 60.0
         r, c = assign_frame(g_xy, t_xy, MATCH_M)
         to_truth = {int(t_ids[cc]): int(g_ids[rr]) for rr, cc in zip(r, c, strict=True)}
+        for v in to_truth.values():
+            self.first_tracked.setdefault(v, float(t))
         for risk in tick.risks:
             # An unmatched track stands for no true vehicle: name it by a negative id.
             ta = to_truth.get(risk.ids[0], -risk.ids[0])
@@ -298,6 +302,11 @@ class ScenarioRun:
                     "max_p": out.max_p.get((a, b), 0.0),
                     # How long before contact both were in view: no method warns earlier.
                     "seen_s": t - max(self.first_seen.get(a, t), self.first_seen.get(b, t)),
+                    # ... and both matched by a confirmed track (at most seen_s; 0 where
+                    # one was first tracked at or after contact).
+                    "tracked_s": max(
+                        t - max(self.first_tracked.get(a, t), self.first_tracked.get(b, t)), 0.0
+                    ),
                 }
                 for (a, b), t in sorted(out.contacts.items())
             ],
@@ -409,14 +418,20 @@ def seen_in_time(per_scenario: list[dict[str, Any]], seen_s: float = SEEN_S) -> 
     """Detection rate and median lead over the collisions whose two vehicles were both in a
     camera's view at least ``seen_s`` before contact. A vehicle that comes into view a second
     before it crashes cannot be warned 1.5 s ahead by any method: this says how much of the
-    lead the others leave. The targets count every collision."""
+    lead the others leave. The targets count every collision. Also: how many collisions had
+    both vehicles tracked (a confirmed track matched to each) ``seen_s`` before contact, and
+    the median time from both in view to both tracked."""
     cols = [c for s in per_scenario for c in s["collisions"]]
     kept = [c for c in cols if c["seen_s"] >= seen_s]
     leads = [c["lead_s"] for c in kept if c["lead_s"] is not None]
+    # From both in view to both tracked: what detection and track confirmation take.
+    delays = [c["seen_s"] - c["tracked_s"] for c in cols if "tracked_s" in c]
     return {
         "seen_s": seen_s,
         "collisions": len(kept),
         "of": len(cols),
+        "tracked": sum(c.get("tracked_s", -1.0) >= seen_s for c in cols),
+        "median_track_delay_s": float(np.median(delays)) if delays else None,
         "collision_recall": len(leads) / len(kept) if kept else None,
         "median_lead_s": float(np.median(leads)) if leads else None,
         "p10_lead_s": float(np.percentile(leads, 10)) if leads else None,

@@ -350,6 +350,9 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
     assert set(got["by_kind"]) == {"scripted"}
     cols = [c for sc in got["per_scenario"] for c in sc["collisions"]]
     assert cols and all(0.0 <= c["seen_s"] <= c["t"] for c in cols)
+    # Tracked no earlier than seen: a track is matched only to a vehicle a camera sees.
+    assert all(0.0 <= c["tracked_s"] <= c["seen_s"] for c in cols)
+    assert got["seen_3s"]["tracked"] <= got["seen_3s"]["collisions"]
     assert got["seen_3s"]["of"] == len(cols)
     report = (out / "REPORT.md").read_text()
     assert "| ByteTrack + our prediction |" in report and "| collision_recall | >= 0.95 |" in report

@@ -10,8 +10,13 @@ import pytest
 from vtwin.harness.scoring import GHOST_M, ScenarioRun, false_alarm_causes, seen_in_time
 
 
-def _col(seen_s: float, lead_s: float | None) -> dict[str, Any]:
-    return {"seen_s": seen_s, "lead_s": lead_s, "warned_before": lead_s is not None}
+def _col(seen_s: float, lead_s: float | None, tracked_s: float | None = None) -> dict[str, Any]:
+    return {
+        "seen_s": seen_s,
+        "tracked_s": seen_s if tracked_s is None else tracked_s,
+        "lead_s": lead_s,
+        "warned_before": lead_s is not None,
+    }
 
 
 def test_seen_in_time_keeps_the_collisions_in_view_long_enough() -> None:
@@ -25,6 +30,16 @@ def test_seen_in_time_keeps_the_collisions_in_view_long_enough() -> None:
     assert got["collisions"] == 3 and got["of"] == 5
     assert got["collision_recall"] == pytest.approx(2 / 3)
     assert got["median_lead_s"] == pytest.approx(1.5)
+
+
+def test_seen_in_time_says_how_long_tracks_took_after_both_were_in_view() -> None:
+    per = [
+        {"collisions": [_col(5.0, 2.0, tracked_s=4.0), _col(3.5, None, tracked_s=2.5)]},
+        {"collisions": [_col(2.0, 0.4, tracked_s=1.5)]},
+    ]
+    got = seen_in_time(per, 3.0)
+    assert got["collisions"] == 2 and got["tracked"] == 1
+    assert got["median_track_delay_s"] == pytest.approx(1.0)
 
 
 def test_seen_in_time_without_such_collisions_says_none() -> None:
