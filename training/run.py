@@ -12,6 +12,7 @@ from typing import Any
 
 from vtwin.common.jsonio import dumps
 from vtwin.training.dataset import HELD_OUT, TRAINING, build_dataset
+from vtwin.twin.suite import image_size
 
 __all__ = ["add_parser", "input_size", "run", "train_detector"]
 
@@ -101,7 +102,7 @@ def model_card(card: dict[str, Any]) -> str:
     what = "vtwin's lite vehicle detector" if lite else "vtwin's vehicle detector"
     command = "vtwin train detector" + (" --lite" if lite else "")
     if tuple(card["input_hw"]) != TRAINING.input_hw:
-        command += f" --input {card['input_hw'][0]}x{card['input_hw'][1]}"
+        command += f" --input {card['input_hw'][1]}x{card['input_hw'][0]}"
     return f"""# {card["model"]}: {what}
 
 A small anchor-free single-stage detector (`training/detector.py`) trained from scratch on
@@ -158,15 +159,12 @@ downloaded at run time.
 
 
 def input_size(text: str) -> tuple[int, int]:
-    """``--input``'s value, ``HxW``: both positive multiples of 32 (the detector's coarsest
-    stride)."""
-    try:
-        h, w = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 192x320") from None
-    if h <= 0 or w <= 0 or h % 32 or w % 32:
-        raise argparse.ArgumentTypeError(f"{text!r}: height and width must be multiples of 32")
-    return h, w
+    """``--input WxH`` (width first, as every size of the command line), as the model's input
+    ``(height, width)``: both positive multiples of 32 (the detector's coarsest stride)."""
+    width, height = image_size(text)
+    if height <= 0 or width <= 0 or height % 32 or width % 32:
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height must be multiples of 32")
+    return height, width
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -192,10 +190,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--input",
         type=input_size,
         default=TRAINING.input_hw,
-        metavar="HxW",
-        help="the model's input, height x width, each a multiple of 32 (default: "
-        f"{TRAINING.input_hw[0]}x{TRAINING.input_hw[1]}); a smaller one costs less and finds "
-        "fewer far vehicles (192x320 is measured in README, 'Headroom and scale')",
+        metavar="WxH",
+        help="the model's input, width x height, each a multiple of 32 (default: "
+        f"{TRAINING.input_hw[1]}x{TRAINING.input_hw[0]}); a smaller one costs less and finds "
+        "fewer far vehicles (320x192 is measured in README, 'Headroom and scale')",
     )
     p.add_argument("--workers", type=int, default=WORKERS, help="render processes")
     p.add_argument(
