@@ -263,12 +263,11 @@ def write_report(
             f"{seen['collisions']} of {seen['of']}, detection rate / median lead (s) | | "
             f"{_fmt(seen['collision_recall'])} / {_fmt(seen['median_lead_s'])} | |"
         )
-        if seen.get("median_track_delay_s") is not None:
-            lines.append(
-                f"| both tracked {seen['seen_s']:g} s before contact; median time from both "
-                f"in view to both tracked (s) | | {seen['tracked']} of {seen['of']}; "
-                f"{_fmt(seen['median_track_delay_s'])} | |"
-            )
+        lines.append(
+            f"| both tracked {seen['seen_s']:g} s before contact; median time from both "
+            f"in view to both tracked (s) | | {seen['tracked']} of {seen['of']}; "
+            f"{_fmt(seen['median_track_delay_s'])} | |"
+        )
     causes = first.get("false_alarm_causes")
     if causes:
         lines.append(

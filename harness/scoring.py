@@ -425,12 +425,12 @@ def seen_in_time(per_scenario: list[dict[str, Any]], seen_s: float = SEEN_S) -> 
     kept = [c for c in cols if c["seen_s"] >= seen_s]
     leads = [c["lead_s"] for c in kept if c["lead_s"] is not None]
     # From both in view to both tracked: what detection and track confirmation take.
-    delays = [c["seen_s"] - c["tracked_s"] for c in cols if "tracked_s" in c]
+    delays = [c["seen_s"] - c["tracked_s"] for c in cols]
     return {
         "seen_s": seen_s,
         "collisions": len(kept),
         "of": len(cols),
-        "tracked": sum(c.get("tracked_s", -1.0) >= seen_s for c in cols),
+        "tracked": sum(c["tracked_s"] >= seen_s for c in cols),
         "median_track_delay_s": float(np.median(delays)) if delays else None,
         "collision_recall": len(leads) / len(kept) if kept else None,
         "median_lead_s": float(np.median(leads)) if leads else None,

@@ -163,9 +163,12 @@ def run_quantize(
     max_map_loss: float = MAX_MAP_LOSS,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Both formats made, timed and scored; the chosen one written to ``out`` with its card."""
+    """Both formats made, timed and scored; the chosen one written to ``out`` with its card.
+    The ``calibration`` renders are letterboxed to the model's own input, as it sees frames."""
     from vtwin.training.heldout import score_detector
 
+    det = Detector(model)
+    calibration = dataclasses.replace(calibration, input_hw=(det.height, det.width))
     cal = build_dataset(calibration, cache, progress=progress)
     held = build_dataset(held_out, cache, progress=progress)
     with tempfile.TemporaryDirectory() as tmp:
@@ -257,15 +260,11 @@ def run(args: argparse.Namespace) -> int:
         out = model.with_name(beside)
     else:
         raise SystemExit(f"vtwin train quantize: give --out for the INT8 version of {model}")
-    # Calibration renders letterboxed as the model sees frames (its own input size).
-    det = Detector(model)
-    calibration = QUICK_CALIBRATION if args.quick else CALIBRATION
-    calibration = dataclasses.replace(calibration, input_hw=(det.height, det.width))
     card = run_quantize(
         model,
         out,
         cache,
-        calibration=calibration,
+        calibration=QUICK_CALIBRATION if args.quick else CALIBRATION,
         held_out=QUICK_HELD_OUT if args.quick else HELD_OUT,
         images=args.images,
         frames=20 if args.quick else args.frames,
