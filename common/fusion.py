@@ -9,7 +9,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from vtwin.common.geometry import box_ground_rays, boxes_truncated
+from vtwin.common.geometry import (
+    box_ground_rays,
+    boxes_cut_at_bottom,
+    boxes_truncated,
+    cut_box_ground_rays,
+)
 
 __all__ = ["CameraView", "FusionConfig", "ground_observations", "merge_observations"]
 
@@ -39,6 +44,9 @@ class FusionConfig:
         across_m: its error across the ray, m.
         gate: points closer than this many standard deviations merge (3: 99% of one
             vehicle's pairs of points, for errors as measured).
+        roof_m: height of a vehicle's roof above the road, m: a box cut only by the bottom
+            border is placed from its top edge (:func:`vtwin.common.geometry.cut_box_ground_rays`;
+            1.5, a car's); 0 drops such boxes, as every other box a border cuts is.
     """
 
     depth_m: float = 2.0
@@ -46,16 +54,17 @@ class FusionConfig:
     along_m: float = 1.0
     across_m: float = 0.4
     gate: float = 3.0
+    roof_m: float = 1.5
 
     def __post_init__(self) -> None:
         for name in ("along_m", "across_m", "gate"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value!r}")
-        if self.depth_m < 0 or self.min_box_px < 0:
-            raise ValueError(
-                f"depth_m and min_box_px must be >= 0, got {self.depth_m!r}, {self.min_box_px!r}"
-            )
+        for name in ("depth_m", "min_box_px", "roof_m"):
+            value = getattr(self, name)
+            if not value >= 0:
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
 
     def covariances(self, rays: ArrayLike) -> FloatArray:
         """``(M, 2, 2)`` error covariance of points seen along unit ``rays`` ``(M, 2)``."""
@@ -201,12 +210,15 @@ def _mahalanobis2(d: FloatArray, s: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True)
 class CameraView:
-    """What fusion needs of a camera: id, pixels-to-ground homography, image size."""
+    """What fusion needs of a camera: id, pixels-to-ground homography, image size, and where
+    the camera is (``centre``, metres, z above the road; None where unknown: then boxes the
+    bottom border cuts are dropped)."""
 
     id: str
     image_to_world: FloatArray
     width: int
     height: int
+    centre: tuple[float, float, float] | None = None
 
 
 def ground_observations(
@@ -217,7 +229,10 @@ def ground_observations(
     """One frame of all cameras: boxes to ground points, duplicates merged.
 
     Boxes cut by the image border are dropped: their bottom centre is not on the vehicle.
-    So are boxes less tall than ``config.min_box_px``.
+    Those cut by the bottom border alone are kept where the view knows its camera's centre and
+    ``config.roof_m`` is set: a vehicle coming into view there is placed from its box's top
+    edge (:func:`vtwin.common.geometry.cut_box_ground_rays`) half a second before its whole
+    box is in view. Boxes less tall than ``config.min_box_px`` are dropped.
 
     Args:
         views: the cameras, in the order of ``boxes``.
@@ -234,14 +249,24 @@ def ground_observations(
         if arr.size == 0:
             continue
         arr = np.atleast_2d(arr)
-        arr = arr[~boxes_truncated(arr, view.width, view.height)]
         arr = arr[(arr[:, 3] - arr[:, 1]) >= cfg.min_box_px]
-        if not len(arr):
+        cut = boxes_truncated(arr, view.width, view.height)
+        whole = arr[~cut]
+        if len(whole):
+            foot, ray = box_ground_rays(whole, view.image_to_world)
+            pts.append(foot + cfg.depth_m * ray)
+            rays.append(ray)
+            cams.append(np.full(len(whole), c))
+        if view.centre is None or not cfg.roof_m > 0 or not cut.any():
             continue
-        foot, ray = box_ground_rays(arr, view.image_to_world)
-        pts.append(foot + cfg.depth_m * ray)
-        rays.append(ray)
-        cams.append(np.full(len(arr), c))
+        low = arr[cut & boxes_cut_at_bottom(arr, view.width, view.height)]
+        if len(low) and view.centre[2] > cfg.roof_m:
+            point, ray = cut_box_ground_rays(
+                low, view.image_to_world, view.centre, cfg.depth_m, cfg.roof_m
+            )
+            pts.append(point)
+            rays.append(ray)
+            cams.append(np.full(len(low), c))
     if not pts:
         return np.zeros((0, 2)), []
     p, cam = np.vstack(pts), np.concatenate(cams)

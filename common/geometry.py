@@ -16,7 +16,10 @@ __all__ = [
     "as_points",
     "box_ground_points",
     "box_ground_rays",
+    "boxes_cut_at_bottom",
     "boxes_truncated",
+    "camera_centre",
+    "cut_box_ground_rays",
     "cumulative_arc_length",
     "fit_homography",
     "point_at_arc",
@@ -204,6 +207,104 @@ def boxes_truncated(
         | (b[:, 3] >= height - margin),
         dtype=bool,
     )
+
+
+def boxes_cut_at_bottom(
+    boxes: ArrayLike, width: int, height: int, margin: float = 2.0
+) -> NDArray[np.bool_]:
+    """Boxes the bottom border cuts and no other border does (:func:`cut_box_ground_rays`)."""
+    b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
+    return np.asarray(
+        (b[:, 3] >= height - margin)
+        & (b[:, 0] > margin)
+        & (b[:, 1] > margin)
+        & (b[:, 2] < width - margin),
+        dtype=bool,
+    )
+
+
+def cut_box_ground_rays(
+    boxes: ArrayLike,
+    image_to_world: ArrayLike,
+    centre: tuple[float, float, float],
+    depth_m: float,
+    roof_m: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Ground points of vehicles whose boxes the bottom border cuts, and the viewing rays there.
+
+    The image bottom is not where such a vehicle meets the road, only a bound: its foot lies
+    nearer the camera. The box's top edge still shows it: that is the far edge of the roof,
+    about ``roof_m`` above the road, so where the camera's ray through the top centre is at
+    that height puts the vehicle's far end, and its centre lies about ``depth_m`` nearer the
+    camera. A vehicle is never further than the image bottom allows, so each point is the
+    nearer of the two (along the ray of the box's bottom centre, which also gives the point
+    across the ray: the top edge of a vehicle seen at an angle is off its centre). Measured on
+    the twin's renders through the committed detector (seed 41 tuning suite, 1,394 such boxes):
+    0.8 m along the ray (one sd, median 0.1 m), against a median 1.1 m too far (2.7 m for a
+    vehicle less than half in view) from the bottom edge alone; across the ray, 10-90% within
+    0.95 m, against 0.4 m for a box no border cuts. docs/design.md, "Fusion".
+
+    Args:
+        boxes: ``(M, >=4)`` pixels ``x1, y1, x2, y2, ...``, cut by the bottom border.
+        image_to_world: 3x3 homography, pixels to ground metres.
+        centre: the camera's centre ``(x, y, z)``, metres, z above the road
+            (:func:`camera_centre`).
+        depth_m: the vehicle's far end to its centre, and its near side to its centre, m.
+        roof_m: height of the roof's far edge above the road, m (< the camera's height).
+
+    Returns:
+        ``(M, 2)`` ground points, metres, and ``(M, 2)`` unit ray directions.
+    """
+    b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
+    foot, ray = box_ground_rays(b, image_to_world)
+    c = np.asarray(centre, dtype=np.float64)
+    if not 0 <= roof_m < c[2]:
+        raise ValueError(f"roof_m must be in [0, {c[2]:g}) (the camera's height), got {roof_m!r}")
+    top = apply_homography(image_to_world, np.stack([(b[:, 0] + b[:, 2]) / 2, b[:, 1]], axis=1))
+    roof = c[:2] + (top - c[:2]) * ((c[2] - roof_m) / c[2])
+    along = np.minimum(np.einsum("ij,ij->i", roof - foot, ray) - depth_m, depth_m)
+    return np.asarray(foot + along[:, None] * ray, dtype=np.float64), ray
+
+
+def camera_centre(
+    image_to_world: ArrayLike, width: int, height: int
+) -> tuple[float, float, float] | None:
+    """The centre of a camera, metres (z above the road), from its ground homography alone.
+
+    A homography of the ground plane is ``K [r1 r2 t]`` up to scale; with square pixels, no skew
+    and the principal point at the image centre (true of nearly every camera), the two columns
+    of a rotation being orthogonal and of one length fix the focal length, and with it the
+    pose. Returns None where they do not (a degenerate or mirrored homography, a view at the
+    horizon).
+
+    Args:
+        image_to_world: 3x3 homography, pixels to ground metres.
+        width, height: image size, pixels.
+    """
+    g = np.linalg.inv(np.asarray(image_to_world, dtype=np.float64))
+    g = np.array([[1.0, 0.0, -width / 2], [0.0, 1.0, -height / 2], [0.0, 0.0, 1.0]]) @ g
+    g1, g2 = g[:, 0], g[:, 1]
+    # With w = 1 / f^2: w (x1 x2 + y1 y2) + z1 z2 = 0 and w (|xy1|^2 - |xy2|^2) + z1^2 - z2^2 = 0.
+    a = np.array([g1[0] * g2[0] + g1[1] * g2[1], g1[0] ** 2 + g1[1] ** 2 - g2[0] ** 2 - g2[1] ** 2])
+    c = np.array([g1[2] * g2[2], g1[2] ** 2 - g2[2] ** 2])
+    if not float(a @ a) > 1e-18:
+        return None
+    w = -float(a @ c) / float(a @ a)
+    if not w > 0:
+        return None
+    m = np.diag([np.sqrt(w), np.sqrt(w), 1.0]) @ g  # [r1 r2 t], up to scale
+    m /= np.sqrt(np.linalg.norm(m[:, 0]) * np.linalg.norm(m[:, 1]))
+    seen = apply_homography(image_to_world, [[width / 2, height / 2]])[0]
+    if not np.all(np.isfinite(seen)):
+        return None
+    for sign in (1.0, -1.0):
+        r1, r2, t = sign * m[:, 0], sign * m[:, 1], sign * m[:, 2]
+        r = np.column_stack([r1, r2, np.cross(r1, r2)])
+        centre = -r.T @ t
+        ahead = float((r1 * seen[0] + r2 * seen[1] + t)[2])  # depth of the image centre's point
+        if centre[2] > 0 and ahead > 0:
+            return (float(centre[0]), float(centre[1]), float(centre[2]))
+    return None
 
 
 def fit_homography(src: ArrayLike, dst: ArrayLike) -> FloatArray:

@@ -102,7 +102,8 @@ class SitePipeline:
 def camera_views(site: SiteConfig) -> list[CameraView]:
     """Fusion's view of every camera of the site, in site order."""
     return [
-        CameraView(c.id, c.image_to_world(), c.image_size[0], c.image_size[1]) for c in site.cameras
+        CameraView(c.id, c.image_to_world(), c.image_size[0], c.image_size[1], c.centre())
+        for c in site.cameras
     ]
 
 

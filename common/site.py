@@ -22,7 +22,7 @@ from vtwin.common.calibration import GroundFrame
 from vtwin.common.collision import CollisionConfig
 from vtwin.common.conflicts import JunctionRules, StopLine, rules_from_hand
 from vtwin.common.fusion import FusionConfig
-from vtwin.common.geometry import PinholeCamera
+from vtwin.common.geometry import PinholeCamera, camera_centre
 from vtwin.common.paths import PathMap
 from vtwin.common.prediction import PredictionConfig
 from vtwin.common.risk import AlarmRule, RiskConfig
@@ -126,6 +126,14 @@ class Thresholds:
         lo_open=True,
     )
 
+    ground_roof_m: float = _f(
+        FusionConfig.roof_m,
+        "a vehicle's roof above the road, m: a box cut only by the image's bottom border is "
+        "placed from its top edge (0: such boxes are dropped)",
+        0,
+        10,
+    )
+
     def fusion(self) -> FusionConfig:
         """Settings for :func:`vtwin.common.fusion.ground_observations`."""
         return FusionConfig(
@@ -133,6 +141,7 @@ class Thresholds:
             min_box_px=self.min_box_px,
             along_m=self.ground_along_m,
             across_m=self.ground_across_m,
+            roof_m=self.ground_roof_m,
         )
 
     def tracker(self) -> TrackerConfig:
@@ -239,6 +248,15 @@ class CameraConfig:
             width=self.image_size[0],
             height=self.image_size[1],
         )
+
+    def centre(self) -> tuple[float, float, float] | None:
+        """Where the camera is, metres, z above the road: its pose's position, or else what
+        its homography gives (:func:`vtwin.common.geometry.camera_centre`; None where
+        nothing does)."""
+        model = self.pinhole()
+        if model is not None:
+            return model.position
+        return camera_centre(self.image_to_world(), self.image_size[0], self.image_size[1])
 
     def image_to_world(self) -> FloatArray:
         """3x3 homography from pixels to ground-plane metres."""

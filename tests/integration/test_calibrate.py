@@ -101,13 +101,21 @@ def test_a_homography_only_camera_fuses_as_the_pinhole_camera_it_came_from() -> 
     cal = calibrate(apply_homography(pin.world_to_image(), ground), ground)
     real_cam = CameraConfig(id="c", image_size=[1280, 720], homography=cal.image_to_world.tolist())
     paths = PathMap([straight_path("p", [-10, 0], [40, 0])])
-    boxes = np.array([[600.0, 300.0, 680.0, 360.0, 0.9, 0], [200.0, 400.0, 330.0, 480.0, 0.8, 0]])
+    # The last box is cut by the bottom border: it is placed from the camera's centre, which a
+    # homography-only camera finds in its homography.
+    boxes = np.array(
+        [
+            [600.0, 300.0, 680.0, 360.0, 0.9, 0],
+            [200.0, 400.0, 330.0, 480.0, 0.8, 0],
+            [500.0, 560.0, 700.0, 720.0, 0.8, 0],
+        ]
+    )
     msg = DetectionsMessage(cam="c", seq=0, t=0.0, size=(1280, 720), boxes=boxes)
     pts = []
     for cam in (twin_cam, real_cam):
         stage = FusionStage(SiteConfig(site="s", cameras=[cam]), paths)
         xy, seen_by = stage.observe({"c": msg})
-        assert [s for s in seen_by] == [("c",), ("c",)]
+        assert [s for s in seen_by] == [("c",), ("c",), ("c",)]
         pts.append(xy)
     assert np.allclose(pts[0], pts[1], atol=1e-6)
 

@@ -157,24 +157,22 @@ def test_merge_rejects_mismatched_inputs() -> None:
         merge_observations([[0, 0], [1, 1]], [0, 1], [NORTH])
 
 
-@pytest.mark.parametrize("field", ["along_m", "across_m", "gate", "depth_m", "min_box_px"])
+@pytest.mark.parametrize(
+    "field", ["along_m", "across_m", "gate", "depth_m", "min_box_px", "roof_m"]
+)
 def test_fusion_config_rejects_impossible_values(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         FusionConfig(**{field: -1.0})
 
 
+SMALL_CAMERA = PinholeCamera(
+    fx=800, fy=800, cx=320, cy=240, position=(0, -20, 10), yaw_deg=90, pitch_deg=30, width=640,
+    height=480,
+)  # fmt: skip
+
+
 def test_ground_observations_drop_truncated_boxes_and_name_cameras() -> None:
-    cam = PinholeCamera(
-        fx=800,
-        fy=800,
-        cx=320,
-        cy=240,
-        position=(0, -20, 10),
-        yaw_deg=90,
-        pitch_deg=30,
-        width=640,
-        height=480,
-    )
+    cam = SMALL_CAMERA
     view = CameraView("c1", cam.image_to_world(), 640, 480)
     px = apply_homography(cam.world_to_image(), [[0.0, 0.0]])[0]
     good = [px[0] - 20, px[1] - 40, px[0] + 20, px[1]]
@@ -185,3 +183,21 @@ def test_ground_observations_drop_truncated_boxes_and_name_cameras() -> None:
     assert len(pts) == 1  # the truncated box is gone; the two views merged
     assert seen == [("c1",)]
     np.testing.assert_allclose(pts[0], [0.0, 0.0], atol=1e-6)
+
+
+def test_a_box_cut_by_the_bottom_border_alone_is_kept_where_the_camera_is_known() -> None:
+    """A vehicle coming into view at the bottom: its box is placed from its top edge when the
+    view knows its camera's centre (and dropped, as before, when it does not or roof_m is
+    0); a box the side border also cuts is dropped either way."""
+    cam = SMALL_CAMERA
+    h = cam.image_to_world()
+    low = [300.0, 380.0, 360.0, 480.0]
+    corner = [600.0, 400.0, 640.0, 480.0]
+    known = CameraView("c1", h, 640, 480, cam.position)
+    pts, seen = ground_observations([known], [np.array([low, corner])])
+    assert len(pts) == 1 and seen == [("c1",)]
+    want = apply_homography(h, [[330.0, 480.0]])[0]  # the bottom edge's ground point
+    assert pts[0][1] < want[1] + 2.0  # never beyond it by more than the depth
+    for view, cfg in ((CameraView("c1", h, 640, 480), None), (known, FusionConfig(roof_m=0.0))):
+        pts, seen = ground_observations([view], [np.array([low, corner])], cfg)
+        assert len(pts) == 0 and seen == []

@@ -10,8 +10,11 @@ from vtwin.common.geometry import (
     PinholeCamera,
     apply_homography,
     box_ground_points,
+    boxes_cut_at_bottom,
     boxes_truncated,
+    camera_centre,
     cumulative_arc_length,
+    cut_box_ground_rays,
     fit_homography,
     point_at_arc,
     resample_polyline,
@@ -124,3 +127,99 @@ def test_box_ground_point_lands_on_the_vehicle_centre_for_a_flat_box() -> None:
 def test_truncated_boxes_are_flagged() -> None:
     boxes = np.array([[0, 10, 50, 60], [10, 10, 50, 60], [10, 10, 50, 720], [600, 5, 1280, 40]])
     assert boxes_truncated(boxes, 1280, 720).tolist() == [True, False, True, True]
+
+
+def _vehicle_box(cam: PinholeCamera, centre: np.ndarray, heading: float) -> np.ndarray:
+    """The image box of a 4.5 x 1.8 x 1.5 m car at ``centre``, heading ``heading`` rad."""
+    fwd = np.array([np.cos(heading), np.sin(heading)])
+    side = np.array([-fwd[1], fwd[0]])
+    corners = [
+        (*(centre + a * 2.25 * fwd + b * 0.9 * side), z)
+        for a in (-1, 1)
+        for b in (-1, 1)
+        for z in (0.0, 1.5)
+    ]
+    uv, front = cam.project(np.array(corners))
+    assert front.all()
+    return np.array([*uv.min(axis=0), *uv.max(axis=0)])
+
+
+def test_the_bottom_cut_box_of_a_car_coming_into_view_is_placed_on_the_car() -> None:
+    """A car half below the image bottom: the bottom edge alone puts it metres too far; its
+    top edge, at a car's roof height, puts it within half a metre of where it is."""
+    h = CAMERA.image_to_world()
+    bottom = apply_homography(h, [[CAMERA.cx, CAMERA.height - 1.0]])[0]
+    ray = (bottom - CAMERA.position[:2]) / np.hypot(*(bottom - CAMERA.position[:2]))
+    for heading in (np.arctan2(ray[1], ray[0]), np.arctan2(ray[1], ray[0]) + 0.5):
+        centre = bottom - 1.0 * ray  # its near half below the border
+        box = _vehicle_box(CAMERA, centre, heading)
+        assert box[3] > CAMERA.height
+        box[3] = CAMERA.height
+        assert boxes_cut_at_bottom(box[None], CAMERA.width, CAMERA.height).tolist() == [True]
+        naive = box_ground_points(box[None], h, depth_m=2.0)[0]
+        got, got_ray = cut_box_ground_rays(box[None], h, CAMERA.position, 2.0, 1.5)
+        assert np.hypot(*(naive - centre)) > 2.0
+        assert np.hypot(*(got[0] - centre)) < 0.5
+        np.testing.assert_allclose(np.hypot(*got_ray[0]), 1.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.0, 0.4), st.floats(0.0, 600.0), st.floats(10.0, 700.0))
+def test_a_cut_box_is_never_placed_beyond_what_its_bottom_edge_allows(
+    x1: float, dx: float, top: float
+) -> None:
+    """The vehicle's foot lies below the image bottom, so its centre is at most ``depth_m``
+    beyond the bottom edge's ground point, whatever the top edge says."""
+    h = CAMERA.image_to_world()
+    box = np.array([[x1 * 1280 + 10, top, x1 * 1280 + 20 + dx, CAMERA.height]])
+    got, ray = cut_box_ground_rays(box, h, CAMERA.position, 2.0, 1.5)
+    bound = box_ground_points(box, h, depth_m=2.0)
+    off = (got - bound)[0]
+    assert float(off @ ray[0]) <= 1e-9  # nearer the camera, or at the bound
+    assert abs(off[0] * ray[0, 1] - off[1] * ray[0, 0]) < 1e-9  # on the bottom centre's ray
+
+
+def test_a_roof_above_the_camera_is_refused() -> None:
+    with pytest.raises(ValueError, match="roof_m"):
+        cut_box_ground_rays([[600, 400, 700, 720]], CAMERA.image_to_world(), (0, 0, 1.0), 2.0, 1.5)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.floats(-200, 200),
+    st.floats(-200, 200),
+    st.floats(3.0, 60.0),
+    st.floats(0, 360),
+    st.floats(15.0, 80.0),
+    st.floats(-5.0, 5.0),
+    st.floats(300.0, 2000.0),
+)
+def test_a_camera_centre_is_recovered_from_its_ground_homography(
+    x: float, y: float, z: float, yaw: float, pitch: float, roll: float, f: float
+) -> None:
+    """Square pixels and the principal point at the image centre: the homography alone gives
+    where the camera is."""
+    cam = PinholeCamera(
+        fx=f,
+        fy=f,
+        cx=640,
+        cy=360,
+        position=(x, y, z),
+        yaw_deg=yaw,
+        pitch_deg=pitch,
+        roll_deg=roll,
+    )
+    got = camera_centre(cam.image_to_world(), 1280, 720)
+    assert got is not None
+    np.testing.assert_allclose(got, (x, y, z), atol=1e-4 * max(1.0, abs(x), abs(y), z))
+
+
+def test_no_camera_centre_from_a_view_straight_down_or_a_mirrored_ground() -> None:
+    """Looking straight down, any focal length fits the homography, so no height does; a
+    homography that mirrors the ground is no camera's."""
+    down = PinholeCamera(
+        fx=800, fy=800, cx=640, cy=360, position=(0, 0, 20), yaw_deg=90, pitch_deg=90
+    )
+    assert camera_centre(down.image_to_world(), 1280, 720) is None
+    mirror = np.diag([-1.0, 1.0, 1.0]) @ CAMERA.image_to_world()
+    assert camera_centre(mirror, 1280, 720) is None
