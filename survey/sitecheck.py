@@ -60,6 +60,7 @@ def check_site(file: Path) -> dict[str, Any]:
         except DetectorError as exc:
             model_problem = str(exc)
             problems.append(f"camera {cam.id}: {exc}")
+        cam_at = cam.centre()
         cams.append(
             {
                 "id": cam.id,
@@ -69,6 +70,11 @@ def check_site(file: Path) -> dict[str, Any]:
                 "calibration": "intrinsics and pose" if cam.pinhole() else "homography",
                 "image_centre_on_ground_m": [round(float(v), 2) for v in centre],
                 "bottom_centre_on_ground_m": [round(float(v), 2) for v in bottom],
+                # Where fusion takes the camera to be (its pose, or what its homography gives):
+                # boxes the bottom border cuts are placed from it, or dropped where None.
+                "camera_centre_m": (
+                    None if cam_at is None else [round(float(v), 2) for v in cam_at]
+                ),
                 "model": str(model),
                 "model_problem": model_problem,
             }
@@ -126,6 +132,14 @@ def _print(report: dict[str, Any]) -> None:
             f"    {c['image_size'][0]}x{c['image_size'][1]}, {c['calibration']}; image centre "
             f"on the ground at {c['image_centre_on_ground_m']} m, bottom centre at "
             f"{c['bottom_centre_on_ground_m']} m"
+        )
+        at = c["camera_centre_m"]
+        print(
+            "    camera position unknown (a view straight down?): boxes cut by the image's "
+            "bottom border are dropped"
+            if at is None
+            else f"    camera at {at[:2]} m, {at[2]:g} m up"
+            + (" (from its homography)" if c["calibration"] == "homography" else "")
         )
         print(
             f"    model {c['model']}" + (f"  <- {c['model_problem']}" if c["model_problem"] else "")

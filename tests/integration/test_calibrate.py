@@ -211,6 +211,10 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     assert report["problems"] == [] and report["fps"] == 20.0  # the default: a 20 fps video
     assert report["cameras"][0]["calibration"] == "homography"
     assert report["cameras"][0]["source"] == str(tmp_path / "north.mp4")
+    # Where fusion takes the camera to be, found in its homography: the twin camera's pose.
+    pinhole = cam.pinhole()
+    assert pinhole is not None
+    assert np.allclose(report["cameras"][0]["camera_centre_m"], pinhole.position, atol=0.01)
     rules = report["paths"]
     assert rules["rules_from"] == "site file" and rules["conflicts"] == len(meets)
     assert rules["give_way"] == 1
