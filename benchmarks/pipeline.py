@@ -7,19 +7,25 @@ frames dropped by the detectors, frames too late for the tracker, each process's
 the replay (``cpu_share``: the pipeline's share of all the machine's cores) and its memory.
 Then the same again with one core kept busy by a competing process (``loaded``), as on an edge
 box that runs something else. ``--stream sub`` replays the cameras' 640x360 sub-streams instead
-of their 1280x720 videos, ``main,sub`` both in one run. Linux (/proc)."""
+of their 1280x720 videos, ``main,sub`` both in one run. Before the runs and after them, the
+bench times a fixed workload on the idle machine (``reference_ms_per_frame``: the run's model on
+one thread, back to back on one fixed frame), so runs of different hours, on a machine whose
+speed moves, can be compared by it. Linux (/proc)."""
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.benchmarks.live import TICKS, busy_core, cpu_seconds, live_pipeline, memory_kib
-from vtwin.common.detection import Detector
+from vtwin.common.detection import Detector, DetectorConfig
 from vtwin.common.site import DEFAULT_FPS
 from vtwin.models import model_path
 
@@ -98,6 +104,27 @@ def _run_once(
     }
 
 
+REFERENCE_FRAMES = 40  # a block; the reference is the median of five
+
+
+def reference_ms(model: Path | None) -> float:
+    """The machine's speed this hour: ``model`` (default: the committed one) on one thread, back
+    to back on a fixed 640x360 frame, ms a frame (the median of five blocks)."""
+    from vtwin.models import default_model
+
+    det = Detector(model or default_model(), DetectorConfig(threads=1))
+    frame = np.random.default_rng(0).integers(0, 256, (360, 640, 3), dtype=np.uint8)
+    for _ in range(5):
+        det(frame)
+    blocks = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(REFERENCE_FRAMES):
+            det(frame)
+        blocks.append((time.perf_counter() - t0) * 1000 / REFERENCE_FRAMES)
+    return round(statistics.median(blocks), 2)
+
+
 def measure(
     listen: str = LISTEN,
     cache: Path | None = None,
@@ -115,7 +142,9 @@ def measure(
     from vtwin.models import default_model
 
     cache = cache or Path.home() / ".cache" / "vtwin"
+    before = reference_ms(model)
     runs = {s: _stream_runs(listen, cache, model, s, detectors, loaded, fps) for s in streams}
+    after = reference_ms(model)
     first = runs[streams[0]]
     out: dict[str, Any] = {
         "cameras": 4,
@@ -124,6 +153,7 @@ def measure(
         "cores": os.cpu_count(),
         "stream": streams[0],
         "detector_processes": detectors or 4,
+        "reference_ms_per_frame": {"before": before, "after": after},
         **first,
     }
     if len(streams) > 1:

@@ -29,6 +29,8 @@ def test_bench_pipeline_replays_the_sub_streams_through_two_detector_processes()
         "vtwin-detector-int8.onnx",
     )
     assert "loaded" not in out and "streams" not in out
+    # The machine's speed, timed on the idle machine before the runs and after them.
+    assert all(0 < out["reference_ms_per_frame"][k] < 1000 for k in ("before", "after"))
     # Two detector processes of two cameras each, named by their cameras.
     assert sorted(n for n in out["cpu_s"] if n.startswith("detector")) == [
         "detector-cam1+cam2",
