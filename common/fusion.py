@@ -47,6 +47,8 @@ class FusionConfig:
         roof_m: height of a vehicle's roof above the road, m: a box cut only by the bottom
             border is placed from its top edge (:func:`vtwin.common.geometry.cut_box_ground_rays`;
             1.5, a car's); 0 drops such boxes, as every other box a border cuts is.
+        cut_along_m, cut_across_m: such a box's point's errors along and across the ray, one
+            sd, m (measured as ``along_m`` was: 0.8 and 0.8).
     """
 
     depth_m: float = 2.0
@@ -55,9 +57,11 @@ class FusionConfig:
     across_m: float = 0.4
     gate: float = 3.0
     roof_m: float = 1.5
+    cut_along_m: float = 0.8
+    cut_across_m: float = 0.8
 
     def __post_init__(self) -> None:
-        for name in ("along_m", "across_m", "gate"):
+        for name in ("along_m", "across_m", "gate", "cut_along_m", "cut_across_m"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value!r}")
@@ -66,11 +70,18 @@ class FusionConfig:
             if not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
 
-    def covariances(self, rays: ArrayLike) -> FloatArray:
-        """``(M, 2, 2)`` error covariance of points seen along unit ``rays`` ``(M, 2)``."""
+    def covariances(self, rays: ArrayLike, errors: ArrayLike | None = None) -> FloatArray:
+        """``(M, 2, 2)`` error covariance of points seen along unit ``rays`` ``(M, 2)``, each
+        with its ``errors`` ``(M, 2)`` (along, across its ray, one sd, m; default
+        ``along_m``, ``across_m``)."""
         r = np.asarray(rays, dtype=np.float64).reshape(-1, 2)
         rr = r[:, :, None] * r[:, None, :]
-        return np.asarray(self.along_m**2 * rr + self.across_m**2 * (np.eye(2) - rr))
+        if errors is None:
+            return np.asarray(self.along_m**2 * rr + self.across_m**2 * (np.eye(2) - rr))
+        e = np.asarray(errors, dtype=np.float64).reshape(-1, 2)
+        return np.asarray(
+            e[:, 0, None, None] ** 2 * rr + e[:, 1, None, None] ** 2 * (np.eye(2) - rr)
+        )
 
 
 def merge_observations(
@@ -78,6 +89,7 @@ def merge_observations(
     cameras: ArrayLike,
     rays: ArrayLike,
     config: FusionConfig | None = None,
+    errors: ArrayLike | None = None,
 ) -> tuple[FloatArray, NDArray[np.int64]]:
     """Merge detections of one vehicle by overlapping cameras into one point.
 
@@ -94,6 +106,8 @@ def merge_observations(
         rays: ``(M, 2)`` unit viewing ray on the ground at each point
             (:func:`vtwin.common.geometry.box_ground_rays`).
         config: the errors and gate (default :class:`FusionConfig`).
+        errors: ``(M, 2)`` each point's own error along and across its ray (one sd, m), where
+            they differ from ``config``'s (default: ``config``'s for all).
 
     Returns:
         ``(K, 2)`` merged points (groups in the order of their first point) and, per input
@@ -107,9 +121,10 @@ def merge_observations(
         raise ValueError(f"cameras has {len(cam)} entries, rays {len(r)}, points {len(p)}")
     if len(p) == 0:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    cov = cfg.covariances(r)
+    cov = cfg.covariances(r, errors)
     # No pair further apart than the gate over the largest error can pass it.
-    reach = cfg.gate * np.sqrt(2.0) * max(cfg.along_m, cfg.across_m)
+    largest = max(cfg.along_m, cfg.across_m) if errors is None else float(np.max(errors))
+    reach = cfg.gate * np.sqrt(2.0) * largest
     pairs = cKDTree(p).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
     pairs = pairs[cam[pairs[:, 0]] != cam[pairs[:, 1]]]
     d2 = _mahalanobis2(p[pairs[:, 0]] - p[pairs[:, 1]], cov[pairs[:, 0]] + cov[pairs[:, 1]])
@@ -243,7 +258,7 @@ def ground_observations(
         ``(K, 2)`` ground points and, for each, the ids of the cameras that saw it.
     """
     cfg = config or FusionConfig()
-    pts, cams, rays = [], [], []
+    pts, cams, rays, errs = [], [], [], []
     for c, (view, b) in enumerate(zip(views, boxes, strict=True)):
         arr = np.asarray(b, dtype=np.float64)
         if arr.size == 0:
@@ -257,6 +272,7 @@ def ground_observations(
             pts.append(foot + cfg.depth_m * ray)
             rays.append(ray)
             cams.append(np.full(len(whole), c))
+            errs.append(np.tile([cfg.along_m, cfg.across_m], (len(whole), 1)))
         if view.centre is None or not cfg.roof_m > 0 or not cut.any():
             continue
         low = arr[cut & boxes_cut_at_bottom(arr, view.width, view.height)]
@@ -267,10 +283,11 @@ def ground_observations(
             pts.append(point)
             rays.append(ray)
             cams.append(np.full(len(low), c))
+            errs.append(np.tile([cfg.cut_along_m, cfg.cut_across_m], (len(low), 1)))
     if not pts:
         return np.zeros((0, 2)), []
     p, cam = np.vstack(pts), np.concatenate(cams)
-    merged, label = merge_observations(p, cam, np.vstack(rays), cfg)
+    merged, label = merge_observations(p, cam, np.vstack(rays), cfg, np.vstack(errs))
     seen_by: list[tuple[str, ...]] = [() for _ in range(len(merged))]
     for k, g in enumerate(label):
         name = views[int(cam[k])].id

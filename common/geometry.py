@@ -241,8 +241,8 @@ def cut_box_ground_rays(
     across the ray: the top edge of a vehicle seen at an angle is off its centre). Measured on
     the twin's renders through the committed detector (seed 41 tuning suite, 1,394 such boxes):
     0.8 m along the ray (one sd, median 0.1 m), against a median 1.1 m too far (2.7 m for a
-    vehicle less than half in view) from the bottom edge alone; across the ray, 10-90% within
-    0.95 m, against 0.4 m for a box no border cuts. docs/design.md, "Fusion".
+    vehicle less than half in view) from the bottom edge alone; 0.8 m across the ray, against
+    0.4 m for a box no border cuts. docs/design.md, "Fusion".
 
     Args:
         boxes: ``(M, >=4)`` pixels ``x1, y1, x2, y2, ...``, cut by the bottom border.

@@ -41,6 +41,20 @@ def test_two_cars_side_by_side_stay_two() -> None:
     assert len(merged) == 2 and label[0] != label[1]
 
 
+def test_a_point_with_its_own_larger_error_merges_further_and_weighs_less() -> None:
+    """Two cameras looking north, 2.2 m apart across the rays: two points of whole boxes (0.4 m
+    across each) are two vehicles, but a point of a box the bottom border cuts (0.8 m across)
+    and a whole box's are one, and the fused point lies nearer the whole box's."""
+    pts, rays = [[0.0, 0.0], [2.2, 0.0]], [NORTH, NORTH]
+    _, label = merge_observations(pts, [0, 1], rays)
+    assert label[0] != label[1]
+    errors = [[0.8, 0.8], [1.0, 0.4]]
+    merged, label = merge_observations(pts, [0, 1], rays, errors=errors)
+    assert label[0] == label[1]
+    want = 2.2 * (1 / 0.4**2) / (1 / 0.4**2 + 1 / 0.8**2)
+    np.testing.assert_allclose(merged[0], [want, 0.0])
+
+
 def test_two_cars_side_by_side_seen_by_both_cameras_pair_each_with_its_own() -> None:
     """Both cameras see both cars 3 m apart: each point joins the other camera's point of the
     same car, not a chain of all four (which holds each camera twice)."""
@@ -158,7 +172,17 @@ def test_merge_rejects_mismatched_inputs() -> None:
 
 
 @pytest.mark.parametrize(
-    "field", ["along_m", "across_m", "gate", "depth_m", "min_box_px", "roof_m"]
+    "field",
+    [
+        "along_m",
+        "across_m",
+        "gate",
+        "depth_m",
+        "min_box_px",
+        "roof_m",
+        "cut_along_m",
+        "cut_across_m",
+    ],
 )
 def test_fusion_config_rejects_impossible_values(field: str) -> None:
     with pytest.raises(ValueError, match=field):
