@@ -84,8 +84,8 @@ def test_a_folder_that_is_not_a_suite(tmp_path: Path) -> None:
 def test_learned_from_ordinary_traffic_on_the_twin(tmp_path: Path) -> None:
     """Ten 30 s scenarios of our town's traffic (no video, 10 fps), tracked from noised truth
     boxes with no path map: routes found against the truth-built map and distance to the lane
-    centres (measured: 9 of the 18 routes driven 10 times or more; median 0.25 m, p95 0.61 m;
-    3 learned paths that cover no route)."""
+    centres (measured: 11 of the 20 routes driven 10 times or more; median 0.27 m, p95 0.56 m;
+    1 learned path that covers no route)."""
     pytest.importorskip("libsumo", reason="the twin needs the 'twin' extra")
     suite = tmp_path / "ordinary"
     res = vtwin(
