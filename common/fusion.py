@@ -76,12 +76,9 @@ class FusionConfig:
         ``along_m``, ``across_m``)."""
         r = np.asarray(rays, dtype=np.float64).reshape(-1, 2)
         rr = r[:, :, None] * r[:, None, :]
-        if errors is None:
-            return np.asarray(self.along_m**2 * rr + self.across_m**2 * (np.eye(2) - rr))
-        e = np.asarray(errors, dtype=np.float64).reshape(-1, 2)
-        return np.asarray(
-            e[:, 0, None, None] ** 2 * rr + e[:, 1, None, None] ** 2 * (np.eye(2) - rr)
-        )
+        e = np.asarray((self.along_m, self.across_m) if errors is None else errors, np.float64)
+        along, across = e.reshape(-1, 2)[:, 0, None, None], e.reshape(-1, 2)[:, 1, None, None]
+        return np.asarray(along**2 * rr + across**2 * (np.eye(2) - rr))
 
 
 def merge_observations(
@@ -273,10 +270,11 @@ def ground_observations(
             rays.append(ray)
             cams.append(np.full(len(whole), c))
             errs.append(np.tile([cfg.along_m, cfg.across_m], (len(whole), 1)))
-        if view.centre is None or not cfg.roof_m > 0 or not cut.any():
+        # Placed from the top edge only by a roof below the camera (roof_m 0: dropped).
+        if view.centre is None or not 0 < cfg.roof_m < view.centre[2] or not cut.any():
             continue
-        low = arr[cut & boxes_cut_at_bottom(arr, view.width, view.height)]
-        if len(low) and view.centre[2] > cfg.roof_m:
+        low = arr[boxes_cut_at_bottom(arr, view.width, view.height)]  # among the cut ones
+        if len(low):
             point, ray = cut_box_ground_rays(
                 low, view.image_to_world, view.centre, cfg.depth_m, cfg.roof_m
             )
