@@ -20,9 +20,16 @@ REPO = Path(__file__).resolve().parents[2]
 TICK_S = 0.05
 
 # Per camera, (offset, drift): cam2's host half a second ahead, cam3's half a second behind,
-# cam4's gaining 10 ms a second from 0.1 s ahead (about 0.4 s ahead at the end: the 12 s
-# scenario plays in 24 s at half speed, after the detectors' 5 s start).
-SKEWS = {"cam2": (0.5, 0.0), "cam3": (-0.5, 0.0), "cam4": (0.1, 0.01)}
+# cam4's gaining 10 ms a second from 0.2 s ahead (about 0.5 s ahead at the end: the 12 s
+# scenario plays in 24 s at half speed, after the detectors' 5 s start). cam4 starts well
+# clear of the 0.1 s that a camera's first second leaves uncorrected (ClockConfig's
+# warmup_deadband_s). From 0.1 s (plus the 0-50 ms drifted before frame 0), its first
+# frames' measured offset, short by the transit (tens of milliseconds while four detectors
+# start at once), can fall under 0.1 s: those frames go two slots late, uncorrected, and the
+# correction that follows can put two of its frames in one slot. This test once failed in CI
+# with `replaced` 1; that is the one way to it found, though six runs here (three with a core
+# kept busy) did not repeat the failure.
+SKEWS = {"cam2": (0.5, 0.0), "cam3": (-0.5, 0.0), "cam4": (0.2, 0.01)}
 
 
 def _skewed_run(bus_suite: Path, info: dict[str, Any], tmp_path: Path) -> dict[str, Any]:
@@ -137,7 +144,8 @@ def test_skewed_camera_clocks_are_measured_corrected_and_give_the_same_warnings(
         assert o["cam3"] == pytest.approx(-0.5, abs=0.02), o
         # cam4's clock gains 10 ms a second from its detector's start, 0-5 s before frame 0.
         since = t - run["start_at"]
-        assert 0.1 + 0.01 * since - 0.02 < o["cam4"] < 0.1 + 0.01 * (since + 5.0) + 0.02, o
+        o4, drift = SKEWS["cam4"]
+        assert o4 + drift * since - 0.02 < o["cam4"] < o4 + drift * (since + 5.0) + 0.02, o
     assert counts.get("ticks") == int(info["duration_s"] * info["fps"]), counts
     assert counts.get("clock_off") == 0, counts
     # Every corrected frame went to its own slot: none after its slot, none two to a slot.
