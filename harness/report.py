@@ -283,6 +283,11 @@ def write_report(
             f"{_fmt(causes['false_alarm_following'])} / {_fmt(causes['false_alarm_near_miss'])} "
             f"/ {_fmt(causes['false_alarm_spurious'])} ({ghosts}) | |"
         )
+        lines.append(
+            "| background false alarms with a vehicle the twin removed in a camera's view "
+            f"(a route ending mid-network) | | {_fmt(causes['false_alarm_background_vanished'])} "
+            "| |"
+        )
     if "det_map50" in first:
         lines.append(
             f"| detection mAP@0.5 / recall | | {_fmt(first['det_map50'], 3)} / "

@@ -61,6 +61,10 @@ CONFLICT_TTC_S = 2.1
 CONFLICT_PET_S = 1.0
 # A track of no vehicle within this of a true vehicle is taken to be that vehicle's (m).
 GHOST_M = 6.0
+# A false pair's true vehicle that the twin removed while a camera saw it (SUMO ends a route on
+# the edge into the next junction), from this long before the first warning to VANISH_S after.
+VANISH_S = 4.0
+VANISH_BEFORE_S = 0.5
 # What a track of no true vehicle was, when first warned (see ScenarioRun.ghost_kind).
 GHOST_KINDS = ("twin", "off", "unseen", "phantom")
 
@@ -96,6 +100,8 @@ class ScenarioRun:
     # a confirmed track was matched to it.
     first_seen: dict[int, float] = field(default_factory=dict)
     first_tracked: dict[int, float] = field(default_factory=dict)
+    # Per truth vehicle, the last time a camera saw it.
+    last_seen: dict[int, float] = field(default_factory=dict)
     # Per falsely warned pair with a track of no vehicle: what each such track was then.
     ghosts: dict[tuple[int, int], list[str]] = field(default_factory=dict)
 
@@ -152,6 +158,7 @@ class ScenarioRun:
         observable = self.observable(k)
         for v in observable:
             self.first_seen.setdefault(v, float(t))
+            self.last_seen[v] = float(t)
         vi, pose = truth.frame(k)
         obs = np.array([int(v) in observable for v in vi], dtype=bool)
         g_ids, g_xy = vi[obs].astype(np.int64), pose[obs, :2]
@@ -262,6 +269,29 @@ class ScenarioRun:
         radius = contact_radius(*(self.truth.vehicles[i] for i in pair))
         return min_time_to_collision(ta, pa, tb, pb, radius)
 
+    def vanished_in_view(self, i: int) -> float | None:
+        """When true vehicle ``i`` left the twin while a camera saw it (its last pose before
+        the scenario's last frame, seen within a frame of it): a vehicle SUMO removed at its
+        route's end, which no real road does. None for a vehicle that drove out of view, or
+        was there to the end."""
+        tr = self.truth
+        frames = tr.pose_frame[tr.pose_vehicle == i]
+        if not len(frames) or int(frames.max()) >= int(tr.pose_frame.max()):
+            return None
+        end = float(frames.max()) / tr.fps
+        seen = self.last_seen.get(i)
+        return end if seen is not None and seen >= end - 1.5 / tr.fps else None
+
+    def _vanished(self, pair: tuple[int, int], warned: float) -> list[str]:
+        """The pair's true vehicles removed in view from ``VANISH_BEFORE_S`` before the
+        first warning to ``VANISH_S`` after it."""
+        out = []
+        for i in pair:
+            end = self.vanished_in_view(i) if i >= 0 else None
+            if end is not None and warned - VANISH_BEFORE_S <= end <= warned + VANISH_S:
+                out.append(self._vid(i))
+        return out
+
     def _false_pair(self, pair: tuple[int, int]) -> dict[str, Any]:
         out = self.outcome
         pet, ttc = self.true_pet(pair), self.true_min_ttc(pair)
@@ -282,6 +312,8 @@ class ScenarioRun:
             "conflict": met or cause == "near-collision",
             # Spurious: what each track of no vehicle was when first warned (GHOST_KINDS).
             "ghosts": self.ghosts.get(pair, []),
+            # Its true vehicles that the twin removed in view around the warning.
+            "vanished": self._vanished(pair, out.first_warning[pair]),
         }
 
     def report(self) -> dict[str, Any]:
@@ -370,8 +402,9 @@ FALSE_CAUSES = ("background", "following", "near-miss", "near-collision", "spuri
 def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     """Share of safe scenarios with a false warning of each cause (a scenario can count under
     several; ``background`` also split into pairs whose true courses never met, ``apart``,
-    and those that did, ``crossed``; ``spurious`` by what the track of no vehicle was,
-    :data:`GHOST_KINDS`), the false-alarm rate without near collisions (the
+    and those that did, ``crossed``, and into those where the twin removed one of the two in
+    a camera's view around the warning, ``vanished``; ``spurious`` by what the track of no
+    vehicle was, :data:`GHOST_KINDS`), the false-alarm rate without near collisions (the
     scenario's own pair with a true PET under 1 s), and without any pair that was a serious
     conflict (``conflict``: courses met, true PET under ``CONFLICT_PET_S`` or smallest time to
     collision under ``CONFLICT_TTC_S``; or a near collision). A warning there is defensible;
@@ -382,6 +415,7 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
         *(f"false_alarm_spurious_{k}" for k in GHOST_KINDS),
         "false_alarm_background_apart",
         "false_alarm_background_crossed",
+        "false_alarm_background_vanished",
         "false_alarm_rate_without_near_collisions",
         "false_alarm_rate_without_conflicts",
     ]
@@ -404,6 +438,9 @@ def _false_pair_keys(f: dict[str, Any]) -> set[str]:
     if cause == "background":
         # Courses that never met (a route not taken) or that did (one driver gave way).
         keys.add(f"false_alarm_background_{'apart' if f.get('true_pet_s') is None else 'crossed'}")
+        if f.get("vanished"):
+            # One of the two was removed by the twin in view (a route ending mid-network).
+            keys.add("false_alarm_background_vanished")
     if cause != "near-collision":
         keys.add("false_alarm_rate_without_near_collisions")
     if not f.get("conflict"):

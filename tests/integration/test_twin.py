@@ -363,6 +363,10 @@ def test_eval_compares_every_method_on_the_same_video_detections_and_writes_a_re
         <= got["false_alarm_rate"]
     )
     assert "without serious conflicts" in report
+    assert causes["false_alarm_background_vanished"] <= causes["false_alarm_background"]
+    assert "the twin removed in a camera's view" in report
+    pairs = [f for sc in got["per_scenario"] for f in sc["false_pairs"]]
+    assert all(set(f["vanished"]) <= set(f["ids"]) for f in pairs)
     assert "spurious (twin, off, unseen, phantom)" in report
     for png in ("detection_vs_lead", "detection_vs_false_alarms", "latency_per_stage"):
         img = cv2.imread(str(out / f"{png}.png"))

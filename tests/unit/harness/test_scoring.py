@@ -128,3 +128,33 @@ def test_spurious_false_alarms_split_by_what_the_track_was() -> None:
     assert got["false_alarm_spurious_twin"] == pytest.approx(2 / 3)
     assert got["false_alarm_spurious_phantom"] == pytest.approx(1 / 3)
     assert got["false_alarm_spurious_off"] == 0 and got["false_alarm_spurious_unseen"] == 0
+
+
+def test_a_background_pair_with_a_vehicle_the_twin_removed_in_view_is_counted_apart() -> None:
+    """``vanished`` on a false pair (a vehicle SUMO removed at its route's end while a camera
+    saw it) counts the scenario under ``false_alarm_background_vanished`` too, for
+    background pairs only."""
+    per = [
+        {"label": "safe", "false_pairs": [{**_fp("background", None), "vanished": ["b4"]}]},
+        {"label": "safe", "false_pairs": [{**_fp("background", None), "vanished": []}]},
+        {"label": "safe", "false_pairs": [{**_fp("following", None), "vanished": ["b2"]}]},
+        {"label": "safe", "false_pairs": [_fp("background", None)]},  # a report of before
+    ]
+    got = false_alarm_causes(per)
+    assert got["false_alarm_background_vanished"] == pytest.approx(1 / 4)
+    assert got["false_alarm_background"] == pytest.approx(3 / 4)
+
+
+def test_a_vehicle_vanishes_in_view_only_if_a_camera_saw_it_at_its_last_pose() -> None:
+    """Vehicle 0 ends at frame 10 of 40 while seen: removed in view, at 0.5 s. Vehicle 1 ends
+    at frame 10 too, but was last seen at frame 5 (it drove out of view first). Vehicle 2
+    is there to the last frame."""
+    from types import SimpleNamespace
+
+    frames = np.concatenate([np.arange(11), np.arange(11), np.arange(41)])
+    owner = np.repeat([0, 1, 2], [11, 11, 41])
+    truth = SimpleNamespace(pose_frame=frames, pose_vehicle=owner, fps=20.0)
+    run = SimpleNamespace(truth=truth, last_seen={0: 0.5, 1: 0.25, 2: 2.0})
+    assert ScenarioRun.vanished_in_view(run, 0) == pytest.approx(0.5)  # type: ignore[arg-type]
+    assert ScenarioRun.vanished_in_view(run, 1) is None  # type: ignore[arg-type]
+    assert ScenarioRun.vanished_in_view(run, 2) is None  # type: ignore[arg-type]
