@@ -274,13 +274,13 @@ class ScenarioRun:
         the scenario's last frame, seen within a frame of it): a vehicle SUMO removed at its
         route's end, which no real road does. None for a vehicle that drove out of view, or
         was there to the end."""
-        tr = self.truth
-        frames = tr.pose_frame[tr.pose_vehicle == i]
-        if not len(frames) or int(frames.max()) >= int(tr.pose_frame.max()):
+        times, _ = self._course(i)
+        fps = self.truth.fps
+        if not len(times) or times.max() >= self.truth.pose_frame.max() / fps:
             return None
-        end = float(frames.max()) / tr.fps
+        end = float(times.max())
         seen = self.last_seen.get(i)
-        return end if seen is not None and seen >= end - 1.5 / tr.fps else None
+        return end if seen is not None and seen >= end - 1.5 / fps else None
 
     def _vanished(self, pair: tuple[int, int], warned: float) -> list[str]:
         """The pair's true vehicles removed in view from ``VANISH_BEFORE_S`` before the

@@ -153,8 +153,11 @@ def test_a_vehicle_vanishes_in_view_only_if_a_camera_saw_it_at_its_last_pose() -
 
     frames = np.concatenate([np.arange(11), np.arange(11), np.arange(41)])
     owner = np.repeat([0, 1, 2], [11, 11, 41])
-    truth = SimpleNamespace(pose_frame=frames, pose_vehicle=owner, fps=20.0)
-    run = SimpleNamespace(truth=truth, last_seen={0: 0.5, 1: 0.25, 2: 2.0})
-    assert ScenarioRun.vanished_in_view(run, 0) == pytest.approx(0.5)  # type: ignore[arg-type]
-    assert ScenarioRun.vanished_in_view(run, 1) is None  # type: ignore[arg-type]
-    assert ScenarioRun.vanished_in_view(run, 2) is None  # type: ignore[arg-type]
+    run = ScenarioRun.__new__(ScenarioRun)  # the scoring state alone, no pipeline
+    run.truth = SimpleNamespace(  # type: ignore[assignment]
+        pose_frame=frames, pose_vehicle=owner, pose=np.zeros((len(frames), 4)), fps=20.0
+    )
+    run.last_seen = {0: 0.5, 1: 0.25, 2: 2.0}
+    assert run.vanished_in_view(0) == pytest.approx(0.5)
+    assert run.vanished_in_view(1) is None
+    assert run.vanished_in_view(2) is None
