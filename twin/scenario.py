@@ -16,6 +16,10 @@ Kinds (:data:`KINDS`), each as a collision or as its near miss:
   timed to meet at a crossing or merge (or pass 1.2-2.5 s apart), with tight followers in
   safe scenarios.
 
+Every vehicle enters and leaves the network out of every camera's view: its route is run on
+before and after its manoeuvres (:meth:`TwinWorld.through`), as a real road's traffic comes
+from and goes to beyond the cameras.
+
 Only the offender's behaviour changes (its phases turn off the one check it fails); the other
 driver is an ordinary SUMO driver who holds its speed until 2 s before the conflict and then
 reacts as SUMO's driver model does. Background drivers are SUMO's (``drivers="perfect"``) or
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -81,7 +86,9 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-PREROLL_S = 20.0
+PREROLL_S = 45.0  # SUMO runs this long first; vehicles enter the network from then on
+BACKGROUND_S = 20.0  # background drivers reach their manoeuvre from this long before t = 0
+LEAD_EDGES = 6  # at most this many edges run on before or after a manoeuvre
 KINDS = ("rear-end", "red-light", "failure-to-yield", "merge", "scripted")
 DRIVERS = ("varied", "perfect")
 HARD_BRAKING = 4.0  # m/s^2: a rear-end near miss brakes at least this hard
@@ -150,6 +157,91 @@ class TwinWorld:
 
     def zone(self, zid: str) -> Zone:
         return next(z for z in self.layout.zones if z.id == zid)
+
+    @cached_property
+    def _predecessors(self) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for c in self.net.connections:
+            if c.from_edge not in out.setdefault(c.to_edge, []):
+                out[c.to_edge].append(c.from_edge)
+        return out
+
+    @cached_property
+    def _views(self) -> dict[str, tuple[bool, bool, float]]:
+        """Per edge: whether its start and its end lie out of every camera's view (a
+        vehicle's length of it, at the image's very border), and how many metres of it some
+        camera sees (sampled every metre)."""
+        cams = [c.model for c in self.layout.cameras]
+        out = {}
+        for eid, edge in self.net.edges.items():
+            shape = edge.shape
+            arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
+            s = np.concatenate([[0.0, 10.0, arc[-1] - 10.0], np.arange(0.5, arc[-1], 1.0)])
+            s = np.clip(s, 0.0, arc[-1])
+            xy = np.stack([np.interp(s, arc, shape[:, 0]), np.interp(s, arc, shape[:, 1])], 1)
+            seen = np.array([_seen(cams, (float(x), float(y)), 0.0) for x, y in xy])
+            at_start = not (seen[0] or seen[1])
+            at_end = not (seen[2] or _seen(cams, tuple(shape[-1]), 0.0))
+            out[eid] = (at_start, at_end, float(seen[3:].sum()))
+        return out
+
+    @property
+    def out_of_view(self) -> dict[str, tuple[bool, bool]]:
+        """Per edge: whether its start and its end lie out of every camera's view."""
+        return {e: v[:2] for e, v in self._views.items()}
+
+    def metres_in_view(self, route: tuple[str, ...]) -> float:
+        """How much of the route's edges some camera sees (m; junctions not counted)."""
+        return sum(self._views[e][2] for e in route)
+
+    def through(
+        self, edges: tuple[str, ...], rng: np.random.Generator
+    ) -> tuple[tuple[str, ...], float]:
+        """``edges`` run on backwards and forwards, an edge at a time drawn at random (one
+        that starts, or ends, out of view where there is one; no U-turns), until the route
+        starts and ends out of every camera's view or at the network's edge: on a real road
+        no vehicle appears or vanishes in view. Returns the route and the distance (m) along
+        it to the start of ``edges``."""
+        route = list(edges)
+        for _ in range(LEAD_EDGES):
+            if self._views[route[0]][0]:
+                break
+            head = self.net.edges[route[0]]
+            back = [
+                e
+                for e in self._predecessors.get(route[0], [])
+                if e not in route and self.net.edges[e].from_node != head.to_node
+            ]
+            if not back:
+                break
+            back = [e for e in back if self._views[e][0]] or back  # the shortest way
+            route.insert(0, back[int(rng.integers(len(back)))])
+        for _ in range(LEAD_EDGES):
+            if self._views[route[-1]][1]:
+                break
+            tail = self.net.edges[route[-1]]
+            on = [
+                e
+                for e in self.net.successors(route[-1])
+                if e not in route and self.net.edges[e].to_node != tail.from_node
+            ]
+            if not on:
+                break
+            on = [e for e in on if self._views[e][1]] or on
+            route.append(on[int(rng.integers(len(on)))])
+        k = route.index(edges[0])
+        return tuple(route), self.distance_to(route, k)
+
+    def distance_to(self, route: list[str] | tuple[str, ...], k: int) -> float:
+        """Distance (m) along ``route`` from its start to the start of its ``k``-th edge."""
+        if k == 0:
+            return 0.0
+
+        def length(edges: list[str]) -> float:
+            pts = self.net.route_shape(edges)
+            return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+        return length(list(route[: k + 1])) - length([route[k]])
 
     def _links(self, m: Manoeuvre) -> dict[str, Connection]:
         """The manoeuvre's connection at each junction it passes (by junction id)."""
@@ -291,16 +383,20 @@ def _background(
     tight_followers: bool,
     approaches: set[tuple[str, float]] | None = None,
 ) -> list[VehicleSpec]:
-    """Background traffic on random manoeuvres (60% continuing into the next), none entering
-    where a conflict driver enters within 6 s of it, nor driving a conflict driver's
-    ``approaches`` (edge, its departure) from 30 s before to 6 s after it (a queue there would
-    stop the offender before it offends); each driver's profile from ``d.driver()``."""
+    """Background traffic on random manoeuvres (60% continuing into the next), each run on
+    from and to a point out of every camera's view (:meth:`TwinWorld.through`) and kept with
+    the probability that leaves each draw as many metres driven in view as its manoeuvres
+    alone would have; none
+    passing an edge of ``keep_clear`` (edge, the time a conflict driver starts it) within
+    6 s of that driver, nor driving a conflict driver's ``approaches`` (edge, its time
+    there) from 30 s before to 6 s after it (a queue there would stop the offender before
+    it offends); each driver's profile from ``d.driver()``."""
     world, rng, duration = d.world, d.rng, d.duration
     ms = world.layout.manoeuvres
     successors: dict[str, list[Manoeuvre]] = {}
     for m in ms:
         successors.setdefault(m.edges[0], []).append(m)
-    n_bg = int(rng.poisson(2.0 * len(world.layout.zones) * (duration + PREROLL_S) / 15.0))
+    n_bg = int(rng.poisson(2.0 * len(world.layout.zones) * (duration + BACKGROUND_S) / 15.0))
     k = 0
     specs = []
     for _ in range(n_bg):
@@ -309,10 +405,16 @@ def _background(
         nxt = successors.get(edges[-1], [])
         if nxt and rng.random() < 0.6:
             edges += list(nxt[int(rng.integers(len(nxt)))].edges[1:])
-        depart = float(rng.uniform(-PREROLL_S, duration - 2.0))
-        if any(edges[0] == e and abs(depart - d) < 6.0 for e, d in keep_clear):
+        at = float(rng.uniform(-BACKGROUND_S, duration - 2.0))  # when it starts the manoeuvre
+        route, lead = world.through(tuple(edges), rng)
+        if rng.random() * world.metres_in_view(route) > world.metres_in_view(tuple(edges)):
+            continue  # the run-on is seen too: as much traffic in view as before
+        speed = min(world.net.edges[e].lanes[0].speed for e in route[: route.index(edges[0]) + 1])
+        depart = max(at - lead / speed, -PREROLL_S)
+        times = _edge_times(world, route, depart, speed)
+        if any(abs(times.get(e, math.inf) - t) < 6.0 for e, t in keep_clear):
             continue  # keep the conflict drivers' lanes clear
-        if any(e in edges and d - 30.0 < depart < d + 6.0 for e, d in approaches or ()):
+        if any(t - 30.0 < times.get(e, math.inf) < t + 6.0 for e, t in approaches or ()):
             continue
         platoon = 2 if tight_followers and rng.random() < 0.3 else 1
         for p in range(platoon):  # a tight follower, 1.1-1.6 s behind
@@ -320,7 +422,7 @@ def _background(
             specs.append(
                 VehicleSpec(
                     f"b{k}",
-                    tuple(edges),
+                    route,
                     depart + p * float(rng.uniform(1.1, 1.6)),
                     _vtype(rng),
                     None,
@@ -330,6 +432,25 @@ def _background(
                 )
             )
     return specs
+
+
+def _edge_times(
+    world: TwinWorld, route: tuple[str, ...], depart: float, speed: float
+) -> dict[str, float]:
+    """When a vehicle departing at ``depart`` and holding ``speed`` starts each edge."""
+    return {e: depart + world.distance_to(route, k) / speed for k, e in enumerate(route)}
+
+
+def _lead_in(
+    world: TwinWorld, route: tuple[str, ...], edges: tuple[str, ...], dep: float, speed: float
+) -> tuple[float, set[tuple[str, float]], tuple[Phase, ...]]:
+    """For a conflict driver due at the start of its manoeuvre ``edges`` at ``dep``, holding
+    ``speed``, on ``route`` (its run-on): its departure, the edges to keep clear with its time
+    at each, and the careful phase that drives the run-on before its script starts."""
+    k = route.index(edges[0])
+    depart = dep - world.distance_to(route, k) / speed
+    times = _edge_times(world, route, depart, speed)
+    return depart, {(e, times[e]) for e in route[: k + 1]}, (Phase(dep, speed),) if k else ()
 
 
 def plan_scenario(
@@ -391,11 +512,18 @@ def _plan_scripted(d: _Draw) -> ScenarioPlan:
     # The front bumper starts at the vehicle's length (SUMO's departPos "base").
     dep_a = meet - (conflict.s_a - la) / va
     dep_b = meet + gap - (conflict.s_b - lb) / vb
-    specs = [
-        VehicleSpec("s0", man[conflict.a].edges, dep_a, ta, va, conflict.a, _colour(rng)),
-        VehicleSpec("s1", man[conflict.b].edges, dep_b, tb, vb, conflict.b, _colour(rng)),
-    ]
-    clear = {(man[conflict.a].edges[0], dep_a), (man[conflict.b].edges[0], dep_b)}
+    specs, clear = [], set()
+    for vid, mid, dep, vtype, v in (
+        ("s0", conflict.a, dep_a, ta, va),
+        ("s1", conflict.b, dep_b, tb, vb),
+    ):
+        edges = man[mid].edges
+        route = world.through(edges, rng)[0]
+        depart, keep, lead = _lead_in(world, route, edges, dep, v)
+        clear |= keep
+        # Checks off and the lane held once the manoeuvre starts (careful before it).
+        script = (*lead, Phase(math.inf, v, 0, lane_changes=False))
+        specs.append(VehicleSpec(vid, route, depart, vtype, None, mid, _colour(rng), phases=script))
     specs += _background(d, clear, label == "safe")
     return ScenarioPlan(sid, label, seed, tuple(specs), conflict, meet, drivers=d.drivers)
 
@@ -427,29 +555,33 @@ def _plan_rear_end(d: _Draw) -> ScenarioPlan:
     stand = float(rng.uniform(2.0, 4.0))
     dep_l = t_brake - (s_brake - TYPE_BY_ID[tl].length) / v
     dep_f = dep_l + headway
+    route = world.through(m.edges, rng)[0]
+    depart_l, clear_l, lead_l = _lead_in(world, route, m.edges, dep_l, v)
+    depart_f, clear_f, lead_f = _lead_in(world, route, m.edges, dep_f, v)
     leader = VehicleSpec(
         "s1",
-        m.edges,
-        dep_l,
+        route,
+        depart_l,
         tl,
         route_id=m.id,
         color=_colour(rng),
         phases=(
+            *lead_l,
             Phase(t_brake, v),
             Phase(t_brake + v / decel + stand, 0.0, decel=decel),
         ),
     )
     follower = VehicleSpec(
         "s0",
-        m.edges,
-        dep_f,
+        route,
+        depart_f,
         tf,
         route_id=m.id,
         color=_colour(rng),
         driver=d.driver(),
-        phases=(Phase(t_brake + reaction, v, CAREFUL & ~SAFE_SPEED),),
+        phases=(*lead_f, Phase(t_brake + reaction, v, CAREFUL & ~SAFE_SPEED)),
     )
-    clear = {(m.edges[0], dep_l), (m.edges[0], dep_f)}
+    clear = clear_l | clear_f
     specs = [follower, leader, *_background(d, clear, False)]
     # The pair as a conflict of the route with itself, met where the leader stops.
     pair = ConflictPair(m.zone, m.id, m.id, s_stop, s_stop)
@@ -492,26 +624,30 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
     m_v, s_v = (man[c.b], c.s_b) if side == "a" else (man[c.a], c.s_a)
     dep_o = meet - (s_o - TYPE_BY_ID[t_o].length) / v_o
     dep_v = meet + gap - (s_v - TYPE_BY_ID[t_v].length) / v_v
+    route_o = world.through(m_o.edges, rng)[0]
+    route_v = world.through(m_v.edges, rng)[0]
+    depart_o, clear_o, lead_o = _lead_in(world, route_o, m_o.edges, dep_o, v_o)
+    depart_v, clear_v, lead_v = _lead_in(world, route_v, m_v.edges, dep_v, v_v)
     offender = VehicleSpec(
         "s0",
-        m_o.edges,
-        dep_o,
+        route_o,
+        depart_o,
         t_o,
         route_id=m_o.id,
         color=_colour(rng),
-        phases=(Phase(meet + 3.0, v_o, OFFENCE[kind]),),
+        phases=(*lead_o, Phase(meet + 3.0, v_o, OFFENCE[kind])),
     )
     other = VehicleSpec(
         "s1",
-        m_v.edges,
-        dep_v,
+        route_v,
+        depart_v,
         t_v,
         route_id=m_v.id,
         color=_colour(rng),
         driver=d.driver(),
-        phases=(Phase(meet + gap - REACT_S, v_v),),
+        phases=(*lead_v, Phase(meet + gap - REACT_S, v_v)),
     )
-    clear = {(m_o.edges[0], dep_o), (m_v.edges[0], dep_v)}
+    clear = clear_o | clear_v
     links = (
         (c.link_a, dep_o if side == "a" else dep_v),
         (c.link_b, dep_v if side == "a" else dep_o),

@@ -110,6 +110,7 @@ class Phase:
     speed: float | None = None
     speed_mode: int = CAREFUL
     decel: float = 0.0
+    lane_changes: bool = True  # False: the driver keeps its lane (SUMO's lane-change mode 0)
 
 
 @dataclass(frozen=True)
@@ -332,6 +333,8 @@ def _run_script(tc: Any, vid: str, script: _Script, t_rel: float) -> None:
         _hand_to_sumo(tc, vid)
         return
     tc.vehicle.setSpeedMode(vid, current.speed_mode)
+    if not current.lane_changes:
+        tc.vehicle.setLaneChangeMode(vid, 0)
     if current.speed is None:
         tc.vehicle.setSpeed(vid, -1)
     else:

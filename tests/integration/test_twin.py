@@ -42,6 +42,51 @@ def test_suite_has_the_documented_layout(small_suite: Path) -> None:
     assert [z.id for z in site.zones] == ["A", "B", "C", "D"]
 
 
+def test_every_manoeuvre_runs_on_to_and_from_out_of_view(small_suite: Path) -> None:
+    """A route through a zone is run on, through connected edges and no U-turn, back to a
+    start and on to an end that no camera sees, and the lead-in is measured along it."""
+    world, _ = load_world(small_suite)
+    rng = np.random.default_rng(0)
+    led = 0
+    for m in world.layout.manoeuvres:
+        for _ in range(3):
+            route, lead = world.through(m.edges, rng)
+            k = route.index(m.edges[0])
+            assert route[k : k + len(m.edges)] == m.edges
+            for a, b in zip(route, route[1:], strict=False):
+                assert b in world.net.successors(a)
+                assert world.net.edges[b].to_node != world.net.edges[a].from_node
+            assert world.out_of_view[route[0]][0] and world.out_of_view[route[-1]][1]
+            lanes = sum(world.net.edges[e].lanes[0].length for e in route[:k])
+            assert (lead > 0) == (k > 0) and lead >= lanes - 1e-6
+            led += k > 0
+    assert led  # some manoeuvres start in view (on an edge between two zones)
+
+
+def test_no_vehicle_appears_or_vanishes_in_view(small_suite: Path) -> None:
+    """Each vehicle is there from the first frame or comes in from out of every view, and is
+    there to the last or leaves out of view: SUMO inserts and removes it at its route's ends."""
+    from vtwin.twin.scenario import _seen
+
+    world, _ = load_world(small_suite)
+    cams = [c.model for c in world.layout.cameras]
+    came = 0
+    for sid in ("s000", "s001"):
+        truth = ScenarioTruth.load(small_suite / sid / "truth.msgpack")
+        last = len(truth.frame_times) - 1
+        for k in range(len(truth.vehicles)):
+            frames, pose = (
+                truth.pose_frame[truth.pose_vehicle == k],
+                truth.pose[truth.pose_vehicle == k],
+            )
+            if frames.min() > 0:
+                came += 1
+                assert not _seen(cams, (pose[0, 0], pose[0, 1]), 0.0), truth.vehicles[k].vid
+            if frames.max() < last:
+                assert not _seen(cams, (pose[-1, 0], pose[-1, 1]), 0.0), truth.vehicles[k].vid
+    assert came
+
+
 def test_generation_is_deterministic(small_suite: Path, tmp_path: Path) -> None:
     """Same seed, same manifest and truth, byte for byte (videos skipped here)."""
     again = tmp_path / "again"
