@@ -28,8 +28,10 @@ each drawn with its own imperfection, reaction time, speed factor and impatience
 
 Every collision is confirmed by a footprint-overlap test (SUMO misses some follow-on crashes
 and reports others several times), deduplicated by pair; a collision scenario must hold a
-confirmed collision of the conflict pair seen by a camera (and, for ``red-light``, with the
-offender's signal red when it entered), a safe one none at all and, for the new kinds, the
+confirmed collision of the conflict pair seen by a camera during the recording (and, for
+``red-light``, with the offender's signal red when it entered), a safe one none at all; a
+conflict driver held up on its lead-in by more than it can make up before the conflict
+(``traffic.CATCH_UP``) is not the conflict planned either and, for the new kinds, the
 near miss it was planned to be; else the scenario is drawn again with the next seed.
 """
 
@@ -50,6 +52,7 @@ from vtwin.twin.layout import Manoeuvre, TwinLayout, Zone
 from vtwin.twin.network import Connection, Network
 from vtwin.twin.traffic import (
     CAREFUL,
+    CATCH_UP,
     IGNORE_FOES_INSIDE,
     RED_LIGHT,
     RIGHT_OF_WAY,
@@ -434,6 +437,20 @@ def _background(
     return specs
 
 
+def _on_schedule(plan: ScenarioPlan, sim: SimResult) -> bool:
+    """Whether every conflict driver came off its lead-in with a lag (or lead) it can make up
+    by its phase's ``due_s`` at no more than ``CATCH_UP`` of its speed."""
+    for sp in plan.specs:
+        if sp.vid not in sim.lags or len(sp.phases) < 2:
+            continue
+        lead, nxt = sp.phases[0], sp.phases[1]
+        window = max((nxt.due_s if nxt.due_s is not None else lead.until_s) - lead.until_s, 0.5)
+        speed = nxt.speed if nxt.speed else (lead.speed or 1.0)
+        if abs(sim.lags[sp.vid]) / window > CATCH_UP * speed:
+            return False
+    return True
+
+
 def _edge_times(
     world: TwinWorld, route: tuple[str, ...], depart: float, speed: float
 ) -> dict[str, float]:
@@ -450,7 +467,8 @@ def _lead_in(
     k = route.index(edges[0])
     depart = dep - world.distance_to(route, k) / speed
     times = _edge_times(world, route, depart, speed)
-    return depart, {(e, times[e]) for e in route[: k + 1]}, (Phase(dep, speed),) if k else ()
+    lead = (Phase(dep, speed, lead_in=True),) if k else ()
+    return depart, {(e, times[e]) for e in route[: k + 1]}, lead
 
 
 def plan_scenario(
@@ -522,7 +540,8 @@ def _plan_scripted(d: _Draw) -> ScenarioPlan:
         depart, keep, lead = _lead_in(world, route, edges, dep, v)
         clear |= keep
         # Checks off and the lane held once the manoeuvre starts (careful before it).
-        script = (*lead, Phase(math.inf, v, 0, lane_changes=False))
+        due = meet if vid == "s0" else meet + gap  # when it reaches the conflict point
+        script = (*lead, Phase(math.inf, v, 0, lane_changes=False, due_s=due))
         specs.append(VehicleSpec(vid, route, depart, vtype, None, mid, _colour(rng), phases=script))
     specs += _background(d, clear, label == "safe")
     return ScenarioPlan(sid, label, seed, tuple(specs), conflict, meet, drivers=d.drivers)
@@ -567,7 +586,7 @@ def _plan_rear_end(d: _Draw) -> ScenarioPlan:
         color=_colour(rng),
         phases=(
             *lead_l,
-            Phase(t_brake, v),
+            Phase(t_brake, v, due_s=t_brake),
             Phase(t_brake + v / decel + stand, 0.0, decel=decel),
         ),
     )
@@ -579,7 +598,10 @@ def _plan_rear_end(d: _Draw) -> ScenarioPlan:
         route_id=m.id,
         color=_colour(rng),
         driver=d.driver(),
-        phases=(*lead_f, Phase(t_brake + reaction, v, CAREFUL & ~SAFE_SPEED)),
+        phases=(
+            *lead_f,
+            Phase(t_brake + reaction, v, CAREFUL & ~SAFE_SPEED, due_s=t_brake + reaction),
+        ),
     )
     clear = clear_l | clear_f
     specs = [follower, leader, *_background(d, clear, False)]
@@ -635,7 +657,7 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
         t_o,
         route_id=m_o.id,
         color=_colour(rng),
-        phases=(*lead_o, Phase(meet + 3.0, v_o, OFFENCE[kind])),
+        phases=(*lead_o, Phase(meet + 3.0, v_o, OFFENCE[kind], due_s=meet)),
     )
     other = VehicleSpec(
         "s1",
@@ -645,7 +667,7 @@ def _plan_crossing(d: _Draw, kind: str) -> ScenarioPlan:
         route_id=m_v.id,
         color=_colour(rng),
         driver=d.driver(),
-        phases=(*lead_v, Phase(meet + gap - REACT_S, v_v)),
+        phases=(*lead_v, Phase(meet + gap - REACT_S, v_v, due_s=meet + gap - REACT_S)),
     )
     clear = clear_o | clear_v
     links = (
@@ -844,9 +866,9 @@ def simulate_scenario(
     drivers: str = "perfect",
 ) -> tuple[ScenarioPlan, ScenarioTruth]:
     """Plan, simulate and check a scenario; redraw with seed+1000*k until it is what it says
-    (see the module's docstring; the new kinds get twice the draws)."""
+    (see the module's docstring; the new kinds get four times the draws)."""
     cams = [c.model for c in world.layout.cameras]
-    tries = max_tries if kind == "scripted" else 2 * max_tries
+    tries = max_tries if kind == "scripted" else 4 * max_tries
     for attempt in range(tries):
         s = seed + 1000 * attempt
         plan = plan_scenario(world, sid, label, s, duration, kind, drivers)
@@ -867,8 +889,11 @@ def simulate_scenario(
                 sp.color,
                 sp.speed is not None or bool(sp.phases),
             )
+        if not _on_schedule(plan, sim):
+            continue  # held up on its lead-in (a red light, a queue): not the planned conflict
         events = _collisions(sim, infos)
-        seen = [e for e in events if _seen(cams, e.at)]
+        # In the recording (a collision in its first frame happened before it).
+        seen = [e for e in events if _seen(cams, e.at) and e.t > 0.0]
         ok = (label == "collision" and any(set(e.ids) == {"s0", "s1"} for e in seen)) or (
             label == "safe" and not events
         )

@@ -30,6 +30,7 @@ from vtwin.twin.layout import Manoeuvre
 from vtwin.twin.network import Network
 
 __all__ = [
+    "CATCH_UP",
     "CAREFUL",
     "IGNORE_FOES_INSIDE",
     "MAX_ACCEL",
@@ -111,6 +112,15 @@ class Phase:
     speed_mode: int = CAREFUL
     decel: float = 0.0
     lane_changes: bool = True  # False: the driver keeps its lane (SUMO's lane-change mode 0)
+    # A lead-in: the driver holds ``speed`` from its departure, and how far it is behind that
+    # schedule when the phase ends is recorded (``SimResult.lags``).
+    lead_in: bool = False
+    # After a lead-in: the time by which this phase makes up the lead-in's lag, its speed
+    # changed by lag / time left, by at most ``CATCH_UP`` of itself.
+    due_s: float | None = None
+
+
+CATCH_UP = 0.4
 
 
 @dataclass(frozen=True)
@@ -142,6 +152,8 @@ class SimResult:
     collisions: list[tuple[float, str, str]] = field(default_factory=list)
     # Per traffic light, its state string (one letter per link) at every recorded step.
     signals: dict[str, list[str]] = field(default_factory=dict)
+    # Per vehicle with a lead-in phase: metres behind its schedule when the phase ended.
+    lags: dict[str, float] = field(default_factory=dict)
 
 
 def _types_file(directory: Path) -> Path:
@@ -230,6 +242,7 @@ def _simulate(
     n_steps = int(round((preroll + duration) / step))
     added_routes: set[tuple[str, ...]] = set()
     scripts: dict[str, _Script] = {}
+    lags: dict[str, float] = {}
     lights = sorted(tc.trafficlight.getIDList())
     signals: dict[str, list[str]] = {tls: [] for tls in lights}
     for k in range(n_steps + 1):
@@ -261,9 +274,9 @@ def _simulate(
                 tc.vehicle.setSpeed(s.vid, s.speed)
                 fixed[s.vid] = s.speed
             if s.phases:
-                scripts[s.vid] = _Script(list(s.phases))
+                scripts[s.vid] = _Script(list(s.phases), s.depart)
         for vid, script in list(scripts.items()):
-            _run_script(tc, vid, script, t_rel)
+            _run_script(tc, vid, script, t_rel, lags)
         tc.simulationStep()
         t_rel = (k + 1) * step - preroll
         for vid in tc.simulation.getArrivedIDList():
@@ -294,7 +307,7 @@ def _simulate(
         states.append(np.asarray(rows, dtype=np.float64).reshape(-1, 5))
         for tls in lights:
             signals[tls].append(tc.trafficlight.getRedYellowGreenState(tls))
-    return SimResult(np.asarray(times), vids, states, collisions, signals)
+    return SimResult(np.asarray(times), vids, states, collisions, signals, lags)
 
 
 def _apply_driver(tc: Any, vid: str, d: DriverProfile, step: float) -> None:
@@ -312,6 +325,7 @@ class _Script:
     """A conflict driver's phases still to come, and the one applied last."""
 
     phases: list[Phase]
+    depart: float
     applied: Phase | None = None
 
 
@@ -320,15 +334,23 @@ def _hand_to_sumo(tc: Any, vid: str) -> None:
     tc.vehicle.setSpeed(vid, -1)
 
 
-def _run_script(tc: Any, vid: str, script: _Script, t_rel: float) -> None:
-    """Apply the phase of ``script`` that holds at ``t_rel`` (each phase once, on entry)."""
+def _run_script(tc: Any, vid: str, script: _Script, t_rel: float, lags: dict[str, float]) -> None:
+    """Apply the phase of ``script`` that holds at ``t_rel`` (each phase once, on entry);
+    where a lead-in ends, record in ``lags`` how far the vehicle is behind its schedule."""
     phases = script.phases
     while phases and t_rel >= phases[0].until_s - 1e-9:
         phases.pop(0)
     current = phases[0] if phases else None
     if current is script.applied:
         return
-    script.applied = current
+    last, script.applied = script.applied, current
+    catch_up = 0.0
+    if last is not None and last.lead_in and last.speed is not None:
+        lag = (t_rel - script.depart) * last.speed - tc.vehicle.getDistance(vid)
+        lags[vid] = lag
+        if current is not None and current.speed and current.due_s is not None:
+            extra = lag / max(current.due_s - t_rel, 0.5)
+            catch_up = float(np.clip(extra, -CATCH_UP * current.speed, CATCH_UP * current.speed))
     if current is None:  # the script is over: SUMO drives
         _hand_to_sumo(tc, vid)
         return
@@ -340,7 +362,7 @@ def _run_script(tc: Any, vid: str, script: _Script, t_rel: float) -> None:
     else:
         if current.decel > 0:
             tc.vehicle.setDecel(vid, current.decel)
-        tc.vehicle.setSpeed(vid, current.speed)
+        tc.vehicle.setSpeed(vid, current.speed + catch_up)
 
 
 def conflict_points(

@@ -96,3 +96,23 @@ def test_max_decel_finds_the_hardest_braking() -> None:
     pose = np.column_stack([np.zeros((len(t), 3)), v])
     assert _max_decel(t, pose) == pytest.approx(6.0, abs=0.05)
     assert _max_decel(t, pose, until=1.9) == 0.0
+
+
+def test_a_conflict_driver_held_up_on_its_lead_in_is_not_on_schedule() -> None:
+    """A lag the driver can make up by its due time at CATCH_UP of its speed is on schedule;
+    a longer one (a red light on the way in) is not, nor is a lead as large."""
+    from vtwin.twin.scenario import ScenarioPlan, _on_schedule
+    from vtwin.twin.traffic import CATCH_UP, Phase, SimResult, VehicleSpec
+
+    lead = Phase(2.0, 10.0, lead_in=True)
+    script = Phase(9.0, 10.0, due_s=7.0)  # 5 s from the end of the lead-in to its due time
+    spec = VehicleSpec("s0", ("a", "b"), -3.0, phases=(lead, script))
+    plan = ScenarioPlan("s", "collision", 1, (spec,), ConflictPair("Z", "a", "b", 1, 1), 7.0)
+
+    def sim(lag: float) -> SimResult:
+        return SimResult(np.zeros(0), [], [], lags={"s0": lag})
+
+    most = CATCH_UP * 10.0 * 5.0  # metres made up by the due time
+    assert _on_schedule(plan, sim(0.9 * most)) and _on_schedule(plan, sim(-0.9 * most))
+    assert not _on_schedule(plan, sim(1.1 * most)) and not _on_schedule(plan, sim(-1.1 * most))
+    assert _on_schedule(plan, SimResult(np.zeros(0), [], []))  # no lead-in: nothing to judge
