@@ -182,8 +182,13 @@ def test_a_hand_written_one_camera_site_through_site_check_and_up(
     from vtwin.common.conflicts import path_conflicts
 
     twin = SiteConfig.load(bus_suite / "site.yaml")
-    cam = twin.camera("cam1")
-    shutil.copy(bus_suite / "s001" / "cam1.mp4", tmp_path / "north.mp4")
+    # The camera over the zone of the demo's collision, so that its video holds a conflict.
+    manifest = json.loads((bus_suite / "manifest.json").read_text())
+    zone = next(s for s in manifest["scenarios"] if s["id"] == "s001")["conflict"]["zone"]
+    layout = json.loads((bus_suite / "layout.json").read_text())
+    cam_id = next(c["id"] for c in layout["cameras"] if c["zone"] == zone)
+    cam = twin.camera(cam_id)
+    shutil.copy(bus_suite / "s001" / f"{cam_id}.mp4", tmp_path / "north.mp4")
     shutil.copy(bus_suite / "paths.json", tmp_path / "paths.json")
     doc = {
         "site": "mysite",
