@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vtwin.common.evaluation import min_time_to_collision
-from vtwin.common.geometry import PinholeCamera
+from vtwin.common.geometry import PinholeCamera, cumulative_arc_length, point_at_arc
 from vtwin.common.paths import RoutePath
 from vtwin.twin.layout import Manoeuvre, TwinLayout, Zone
 from vtwin.twin.network import Connection, Network
@@ -178,10 +178,9 @@ class TwinWorld:
         out = {}
         for eid, edge in self.net.edges.items():
             shape = edge.shape
-            arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
+            arc = cumulative_arc_length(shape)
             s = np.concatenate([[0.0, 10.0, arc[-1] - 10.0], np.arange(0.5, arc[-1], 1.0)])
-            s = np.clip(s, 0.0, arc[-1])
-            xy = np.stack([np.interp(s, arc, shape[:, 0]), np.interp(s, arc, shape[:, 1])], 1)
+            xy = point_at_arc(shape, arc, np.clip(s, 0.0, arc[-1]))
             seen = np.array([_seen(cams, (float(x), float(y)), 0.0) for x, y in xy])
             at_start = not (seen[0] or seen[1])
             at_end = not (seen[2] or _seen(cams, tuple(shape[-1]), 0.0))
