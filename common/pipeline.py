@@ -204,7 +204,8 @@ class FusionStage:
         previous: bool = False,
     ) -> None:
         """``previous``: the route weights of the previous release (no speed-profile cue, no
-        weight floor), for ``vtwin eval --method kinematic``."""
+        weight floor, no memory of the way a stopped vehicle came), for ``vtwin eval --method
+        kinematic``."""
         thr = site.thresholds
         self.site = site
         self.views = camera_views(site)
@@ -219,6 +220,7 @@ class FusionStage:
                 evidence_s=None,
                 turn_prior=False,
                 continue_paths=False,
+                reverse_m=None,
             )
         self.pipeline = SitePipeline(
             path_map, thr.tracker(), prediction, thr.collision(), peer=peer
@@ -286,14 +288,21 @@ class CollisionStage:
 
     @classmethod
     def for_site(
-        cls, site: SiteConfig, rules: SiteRules | None = None, kinematic: bool = False
+        cls,
+        site: SiteConfig,
+        rules: SiteRules | None = None,
+        kinematic: bool = False,
+        path_map: PathMap | None = None,
     ) -> CollisionStage:
         """The stage as the collision service runs it on ``site``: its thresholds and zones,
-        ``rules`` (usually its path map's), or the kinematic test alone."""
+        ``rules`` (usually its path map's) and ``path_map`` (which way each path drives), or
+        the kinematic test alone."""
         thr = site.thresholds
         model = None
         if not kinematic:
-            model = RiskModel(thr.collision(), rules, thr.risk(), thr.alarm(site.fps))
+            model = RiskModel(
+                thr.collision(), rules, thr.risk(), thr.alarm(site.fps), path_map=path_map
+            )
         return cls(thr.collision(), lambda xy: site.zone_of([xy]), model, thr.alarm_p)
 
     def set_signal(self, tls: str, state: str, t: float | None = None) -> None:

@@ -16,8 +16,9 @@ Every tick, each live track's position is associated with the paths within ``d_p
 
 Intended differences from :func:`vtwin.common.reference.predict_reference`: m/s and seconds
 instead of index steps per history step; a hypothesis on which the vehicle moves backwards
-faster than ``reverse_tol`` m/s is dropped (it is the opposite lane of a two-way road; vehicles
-here do not reverse), and small negative speeds are clamped to 0; with ``accel_ticks`` the
+faster than ``reverse_tol`` m/s, or along which it has come back ``reverse_m`` in all, is
+dropped (it is the opposite lane of a two-way road; vehicles here do not reverse, and one that
+stops keeps the way it came), and small negative speeds are clamped to 0; with ``accel_ticks`` the
 forecast also follows the acceleration the longer history shows (:func:`travel`), where the
 paper keeps the speed constant."""
 
@@ -52,6 +53,15 @@ class PredictionConfig:
         horizon_s: prediction horizon [T], seconds.
         n_future: future points per hypothesis [N].
         reverse_tol: a hypothesis whose speed is below ``-reverse_tol`` m/s is dropped.
+        reverse_m: a hypothesis along whose path the track has gone back more than this many
+            metres in all (its net travel along the path since it joined it) is dropped, when
+            the track stands as when it moves: a stopped vehicle keeps the way it came. Without
+            it, a bus standing at a stop line, its ground point a lane off (its box is deeper
+            than a car's), came back on the opposite lane's paths once its speed fell under
+            ``reverse_tol``, and stood "ahead" of every car driving the other way there (seed
+            41 tuning truth suite: 8 of its 9 rear-end false alarms between ordinary drivers).
+            A standing vehicle's point jitters by a metre or so, which its speed over half a
+            second reads as more than ``reverse_tol``; its net travel does not. None: off.
         max_coast_s: a track whose latest detection is older than this is not predicted: it
             coasts on its last velocity, and a stale track left behind when another track took
             over its detections "collided" with that one (measured on the twin).
@@ -134,6 +144,7 @@ class PredictionConfig:
     horizon_s: float = 3.0
     n_future: int = 30
     reverse_tol: float = 1.0
+    reverse_m: float | None = 2.0
     max_coast_s: float = 0.15
     weight_sigma: float | None = 0.75
     min_age: int | None = None
@@ -169,6 +180,8 @@ class PredictionConfig:
             raise ValueError(f"n_future must be >= 2, got {self.n_future!r}")
         if self.reverse_tol < 0:
             raise ValueError(f"reverse_tol must be >= 0, got {self.reverse_tol!r}")
+        if self.reverse_m is not None and not self.reverse_m >= 0:
+            raise ValueError(f"reverse_m must be None or >= 0, got {self.reverse_m!r}")
         if self.min_age is not None and self.min_age < 1:
             raise ValueError(f"min_age must be >= 1, got {self.min_age!r}")
         if self.accel_ticks < 0 or (0 < self.accel_ticks < self.min_accel_ticks):
@@ -324,7 +337,9 @@ class AssociationHistory:
     ``s[row, slot, path]`` is the arc length of the track's association with that path at that
     tick, NaN where not associated; ``index`` holds the path point index (-1 where none).
     ``evidence[row, path]`` is the route log-likelihood summed over the track's whole life
-    (:meth:`add_evidence`), NaN for paths the track was never associated with.
+    (:meth:`add_evidence`), NaN for paths the track was never associated with;
+    ``travel[row, path]`` the track's net travel along the path (m), summed over consecutive
+    ticks it was associated with it.
     """
 
     def __init__(self, n_paths: int, capacity: int) -> None:
@@ -340,6 +355,7 @@ class AssociationHistory:
         self.age = np.zeros(0, dtype=np.int64)  # ticks recorded per track
         self.evidence = np.full((0, n_paths), np.nan)
         self.cue = np.full((0, n_paths), np.nan)  # smoothed speed-profile cue (cue_s)
+        self.travel = np.zeros((0, n_paths))
         self.head = -1  # slot of the newest tick
         self.ticks = 0
 
@@ -352,6 +368,14 @@ class AssociationHistory:
         index = np.full((len(ids), self.capacity, self.n_paths), -1, dtype=np.int64)
         dist = np.full((len(ids), self.capacity, self.n_paths), np.nan)
         old = rows >= 0
+        # Net travel along each path: this tick's arc length less the last tick's, where the
+        # track was associated with the path at both.
+        travel = np.zeros((len(ids), self.n_paths))
+        if self.head >= 0 and old.any():
+            now = np.full((len(ids), self.n_paths), np.nan)
+            now[assoc.det, assoc.path] = assoc.arc
+            step = now[old] - self.s[rows[old], self.head, :]
+            travel[old] = self.travel[rows[old]] + np.nan_to_num(step)
         s[old] = self.s[rows[old]]
         index[old] = self.index[rows[old]]
         dist[old] = self.dist[rows[old]]
@@ -371,7 +395,7 @@ class AssociationHistory:
         cue = np.full((len(ids), self.n_paths), np.nan)
         cue[old] = self.cue[rows[old]]
         self.s, self.index, self.dist, self.ids, self.age = s, index, dist, ids, age
-        self.evidence, self.cue = evidence, cue
+        self.evidence, self.cue, self.travel = evidence, cue, travel
 
     def smooth_cue(
         self, rows: IntArray, paths: IntArray, cue: FloatArray, alpha: float
@@ -690,6 +714,8 @@ class Predictor:
                 tan = self.path_map.paths[p].tangent(s_now[sel])
                 speed[sel] = np.einsum("ij,ij->i", vel[rows[sel]], tan)
         ok = speed >= -cfg.reverse_tol
+        if cfg.reverse_m is not None:
+            ok &= hist.travel[rows, paths] >= -cfg.reverse_m
         if cfg.continue_paths and len(rows):
             ok &= ~self._handed_on(rows, paths, s_now, np.maximum(speed, 0.0), ok)
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)

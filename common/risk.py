@@ -20,7 +20,8 @@ it goes on:
 Same-way conflicts (following) are not judged by the forecast but by the rear-end rule
 (:func:`rear_end_risks`): a follower closing on a leader that is stopped or braking, when the
 follower could no longer stop behind the leader's stopping point without braking harder than it
-does by ``comply_decel`` .. ``hard_decel`` (DRAC against what the follower shows).
+does by ``comply_decel`` .. ``hard_decel`` (DRAC against what the follower shows), times the
+leader's weight on going the follower's way (:func:`same_way_weights`).
 
 Two tracks that may be one vehicle seen twice (:class:`TwinPairs`: the younger confirmed next
 to the other, and never apart since) raise no risk against each other.
@@ -46,14 +47,24 @@ from vtwin.common.collision import (
     colliding_combinations,
     risks_of,
 )
+from vtwin.common.paths import PathMap
 from vtwin.common.prediction import Predictions
 from vtwin.common.rules import PathConflict, SiteRules
 
-__all__ = ["AlarmRule", "RiskConfig", "RiskModel", "TwinPairs", "p_goes", "rear_end_risks"]
+__all__ = [
+    "AlarmRule",
+    "RiskConfig",
+    "RiskModel",
+    "TwinPairs",
+    "p_goes",
+    "rear_end_risks",
+    "same_way_weights",
+]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 MIN_GAP_M = 0.5  # bumper to bumper, below which a same-path pair is not a follower and leader
+SAME_WAY_COS = 0.5  # two driving directions within 60 degrees go the same way
 # A conflict seen from one path, and whether that path and the other must stop or yield now.
 YieldAt = tuple[PathConflict, bool, bool]
 
@@ -269,15 +280,42 @@ def _union(
     )
 
 
-def rear_end_risks(pred: Predictions, cfg: RiskConfig, d: float) -> list[CollisionRisk]:
+def same_way_weights(pred: Predictions, path_map: PathMap) -> FloatArray:
+    """Per hypothesis ``(H,)``: its vehicle's weight on the hypotheses (its own included)
+    whose paths, where the vehicle is on them, drive within 60 degrees of this one's way.
+    A vehicle on the paths of one lane, whichever way it turns later, has 1 on each; one
+    whose point lies between two opposite lanes has on each lane's paths the weight its
+    route posterior gives that lane. A path the map does not know counts as going every
+    way."""
+    assert pred.weight is not None
+    h = len(pred)
+    known = np.array([path_map.index_of.get(p, -1) for p in pred.path_ids], dtype=np.int64)
+    k = known[pred.path] if h else np.zeros(0, dtype=np.int64)
+    ahead = path_map.positions(np.maximum(k, 0), np.stack([pred.s, pred.s + 1.0], axis=1))
+    way = ahead[:, 1] - ahead[:, 0]
+    way /= np.maximum(np.hypot(way[:, 0], way[:, 1]), 1e-9)[:, None]
+    out = np.ones(h)
+    for rows in pred.by_track().values():
+        r = np.asarray(rows)
+        same = (way[r] @ way[r].T >= SAME_WAY_COS) | (k[r] < 0)[:, None] | (k[r] < 0)[None, :]
+        out[r] = same.astype(np.float64) @ pred.weight[r]
+    return out
+
+
+def rear_end_risks(
+    pred: Predictions, cfg: RiskConfig, d: float, same_way: FloatArray | None = None
+) -> list[CollisionRisk]:
     """The rear-end rule on hypotheses that share a path: for each pair of vehicles on one
     path, the follower behind the leader (arc length), the leader standing or braking, the
     gap under ``rear_gap_s`` at the follower's speed; ``p`` is the follower's hypothesis weight
     times the ramp of (deceleration the follower needs to stop behind the leader's stopping
     point, less what it shows) from ``rear_comply`` to ``rear_hard``, summed over the paths
-    they share. ``d``: the collision distance (centre to centre beyond a car length)."""
+    they share, times the leader's weight on going the follower's way (``same_way``, from
+    :func:`same_way_weights`; None: 1, as if every vehicle went the way of every path it is
+    on). ``d``: the collision distance (centre to centre beyond a car length)."""
     assert pred.weight is not None and pred.accel is not None
     s, v, a, w = pred.s, pred.speed, pred.accel, pred.weight
+    lead_way = np.ones(len(pred)) if same_way is None else same_way
     ok = np.isfinite(s)
     out: dict[tuple[int, int], list[Any]] = {}
     for p in np.unique(pred.path[ok]):
@@ -309,21 +347,24 @@ def rear_end_risks(pred: Predictions, cfg: RiskConfig, d: float) -> list[Collisi
             in_s = max(gap, 0.0) / max(vf - vl, 1e-6)
             at = pred.future[j, 0] if len(pred.times) else np.zeros(2)
             pid = pred.path_ids[int(p)]
-            row = out.setdefault(key, [0.0, ids[0], in_s, float(at[0]), float(at[1]), 0.0, pid])
+            row = out.setdefault(
+                key, [0.0, ids[0], in_s, float(at[0]), float(at[1]), 0.0, pid, 0.0]
+            )
             # The follower's weight on this path: both are in this lane now, whichever way the
             # leader goes on (w_i w_j would make two cars of one queue a third as likely).
             row[0] += float(w[i] * ramp)
             row[5] += 1
+            row[7] = max(row[7], float(lead_way[j]))
             if in_s < row[2]:
                 row[2:5] = [in_s, float(at[0]), float(at[1])]
                 row[6] = pid
     risks = []
     # paths: the shared path of the most urgent pair of hypotheses, for both vehicles.
-    for key, (pr, follower, in_s, x, y, n, pid) in out.items():
+    for key, (pr, follower, in_s, x, y, n, pid, way) in out.items():
         risks.append(
             CollisionRisk(
                 ids=key,
-                p=float(min(pr, 1.0)),
+                p=float(min(pr, 1.0) * way),
                 n_comb=int(n),
                 n_col=int(n),
                 paths=(pid, pid),
@@ -423,8 +464,13 @@ class RiskModel:
         rules: SiteRules | None = None,
         config: RiskConfig | None = None,
         alarm: AlarmRule | None = None,
+        path_map: PathMap | None = None,
     ) -> None:
+        """``path_map``: the site's paths, which tell the rear-end rule which way each
+        hypothesis drives (:func:`same_way_weights`); None: every vehicle goes the way of every
+        path it is on."""
         self.collision = collision
+        self.path_map = path_map
         self.rules = rules or SiteRules()
         self.config = config or RiskConfig()
         self.alarm = alarm or AlarmRule()
@@ -609,7 +655,8 @@ class RiskModel:
                         int(pred.owner[yrow]) if yrow >= 0 else -1,
                     )
             risks = [replace(r, kind=best[r.ids][1], yields=best[r.ids][2]) for r in risks]
-        rear = rear_end_risks(pred, self.config, self.collision.d)
+        way = same_way_weights(pred, self.path_map) if self.path_map is not None else None
+        rear = rear_end_risks(pred, self.config, self.collision.d, way)
         by_ids = {r.ids: r for r in risks}
         for r in rear:
             other = by_ids.get(r.ids)

@@ -139,7 +139,9 @@ class WireChain:
         kinematic: bool = False,
     ):
         self.fusion = FusionStage(site, path_map, peer, previous=kinematic)
-        self.collision = CollisionStage.for_site(site, site.rules(path_map), kinematic=kinematic)
+        self.collision = CollisionStage.for_site(
+            site, site.rules(path_map), kinematic=kinematic, path_map=path_map
+        )
 
     def step(
         self,

@@ -169,6 +169,7 @@ EXPECTED = {
         "TwinPairs",
         "p_goes",
         "rear_end_risks",
+        "same_way_weights",
     ],
     "vtwin.common.rules": [
         "CONFLICT_KINDS",

@@ -89,6 +89,30 @@ def test_a_path_driven_backwards_is_dropped() -> None:
     assert ref["back"][-1][0] > xy[0]  # the reference extrapolates along "back", i.e. it reverses
 
 
+@pytest.mark.parametrize("reverse_m", [2.0, None])
+def test_a_vehicle_that_stops_keeps_the_way_it_came(reverse_m: float | None) -> None:
+    """A bus drives south and stands at a stop line, its point jittering between the two lanes
+    of a two-way road: standing, its speed along the northbound lane is no longer below
+    ``-reverse_tol``, but it came down that lane the wrong way 20 m, so the northbound
+    hypothesis stays dropped (``reverse_m``); without the memory it comes back on some ticks."""
+    north = straight_path("north", [1.6, -60], [1.6, 60])
+    south = straight_path("south", [-1.6, 60], [-1.6, -60])
+    pmap = PathMap([north, south])
+    pred = Predictor(pmap, PredictionConfig(d_path=2.5, reverse_m=reverse_m))
+    rng = np.random.default_rng(3)
+    t, y = 0.0, 25.0
+    for _ in range(50):  # 2.5 s at 8 m/s, between the lanes (0.2 m nearer the southbound)
+        p = pred.predict(t, [1], [[-0.2, y]])
+        t, y = t + 1 / FPS, y - 8.0 / FPS
+    assert [pmap.ids[i] for i in p.path] == ["south"]
+    on_north = 0
+    for _ in range(60):  # 3 s standing, the point jittering by 0.3 m
+        p = pred.predict(t, [1], [[-0.2, y] + rng.normal(0, 0.3, 2)])
+        on_north += "north" in [pmap.ids[i] for i in p.path]
+        t += 1 / FPS
+    assert (on_north == 0) == (reverse_m is not None), on_north
+
+
 def test_default_matches_the_reference_where_the_papers_assumptions_hold() -> None:
     """Constant frame rate, constant speed, evenly spaced path, T/N equal to K frames.
 
@@ -122,6 +146,7 @@ def test_default_matches_the_reference_where_the_papers_assumptions_hold() -> No
         ({"history_l": 0}, "history_l"),
         ({"cue_s": 0.0}, "cue_s"),
         ({"cue_se": -1.0}, "cue_se"),
+        ({"reverse_m": -1.0}, "reverse_m"),
     ],
 )
 def test_bad_prediction_config_names_the_argument(kwargs: dict, name: str) -> None:

@@ -23,6 +23,7 @@ from vtwin.common.risk import (
     TwinPairs,
     p_goes,
     rear_end_risks,
+    same_way_weights,
 )
 from vtwin.common.rules import PathConflict, PathLink, RulesError, SiteRules
 
@@ -152,6 +153,62 @@ def test_follower_closing_on_a_stopped_queue_is_warned_and_a_braking_one_is_not(
     # The model reports it too, with the rear-end kind.
     model = RiskModel(CollisionConfig(), RULES)
     assert _risk(model, closing).kind == "rear-end"
+
+
+# Two lanes of one road (ns north at x=0, sn south at x=-3.2) and a right turn off ns at y=5.
+LANES = PathMap(
+    [
+        RoutePath("ns", np.array([[0.0, -60.0], [0.0, 60.0]])),
+        RoutePath("sn", np.array([[-3.2, 60.0], [-3.2, -60.0]])),
+        RoutePath("ne", np.array([[0.0, -60.0], [0.0, 5.0], [60.0, 5.0]])),
+    ]
+)
+
+
+def _hypotheses(rows: list[tuple[int, str, float, float, float, float]]) -> Predictions:
+    """Hypotheses ``(vehicle, path, s, v, a, weight)`` on :data:`LANES`, forecast standing."""
+    paths = {p.id: p for p in LANES.paths}
+    return Predictions(
+        owner=np.array([r[0] for r in rows], dtype=np.int64),
+        path=np.array([LANES.index_of[r[1]] for r in rows], dtype=np.int64),
+        index=np.zeros(len(rows), dtype=np.int64),
+        s=np.array([r[2] for r in rows]),
+        speed=np.array([r[3] for r in rows]),
+        future=np.stack([np.repeat(paths[r[1]].at(r[2])[None], len(TIMES), 0) for r in rows]),
+        times=TIMES,
+        path_ids=tuple(LANES.ids),
+        weight=np.array([r[5] for r in rows]),
+        accel=np.array([r[4] for r in rows]),
+    )
+
+
+def test_a_leader_standing_on_the_opposite_lane_is_not_followed_into() -> None:
+    """A follower at 13 m/s, 11.5 m behind a bus standing at y=-10 whose point lies between
+    the two lanes (its route posterior: 0.05 on the follower's lane, 0.95 on the opposite one).
+    Without the paths' directions the rule takes the bus as standing in the lane; with them,
+    only the bus's weight on going the follower's way counts. A leader in the lane, which may
+    go straight or turn right later, counts in full."""
+    cfg = RiskConfig()
+    between = _hypotheses(
+        [(1, "ns", 34.0, 13.0, 0.0, 1.0), (2, "ns", 50.0, 0.0, 0.0, 0.05)]
+        + [(2, "sn", 70.0, 0.0, 0.0, 0.95)]
+    )
+    way = same_way_weights(between, LANES)
+    np.testing.assert_allclose(way, [1.0, 0.05, 0.95])
+    (blind,) = rear_end_risks(between, cfg, d=1.5)
+    assert blind.p > 0.5
+    (seen,) = rear_end_risks(between, cfg, d=1.5, same_way=way)
+    assert seen.p == pytest.approx(0.05 * blind.p)
+    model = RiskModel(CollisionConfig(), SiteRules(), path_map=LANES)
+    assert all(r.p < 0.1 for r in model.assess(between))
+    in_lane = _hypotheses(
+        [(1, "ns", 34.0, 13.0, 0.0, 1.0), (2, "ns", 50.0, 0.0, 0.0, 0.6)]
+        + [(2, "ne", 50.0, 0.0, 0.0, 0.4)]
+    )
+    way = same_way_weights(in_lane, LANES)
+    np.testing.assert_allclose(way, [1.0, 1.0, 1.0])
+    (r,) = rear_end_risks(in_lane, cfg, d=1.5, same_way=way)
+    assert r.p > 0.5
 
 
 @given(
