@@ -56,9 +56,17 @@ class Detections:
     boxes: FloatArray  # (M, 4) x1, y1, x2, y2
     scores: FloatArray  # (M,)
     classes: NDArray[np.int32]  # (M,) model class index
+    names: tuple[str, ...] = ()  # the model's class names, by index
 
     def __len__(self) -> int:
         return len(self.scores)
+
+    def class_names(self) -> dict[int, str] | None:
+        """The name of each class index these boxes have, as a detections message carries
+        them (None where the model names no classes)."""
+        if not self.names:
+            return None
+        return {int(c): self.names[int(c)] for c in np.unique(self.classes) if c < len(self.names)}
 
     def rows(self) -> NDArray[np.float64]:
         """``(M, 6)`` rows ``x1, y1, x2, y2, score, class``, as a detections message holds them."""
@@ -295,7 +303,7 @@ class Detector:
             c.class_agnostic,
         )
         h, w = image.shape[:2]
-        return Detections(lb.to_source(boxes, w, h), scores, classes)
+        return Detections(lb.to_source(boxes, w, h), scores, classes, self.class_names)
 
 
 def _class_names(meta: dict[str, str], nc: int) -> tuple[str, ...]:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -19,6 +20,21 @@ from vtwin.common.geometry import (
 __all__ = ["CameraView", "FusionConfig", "ground_observations", "merge_observations"]
 
 FloatArray = NDArray[np.float64]
+
+
+def _by_class(
+    boxes: ArrayLike, names: Mapping[int, str] | None, table: Mapping[str, float], default: float
+) -> FloatArray:
+    """Per box ``(M, >=4)``: ``table``'s value for the name ``names`` gives its class
+    (column 5), else ``default``."""
+    b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
+    out = np.full(len(b), default)
+    if names and table and b.shape[1] > 5:
+        for cls, name in names.items():
+            value = table.get(name)
+            if value is not None:
+                out[b[:, 5] == cls] = value
+    return out
 
 
 @dataclass(frozen=True)
@@ -37,7 +53,15 @@ class FusionConfig:
 
     Attributes:
         depth_m: box bottom-centre to vehicle centre on the ground, m
-            (:func:`vtwin.common.geometry.box_ground_points`).
+            (:func:`vtwin.common.geometry.box_ground_points`): a car's, and any vehicle's
+            whose class ``class_depth_m`` does not name.
+        class_depth_m: the same per class name, where the detector names its classes
+            (:attr:`vtwin.common.messages.DetectionsMessage.classes`). Measured on the seed
+            41 tuning video's sub-streams through the committed detector (boxes matched to
+            their vehicles, medians): car 2.1, van 2.3, bus 4.5 m (a bus seen by one camera
+            was placed 2-2.5 m towards it with a car's depth; two cameras from opposite sides
+            cancel, so its point jumped as cameras came and went). COCO's ``truck`` is not
+            measured and takes ``depth_m``.
         min_box_px: boxes less tall than this are dropped, px (far away, a pixel of box error
             is metres on the ground: small boxes are left to a nearer camera).
         along_m: a point's error along its camera's viewing ray, one standard deviation, m.
@@ -47,16 +71,24 @@ class FusionConfig:
         roof_m: height of a vehicle's roof above the road, m: a box cut only by the bottom
             border is placed from its top edge (:func:`vtwin.common.geometry.cut_box_ground_rays`;
             1.5, a car's); 0 drops such boxes, as every other box a border cuts is.
+        class_roof_m: the same per class name, as ``class_depth_m`` (the twin's van 2.3 and
+            bus 3.1 m).
         cut_along_m, cut_across_m: such a box's point's errors along and across the ray, one
             sd, m (measured as ``along_m`` was: 0.8 and 0.8).
     """
 
     depth_m: float = 2.0
+    class_depth_m: Mapping[str, float] = field(
+        default_factory=lambda: MappingProxyType({"van": 2.3, "bus": 4.5})
+    )
     min_box_px: float = 0.0
     along_m: float = 1.0
     across_m: float = 0.4
     gate: float = 3.0
     roof_m: float = 1.5
+    class_roof_m: Mapping[str, float] = field(
+        default_factory=lambda: MappingProxyType({"van": 2.3, "bus": 3.1})
+    )
     cut_along_m: float = 0.8
     cut_across_m: float = 0.8
 
@@ -69,6 +101,21 @@ class FusionConfig:
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
+        for table in ("class_depth_m", "class_roof_m"):
+            for cls, value in getattr(self, table).items():
+                if not value >= 0:
+                    raise ValueError(f"{table}[{cls!r}] must be >= 0, got {value!r}")
+
+    def depths(self, boxes: ArrayLike, names: Mapping[int, str] | None) -> FloatArray:
+        """``(M,)`` bottom-centre-to-centre depth of each box ``(M, >=4)``: by its class
+        (column 5) where ``names`` names it and ``class_depth_m`` has that name, else
+        ``depth_m``."""
+        return _by_class(boxes, names, self.class_depth_m, self.depth_m)
+
+    def roofs(self, boxes: ArrayLike, names: Mapping[int, str] | None) -> FloatArray:
+        """``(M,)`` roof height of each box's vehicle: ``class_roof_m`` by class as
+        :meth:`depths`, else ``roof_m``."""
+        return _by_class(boxes, names, self.class_roof_m, self.roof_m)
 
     def covariances(self, rays: ArrayLike, errors: ArrayLike | None = None) -> FloatArray:
         """``(M, 2, 2)`` error covariance of points seen along unit ``rays`` ``(M, 2)``, each
@@ -237,6 +284,7 @@ def ground_observations(
     views: Sequence[CameraView],
     boxes: Sequence[ArrayLike],
     config: FusionConfig | None = None,
+    classes: Sequence[Mapping[int, str] | None] | None = None,
 ) -> tuple[FloatArray, list[tuple[str, ...]]]:
     """One frame of all cameras: boxes to ground points, duplicates merged.
 
@@ -248,8 +296,10 @@ def ground_observations(
 
     Args:
         views: the cameras, in the order of ``boxes``.
-        boxes: per camera ``(M_i, >=4)`` boxes in pixels.
+        boxes: per camera ``(M_i, >=4)`` boxes in pixels (a 6th column: the class index).
         config: see :class:`FusionConfig` (default: its defaults).
+        classes: per camera, the name of each class index (:meth:`FusionConfig.depths`);
+            None: every box at ``depth_m``.
 
     Returns:
         ``(K, 2)`` ground points and, for each, the ids of the cameras that saw it.
@@ -264,9 +314,10 @@ def ground_observations(
         arr = arr[(arr[:, 3] - arr[:, 1]) >= cfg.min_box_px]
         cut = boxes_truncated(arr, view.width, view.height)
         whole = arr[~cut]
+        names = classes[c] if classes is not None else None
         if len(whole):
             foot, ray = box_ground_rays(whole, view.image_to_world)
-            pts.append(foot + cfg.depth_m * ray)
+            pts.append(foot + cfg.depths(whole, names)[:, None] * ray)
             rays.append(ray)
             cams.append(np.full(len(whole), c))
             errs.append(np.tile([cfg.along_m, cfg.across_m], (len(whole), 1)))
@@ -274,9 +325,16 @@ def ground_observations(
         if view.centre is None or not 0 < cfg.roof_m < view.centre[2] or not cut.any():
             continue
         low = arr[boxes_cut_at_bottom(arr, view.width, view.height)]  # among the cut ones
+        if len(low):  # a class's roof at or above the camera cannot place it: dropped
+            roofs = cfg.roofs(low, names)
+            low = low[(roofs > 0) & (roofs < view.centre[2])]
         if len(low):
             point, ray = cut_box_ground_rays(
-                low, view.image_to_world, view.centre, cfg.depth_m, cfg.roof_m
+                low,
+                view.image_to_world,
+                view.centre,
+                cfg.depths(low, names),
+                cfg.roofs(low, names),
             )
             pts.append(point)
             rays.append(ray)

@@ -227,8 +227,8 @@ def cut_box_ground_rays(
     boxes: ArrayLike,
     image_to_world: ArrayLike,
     centre: tuple[float, float, float],
-    depth_m: float,
-    roof_m: float,
+    depth_m: float | ArrayLike,
+    roof_m: float | ArrayLike,
 ) -> tuple[FloatArray, FloatArray]:
     """Ground points of vehicles whose boxes the bottom border cuts, and the viewing rays there.
 
@@ -249,8 +249,10 @@ def cut_box_ground_rays(
         image_to_world: 3x3 homography, pixels to ground metres.
         centre: the camera's centre ``(x, y, z)``, metres, z above the road
             (:func:`camera_centre`).
-        depth_m: the vehicle's far end to its centre, and its near side to its centre, m.
-        roof_m: height of the roof's far edge above the road, m (< the camera's height).
+        depth_m: the vehicle's far end to its centre, and its near side to its centre, m
+            (one for all, or one per box).
+        roof_m: height of the roof's far edge above the road, m (< the camera's height; one
+            for all, or one per box).
 
     Returns:
         ``(M, 2)`` ground points, metres, and ``(M, 2)`` unit ray directions.
@@ -258,11 +260,13 @@ def cut_box_ground_rays(
     b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
     foot, ray = box_ground_rays(b, image_to_world)
     c = np.asarray(centre, dtype=np.float64)
-    if not 0 <= roof_m < c[2]:
+    roof_h = np.asarray(roof_m, dtype=np.float64)
+    depth = np.asarray(depth_m, dtype=np.float64)
+    if not np.all((0 <= roof_h) & (roof_h < c[2])):
         raise ValueError(f"roof_m must be in [0, {c[2]:g}) (the camera's height), got {roof_m!r}")
     top = apply_homography(image_to_world, np.stack([(b[:, 0] + b[:, 2]) / 2, b[:, 1]], axis=1))
-    roof = c[:2] + (top - c[:2]) * ((c[2] - roof_m) / c[2])
-    along = np.minimum(np.einsum("ij,ij->i", roof - foot, ray) - depth_m, depth_m)
+    roof = c[:2] + (top - c[:2]) * ((c[2] - roof_h) / c[2])[..., None]
+    along = np.minimum(np.einsum("ij,ij->i", roof - foot, ray) - depth, depth)
     return np.asarray(foot + along[:, None] * ray, dtype=np.float64), ray
 
 

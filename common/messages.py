@@ -74,9 +74,12 @@ class DetectionsMessage:
         size: image ``(width, height)`` in pixels.
         boxes: ``(M, 6) float64`` rows ``x1, y1, x2, y2, score, cls`` in pixels.
 
-    Optional within v1 (old decoders ignore it):
+    Optional within v1 (old decoders ignore them):
         sent: when the message was sent, by the same clock as ``t`` (the detector host's):
             the tracker measures that clock's offset from its own with it.
+        classes: the model's name of each class index in ``boxes`` (``car``, ``van``,
+            ``bus``, COCO's ``truck``...): fusion places a long vehicle's centre further from
+            its box than a car's. On the wire a map from the index as a decimal string.
     """
 
     cam: str
@@ -85,6 +88,7 @@ class DetectionsMessage:
     size: tuple[int, int]
     boxes: FloatArray = field(default_factory=lambda: np.zeros((0, 6)))
     sent: float | None = None
+    classes: dict[int, str] | None = None
 
     def __post_init__(self) -> None:
         b = np.asarray(self.boxes, dtype=np.float64)
@@ -103,6 +107,11 @@ class DetectionsMessage:
             "size": list(self.size),
             "boxes": self.boxes.tolist(),
             **({} if self.sent is None else {"sent": self.sent}),
+            **(
+                {}
+                if self.classes is None
+                else {"classes": {str(k): v for k, v in self.classes.items()}}
+            ),
         }
 
 
@@ -444,7 +453,18 @@ def _build_detections(d: Mapping[str, Any]) -> DetectionsMessage:
         size=(_int(size[0], "size[0]", 1, 65536), _int(size[1], "size[1]", 1, 65536)),
         boxes=boxes,
         sent=None if d.get("sent") is None else _num(d["sent"], "sent", 0.0),
+        classes=None if d.get("classes") is None else _class_names(d["classes"]),
     )
+
+
+def _class_names(v: Any) -> dict[int, str]:
+    names = _str_map(v, "classes", _str)
+    out = {}
+    for k, name in names.items():
+        if not (k.isascii() and k.isdigit()) or len(k) > 9:
+            raise MessageError("classes", f"keys must be class indices (0, 1, ...), got {k!r}")
+        out[int(k)] = name
+    return out
 
 
 def _build_hyp(h: Any, where: str, future: FloatArray | None = None) -> HypothesisMessage:

@@ -249,6 +249,7 @@ class FusionStage:
     ) -> tuple[np.ndarray, list[tuple[str, ...]]]:
         """Ground points of one tick's frames, and the cameras that saw each."""
         boxes: list[np.ndarray] = [np.zeros((0, 6)) for _ in self.views]
+        classes: list[Mapping[int, str] | None] = [None for _ in self.views]
         for cam, msg in frames.items():
             k = self._index.get(cam)
             if k is not None:
@@ -258,7 +259,8 @@ class FusionStage:
                     b[:, [0, 2]] *= v.width / msg.size[0]
                     b[:, [1, 3]] *= v.height / msg.size[1]
                 boxes[k] = b
-        return ground_observations(self.views, boxes, self.fusion)
+                classes[k] = msg.classes
+        return ground_observations(self.views, boxes, self.fusion, classes)
 
 
 class CollisionStage:

@@ -21,7 +21,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from vtwin.common.detection import Detector, DetectorConfig
+from vtwin.common.detection import TWIN_CLASSES, Detector, DetectorConfig
 from vtwin.common.evaluation import DetectionScorer
 from vtwin.common.fusion import ground_observations
 from vtwin.common.messages import MessageError, decode_detections, encode
@@ -73,7 +73,7 @@ class Observation:
     stage_ms: dict[str, float]
 
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: detections messages name their classes
 
 
 def _cache_key(site: SiteConfig, videos: Path, model: Path, fps: float) -> str:
@@ -177,14 +177,18 @@ def observations(
         return
     views = camera_views(site)
     rng = np.random.default_rng(src.seed * 7919 + int(info.get("seed", 0)))
+    cls_of = np.array([v.cls for v in truth.vehicles], dtype=np.float64)
+    names = dict(enumerate(TWIN_CLASSES))
     for k, t in enumerate(truth.frame_times):
         t0 = time.perf_counter()
         boxes = []
         for ci in range(len(views)):
-            _, cam_boxes = truth.boxes(k, ci)
+            vidx, cam_boxes = truth.boxes(k, ci)
             keep = cam_boxes[:, 4] >= src.min_visible
             noise = rng.normal(0.0, src.noise_px, (int(keep.sum()), 4))
-            boxes.append(cam_boxes[keep, :4] + noise)
-        pts, seen_by = ground_observations(views, boxes, fusion)
+            # A detector that names the twin's classes: score 1, the vehicle's class.
+            cls = cls_of[vidx[keep]]
+            boxes.append(np.column_stack([cam_boxes[keep, :4] + noise, np.ones(len(cls)), cls]))
+        pts, seen_by = ground_observations(views, boxes, fusion, [names] * len(views))
         ms = {"fusion": (time.perf_counter() - t0) * 1e3}
         yield Observation(k, float(t), pts, seen_by, ms)

@@ -85,6 +85,7 @@ def detect_videos(
                     t=t,
                     size=(w, h),
                     boxes=d.rows(),
+                    classes=d.class_names(),
                 )
             if not frames:
                 return

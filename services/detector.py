@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from vtwin.common.detection import Detector, DetectorConfig
+from vtwin.common.detection import Detections, Detector, DetectorConfig
 from vtwin.common.messages import DetectionsMessage, StatusMessage, encode
 from vtwin.common.site import SiteConfig
 from vtwin.models import default_model, resolve_model
@@ -423,12 +423,18 @@ class CameraFeed:
     def done(self) -> bool:
         return self.ended.is_set() and not len(self.frames)
 
-    def publish(self, seq: int, t: float, frame: np.ndarray, boxes: np.ndarray, ms: float) -> None:
+    def publish(self, seq: int, t: float, frame: np.ndarray, found: Detections, ms: float) -> None:
         """One frame's detections; ``ms`` what its inference cost (smoothed for status)."""
         self.infer_ms = 0.9 * self.infer_ms + 0.1 * ms if self.published else ms
         h, w = frame.shape[:2]
         msg = DetectionsMessage(
-            cam=self.cam, seq=seq, t=t, size=(w, h), boxes=boxes, sent=self.clock.now()
+            cam=self.cam,
+            seq=seq,
+            t=t,
+            size=(w, h),
+            boxes=found.rows(),
+            sent=self.clock.now(),
+            classes=found.class_names(),
         )
         self.pub.put(encode(msg))
         self.published += 1
@@ -607,7 +613,7 @@ def _detect(
         found = det.detect_many([item[2] for _, item in group])
         ms = (time.perf_counter() - t0) * 1e3 / len(group)
         for (f, (seq, t, frame)), d in zip(group, found, strict=True):
-            f.publish(seq, t, frame, d.rows(), ms)
+            f.publish(seq, t, frame, d, ms)
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -138,6 +138,7 @@ def run_track(opts: TrackOptions) -> dict[str, Any]:
                     t=t,
                     size=(w, h),
                     boxes=d.rows(),
+                    classes=d.class_names(),
                 )
             tracks, tick = fusion.step(t, msgs)
             for tr in tracks.tracks:

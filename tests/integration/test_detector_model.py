@@ -38,6 +38,10 @@ def test_the_committed_model_finds_every_vehicle_of_a_held_out_render(name: str)
     assert np.all(iou.max(axis=1) >= 0.7), iou.max(axis=1)
     # One detection per vehicle: the best match of each truth box is a different detection.
     assert len(set(iou.argmax(axis=1).tolist())) == len(boxes)
+    # Its detections name the classes they have, as the detections message carries them.
+    names = out.class_names()
+    assert names is not None and set(names) == set(out.classes.tolist())
+    assert all(det.class_names[k] == v for k, v in names.items())
 
 
 def test_a_model_with_a_free_batch_axis_detects_several_frames_in_one_run_alike(

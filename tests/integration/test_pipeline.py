@@ -115,12 +115,16 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
     with open(tmp_path / "up.log", "wb") as out:
         up = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
     starts: list[float] = []
+    classes: set[str] = set()
+
+    def detections(sample: Any) -> None:
+        msg = decode_detections(sample.payload.to_bytes())
+        starts.append(msg.t)
+        classes.update((msg.classes or {}).values())
+
     try:
         with Recorder("twin", endpoint) as rec:
-            rec.session.declare_subscriber(
-                "vtwin/twin/cam/*/detections",
-                lambda s: starts.append(decode_detections(s.payload.to_bytes()).t),
-            )
+            rec.session.declare_subscriber("vtwin/twin/cam/*/detections", detections)
             n_frames = int(info["duration_s"] * info["fps"])
             deadline = time.time() + 150
             procs: set[int] = set()
@@ -141,6 +145,8 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
         dropped = detector_log_counts(tmp_path / "logs")[1]
         assert len(tracks) >= n_frames - 2 - dropped, f"{len(tracks)} ticks of {n_frames}"
         start = min(starts)
+        # The detectors name the classes of their boxes (fusion places a bus by its class).
+        assert classes and classes <= {"car", "van", "bus"}, classes
         named = _truth_pair(bus_suite, info, tracks, cols, start)
         first = named["first_warning"].get(("s0", "s1"))
         assert first is not None, f"no warning for the true pair; warned {named['names']}"

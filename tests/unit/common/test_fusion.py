@@ -187,6 +187,8 @@ def test_merge_rejects_mismatched_inputs() -> None:
 def test_fusion_config_rejects_impossible_values(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         FusionConfig(**{field: -1.0})
+    with pytest.raises(ValueError, match=r"class_depth_m\['bus'\]"):
+        FusionConfig(class_depth_m={"bus": -1.0})
 
 
 SMALL_CAMERA = PinholeCamera(
@@ -225,3 +227,25 @@ def test_a_box_cut_by_the_bottom_border_alone_is_kept_where_the_camera_is_known(
     for view, cfg in ((CameraView("c1", h, 640, 480), None), (known, FusionConfig(roof_m=0.0))):
         pts, seen = ground_observations([view], [np.array([low, corner])], cfg)
         assert len(pts) == 0 and seen == []
+
+
+def test_a_bus_is_placed_further_from_its_box_than_a_car_where_its_class_is_named() -> None:
+    """The same box, class 5: with the detector's class names a bus's centre lies
+    ``class_depth_m['bus']`` beyond the box's bottom centre, a car's ``depth_m``; without
+    names, or for a class the table does not have, every box is a car's depth."""
+    cam = SMALL_CAMERA
+    view = CameraView("c1", cam.image_to_world(), 640, 480)
+    px = apply_homography(cam.world_to_image(), [[0.0, 0.0]])[0]
+    box = np.array([[px[0] - 20, px[1] - 40, px[0] + 20, px[1], 0.9, 5.0]])
+    cfg = FusionConfig()
+    foot = ground_observations([view], [box], FusionConfig(depth_m=0.0))[0][0]
+
+    def away(names: dict[int, str] | None) -> float:
+        pts, _ = ground_observations([view], [box], cfg, [names])
+        return float(np.hypot(*(pts[0] - foot)))
+
+    assert away({5: "bus"}) == pytest.approx(cfg.class_depth_m["bus"])
+    assert away({5: "truck"}) == pytest.approx(cfg.depth_m)
+    assert away(None) == pytest.approx(cfg.depth_m)
+    assert away({2: "bus"}) == pytest.approx(cfg.depth_m)  # another class is the bus
+    assert cfg.roofs(box, {5: "bus"}).tolist() == [cfg.class_roof_m["bus"]]

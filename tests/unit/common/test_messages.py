@@ -282,3 +282,15 @@ def test_detections_say_when_they_were_sent_and_status_carries_clock_offsets() -
     with pytest.raises(MessageError) as e:
         decode_status(msgpack.packb({**st.to_wire(), "offsets": {"cam1": math.inf}}))
     assert "offsets" in e.value.field
+
+
+def test_detections_name_their_classes_and_a_bad_name_map_is_named() -> None:
+    from dataclasses import replace
+
+    named = replace(DET, classes={0: "car", 5: "bus"})
+    assert decode_detections(encode(named)).classes == {0: "car", 5: "bus"}
+    assert "classes" not in DET.to_wire() and decode_detections(encode(DET)).classes is None
+    for bad in (["car"], {"x": "car"}, {"-1": "car"}, {"²": "car"}, {"0": ""}, {"0": 3}):
+        with pytest.raises(MessageError) as e:
+            decode_detections(msgpack.packb({**DET.to_wire(), "classes": bad}))
+        assert "classes" in e.value.field, bad
