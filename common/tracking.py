@@ -42,7 +42,12 @@ class TrackerConfig:
         min_hits: hits before a track is confirmed (reported).
         history_len: positions kept per track.
         accel_sigma: process noise, m/s^2 (how hard vehicles may accelerate or turn).
-        meas_sigma: measurement noise, metres.
+        meas_sigma: measurement noise, metres. 0.45: a fused point errs by about 1 m along
+            its camera's ray and jumps by up to 2 m as the cameras that see a vehicle change;
+            at 0.3 a track followed such a jump and the forecast read it as speed. Measured
+            on the seed 41 tuning suites (docs/risk.md, "Rear-end rule"): the video's
+            false-alarm scenarios 0.25 at 0.3, 0.10 at 0.45, 0.15 at 0.6 and 1.0 (IDF1 0.921,
+            0.917, 0.910, 0.873); the truth suite's 0.14, 0.14, 0.12.
         init_speed_sigma: spread of a new track's unknown velocity, m/s.
         dup_length: two confirmed tracks less than this apart along their direction of travel
             (m) and less than ``dup_width`` apart across it, moving alike (within ``dup_speed``
@@ -73,7 +78,7 @@ class TrackerConfig:
     min_hits: int = 3
     history_len: int = 64
     accel_sigma: float = 3.0
-    meas_sigma: float = 0.3
+    meas_sigma: float = 0.45
     init_speed_sigma: float = 8.0
     dup_length: float = 6.0
     dup_width: float = 1.8
