@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from types import MappingProxyType
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,7 +54,8 @@ class FusionConfig:
         depth_m: box bottom-centre to vehicle centre on the ground, m
             (:func:`vtwin.common.geometry.box_ground_points`): a car's, and any vehicle's
             whose class ``class_depth_m`` does not name.
-        class_depth_m: the same per class name, where the detector names its classes
+        class_depth_m: the same per class name, ``(name, m)`` pairs (a tuple, so the
+            settings stay hashable and picklable), where the detector names its classes
             (:attr:`vtwin.common.messages.DetectionsMessage.classes`). Measured on the seed
             41 tuning video's sub-streams through the committed detector (boxes matched to
             their vehicles, medians): car 2.1, van 2.3, bus 4.5 m (a bus seen by one camera
@@ -78,17 +78,13 @@ class FusionConfig:
     """
 
     depth_m: float = 2.0
-    class_depth_m: Mapping[str, float] = field(
-        default_factory=lambda: MappingProxyType({"van": 2.3, "bus": 4.5})
-    )
+    class_depth_m: tuple[tuple[str, float], ...] = (("van", 2.3), ("bus", 4.5))
     min_box_px: float = 0.0
     along_m: float = 1.0
     across_m: float = 0.4
     gate: float = 3.0
     roof_m: float = 1.5
-    class_roof_m: Mapping[str, float] = field(
-        default_factory=lambda: MappingProxyType({"van": 2.3, "bus": 3.1})
-    )
+    class_roof_m: tuple[tuple[str, float], ...] = (("van", 2.3), ("bus", 3.1))
     cut_along_m: float = 0.8
     cut_across_m: float = 0.8
 
@@ -102,7 +98,7 @@ class FusionConfig:
             if not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
         for table in ("class_depth_m", "class_roof_m"):
-            for cls, value in getattr(self, table).items():
+            for cls, value in getattr(self, table):
                 if not value >= 0:
                     raise ValueError(f"{table}[{cls!r}] must be >= 0, got {value!r}")
 
@@ -110,12 +106,12 @@ class FusionConfig:
         """``(M,)`` bottom-centre-to-centre depth of each box ``(M, >=4)``: by its class
         (column 5) where ``names`` names it and ``class_depth_m`` has that name, else
         ``depth_m``."""
-        return _by_class(boxes, names, self.class_depth_m, self.depth_m)
+        return _by_class(boxes, names, dict(self.class_depth_m), self.depth_m)
 
     def roofs(self, boxes: ArrayLike, names: Mapping[int, str] | None) -> FloatArray:
         """``(M,)`` roof height of each box's vehicle: ``class_roof_m`` by class as
         :meth:`depths`, else ``roof_m``."""
-        return _by_class(boxes, names, self.class_roof_m, self.roof_m)
+        return _by_class(boxes, names, dict(self.class_roof_m), self.roof_m)
 
     def covariances(self, rays: ArrayLike, errors: ArrayLike | None = None) -> FloatArray:
         """``(M, 2, 2)`` error covariance of points seen along unit ``rays`` ``(M, 2)``, each

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import itertools
+import pickle
 
 import numpy as np
 import pytest
@@ -188,7 +189,7 @@ def test_fusion_config_rejects_impossible_values(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         FusionConfig(**{field: -1.0})
     with pytest.raises(ValueError, match=r"class_depth_m\['bus'\]"):
-        FusionConfig(class_depth_m={"bus": -1.0})
+        FusionConfig(class_depth_m=(("bus", -1.0),))
 
 
 SMALL_CAMERA = PinholeCamera(
@@ -244,8 +245,10 @@ def test_a_bus_is_placed_further_from_its_box_than_a_car_where_its_class_is_name
         pts, _ = ground_observations([view], [box], cfg, [names])
         return float(np.hypot(*(pts[0] - foot)))
 
-    assert away({5: "bus"}) == pytest.approx(cfg.class_depth_m["bus"])
+    assert away({5: "bus"}) == pytest.approx(dict(cfg.class_depth_m)["bus"])
     assert away({5: "truck"}) == pytest.approx(cfg.depth_m)
     assert away(None) == pytest.approx(cfg.depth_m)
     assert away({2: "bus"}) == pytest.approx(cfg.depth_m)  # another class is the bus
-    assert cfg.roofs(box, {5: "bus"}).tolist() == [cfg.class_roof_m["bus"]]
+    assert cfg.roofs(box, {5: "bus"}).tolist() == [dict(cfg.class_roof_m)["bus"]]
+    # Settings travel to worker processes and may key a cache: picklable and hashable.
+    assert pickle.loads(pickle.dumps(cfg)) == cfg and hash(cfg) == hash(FusionConfig())
