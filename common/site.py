@@ -107,7 +107,11 @@ class Thresholds:
         60,
     )
     ground_depth_m: float = _f(
-        FusionConfig.depth_m, "box bottom-centre to vehicle centre on the ground, m", 0, 10
+        FusionConfig.depth_m,
+        "box bottom-centre to vehicle centre on the ground, m (a car's; vans and buses by their "
+        "class where the detector names it)",
+        0,
+        10,
     )
     min_box_px: float = _f(14.0, "boxes less tall than this are ignored (far field), px", 0, 500)
     ground_along_m: float = _f(
