@@ -139,11 +139,15 @@ def _detector() -> Any:
 
 
 def in_process_collisions(
-    suite: Path, info: dict[str, Any], start: float, turns: dict[str, float] | None = None
+    suite: Path,
+    info: dict[str, Any],
+    start: float,
+    turns: dict[str, float] | None = None,
+    seen: dict[str, float] | None = None,
 ) -> list[Any]:
     """The collision messages of one scenario's videos through every stage in one process
     (the committed model), frame 0 captured at ``start``; ``turns`` is filled with the turn
-    counts the tracker stage saw."""
+    counts the tracker stage saw, after ``seen`` (counts a previous run kept) joined them."""
     from vtwin.common.paths import PathMap
     from vtwin.common.pipeline import FusionStage
     from vtwin.common.site import SiteConfig
@@ -152,6 +156,8 @@ def in_process_collisions(
     site = SiteConfig.load(suite / "site.yaml")
     path_map = PathMap.load(suite / "paths.json")
     fusion = FusionStage(site, path_map)
+    if seen:
+        fusion.pipeline.predictor.add_seen(seen)
     out = []
     for fr in replay_videos(
         site, path_map, suite / info["id"], _detector(), info["fps"], start=start, fusion=fusion

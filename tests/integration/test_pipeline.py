@@ -181,16 +181,23 @@ def test_end_to_end_warns_the_true_pair_before_contact_stores_it_and_stops_clean
     assert not left, f"processes left after SIGTERM: {left}"
 
 
+# Turn counts a previous run kept: the tracker reads them at start and keeps them.
+SEEN_TURNS = {"C:B2Cs>Cn2Cnn": 2.0}
+
+
 def _distributed_run(
     bus_suite: Path, info: dict[str, Any], tmp_path: Path, speed: float = 0.5
 ) -> tuple[list[Any], float, int, dict[str, int]]:
-    """``vtwin up`` on the scenario at half speed, to the end: the collision messages a client
-    got, the capture time of frame 0, frames the detectors dropped, the tracker's counters."""
+    """``vtwin up`` on the scenario at half speed, to the end, its tracker starting from
+    :data:`SEEN_TURNS`: the collision messages a client got, the capture time of frame 0,
+    frames the detectors dropped, the tracker's counters."""
     from vtwin.common.messages import decode_detections
     from vtwin.services.watch import Recorder
 
     endpoint = free_endpoint()
     tmp_path.mkdir(parents=True, exist_ok=True)
+    seed = {"format": "vtwin-turn-counts", "version": 1, "site": "twin", "counts": SEEN_TURNS}
+    (tmp_path / "turns.json").write_text(json.dumps(seed))
     cmd = [
         sys.executable, "-m", "vtwin.cli", "up", "--site", str(bus_suite / "site.yaml"),
         "--sources", str(bus_suite / info["id"]), "--listen", endpoint,
@@ -226,7 +233,8 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
 ) -> None:
     """Same scenario, same model, same code: the services over Zenoh and the in-process replay
     give the same collision messages when no frame was dropped, late, waited out or never
-    received (and the tracker keeps the same turn counts as the in-process tracker stage saw).
+    received (and the tracker keeps the turn counts it started from, adding those the
+    in-process tracker stage saw).
     Replayed at half speed (capture times stay the video's), each detector keeping 3 s of
     frames and the tracker waiting up to 5 s for a slow or silent camera, so a detector that
     falls behind on a busy 2-core machine loses nothing. A run where the tracker still had to
@@ -254,15 +262,17 @@ def test_distributed_run_warns_the_same_pairs_as_the_in_process_run(
         pytest.fail(f"frames dropped ({dropped}) or slots incomplete ({counts}) twice")
     assert counts.get("ticks") == ticks, counts
     turns: dict[str, float] = {}
-    local = in_process_collisions(bus_suite, info, start, turns)
+    local = in_process_collisions(bus_suite, info, start, turns, SEEN_TURNS)
     dist = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for _, m in cols)
     here = sorted((round(m.t - start, 3), m.ids, round(m.p, 9)) for m in local)
     assert dist == here, counts
     warned_dist = {m.ids for _, m in cols if m.p >= 0.5}
     warned_here = {m.ids for m in local if m.p >= 0.5}
     assert warned_dist == warned_here and warned_here
+    # The counts it started from are kept, and those it added are the in-process stage's
+    # (tracks whose last weights settled on a path; on this short scenario often none).
     kept = json.loads((tmp_path / f"{attempt}" / "turns.json").read_text())["counts"]
-    assert kept == turns and sum(turns.values()) >= 1
+    assert kept == turns and all(kept[p] >= n for p, n in SEEN_TURNS.items())
 
 
 def test_vtwin_up_scales_to_an_eight_camera_twin_site(tmp_path: Path) -> None:
