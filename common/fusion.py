@@ -321,16 +321,12 @@ def ground_observations(
         if view.centre is None or not 0 < cfg.roof_m < view.centre[2] or not cut.any():
             continue
         low = arr[boxes_cut_at_bottom(arr, view.width, view.height)]  # among the cut ones
-        if len(low):  # a class's roof at or above the camera cannot place it: dropped
-            roofs = cfg.roofs(low, names)
-            low = low[(roofs > 0) & (roofs < view.centre[2])]
+        roofs = cfg.roofs(low, names) if len(low) else np.zeros(0)
+        placed = (roofs > 0) & (roofs < view.centre[2])  # a roof at the camera places nothing
+        low, roofs = low[placed], roofs[placed]
         if len(low):
             point, ray = cut_box_ground_rays(
-                low,
-                view.image_to_world,
-                view.centre,
-                cfg.depths(low, names),
-                cfg.roofs(low, names),
+                low, view.image_to_world, view.centre, cfg.depths(low, names), roofs
             )
             pts.append(point)
             rays.append(ray)

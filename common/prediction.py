@@ -368,14 +368,7 @@ class AssociationHistory:
         index = np.full((len(ids), self.capacity, self.n_paths), -1, dtype=np.int64)
         dist = np.full((len(ids), self.capacity, self.n_paths), np.nan)
         old = rows >= 0
-        # Net travel along each path: this tick's arc length less the last tick's, where the
-        # track was associated with the path at both.
-        travel = np.zeros((len(ids), self.n_paths))
-        if self.head >= 0 and old.any():
-            now = np.full((len(ids), self.n_paths), np.nan)
-            now[assoc.det, assoc.path] = assoc.arc
-            step = now[old] - self.s[rows[old], self.head, :]
-            travel[old] = self.travel[rows[old]] + np.nan_to_num(step)
+        last = self.s[rows[old], self.head, :] if self.head >= 0 else None  # the last tick's
         s[old] = self.s[rows[old]]
         index[old] = self.index[rows[old]]
         dist[old] = self.dist[rows[old]]
@@ -388,6 +381,11 @@ class AssociationHistory:
         s[assoc.det, self.head, assoc.path] = assoc.arc
         index[assoc.det, self.head, assoc.path] = assoc.index
         dist[assoc.det, self.head, assoc.path] = assoc.dist
+        # Net travel along each path: this tick's arc length less the last tick's, where the
+        # track was associated with the path at both.
+        travel = np.zeros((len(ids), self.n_paths))
+        if last is not None:
+            travel[old] = self.travel[rows[old]] + np.nan_to_num(s[old, self.head, :] - last)
         age = np.ones(len(ids), dtype=np.int64)
         age[old] += self.age[rows[old]]
         evidence = np.full((len(ids), self.n_paths), np.nan)

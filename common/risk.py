@@ -303,19 +303,19 @@ def same_way_weights(pred: Predictions, path_map: PathMap) -> FloatArray:
 
 
 def rear_end_risks(
-    pred: Predictions, cfg: RiskConfig, d: float, same_way: FloatArray | None = None
+    pred: Predictions, cfg: RiskConfig, d: float, path_map: PathMap | None = None
 ) -> list[CollisionRisk]:
     """The rear-end rule on hypotheses that share a path: for each pair of vehicles on one
     path, the follower behind the leader (arc length), the leader standing or braking, the
     gap under ``rear_gap_s`` at the follower's speed; ``p`` is the follower's hypothesis weight
     times the ramp of (deceleration the follower needs to stop behind the leader's stopping
     point, less what it shows) from ``rear_comply`` to ``rear_hard``, summed over the paths
-    they share, times the leader's weight on going the follower's way (``same_way``, from
-    :func:`same_way_weights`; None: 1, as if every vehicle went the way of every path it is
-    on). ``d``: the collision distance (centre to centre beyond a car length)."""
+    they share, times the leader's weight on going the follower's way
+    (:func:`same_way_weights` along ``path_map``, worked out only on a tick with such a pair;
+    None: 1, as if every vehicle went the way of every path it is on). ``d``: the collision
+    distance (centre to centre beyond a car length)."""
     assert pred.weight is not None and pred.accel is not None
     s, v, a, w = pred.s, pred.speed, pred.accel, pred.weight
-    lead_way = np.ones(len(pred)) if same_way is None else same_way
     ok = np.isfinite(s)
     out: dict[tuple[int, int], list[Any]] = {}
     for p in np.unique(pred.path[ok]):
@@ -347,24 +347,24 @@ def rear_end_risks(
             in_s = max(gap, 0.0) / max(vf - vl, 1e-6)
             at = pred.future[j, 0] if len(pred.times) else np.zeros(2)
             pid = pred.path_ids[int(p)]
-            row = out.setdefault(
-                key, [0.0, ids[0], in_s, float(at[0]), float(at[1]), 0.0, pid, 0.0]
-            )
+            row = out.setdefault(key, [0.0, ids[0], in_s, float(at[0]), float(at[1]), 0.0, pid, []])
             # The follower's weight on this path: both are in this lane now, whichever way the
             # leader goes on (w_i w_j would make two cars of one queue a third as likely).
             row[0] += float(w[i] * ramp)
             row[5] += 1
-            row[7] = max(row[7], float(lead_way[j]))
+            row[7].append(int(j))  # the leader's hypotheses in the pair
             if in_s < row[2]:
                 row[2:5] = [in_s, float(at[0]), float(at[1])]
                 row[6] = pid
     risks = []
+    way = same_way_weights(pred, path_map) if out and path_map is not None else None
     # paths: the shared path of the most urgent pair of hypotheses, for both vehicles.
-    for key, (pr, follower, in_s, x, y, n, pid, way) in out.items():
+    for key, (pr, follower, in_s, x, y, n, pid, leads) in out.items():
+        lead_way = 1.0 if way is None else float(way[leads].max())
         risks.append(
             CollisionRisk(
                 ids=key,
-                p=float(min(pr, 1.0) * way),
+                p=float(min(pr, 1.0) * lead_way),
                 n_comb=int(n),
                 n_col=int(n),
                 paths=(pid, pid),
@@ -655,8 +655,7 @@ class RiskModel:
                         int(pred.owner[yrow]) if yrow >= 0 else -1,
                     )
             risks = [replace(r, kind=best[r.ids][1], yields=best[r.ids][2]) for r in risks]
-        way = same_way_weights(pred, self.path_map) if self.path_map is not None else None
-        rear = rear_end_risks(pred, self.config, self.collision.d, way)
+        rear = rear_end_risks(pred, self.config, self.collision.d, self.path_map)
         by_ids = {r.ids: r for r in risks}
         for r in rear:
             other = by_ids.get(r.ids)

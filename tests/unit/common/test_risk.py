@@ -197,7 +197,7 @@ def test_a_leader_standing_on_the_opposite_lane_is_not_followed_into() -> None:
     np.testing.assert_allclose(way, [1.0, 0.05, 0.95])
     (blind,) = rear_end_risks(between, cfg, d=1.5)
     assert blind.p > 0.5
-    (seen,) = rear_end_risks(between, cfg, d=1.5, same_way=way)
+    (seen,) = rear_end_risks(between, cfg, d=1.5, path_map=LANES)
     assert seen.p == pytest.approx(0.05 * blind.p)
     model = RiskModel(CollisionConfig(), SiteRules(), path_map=LANES)
     assert all(r.p < 0.1 for r in model.assess(between))
@@ -207,7 +207,7 @@ def test_a_leader_standing_on_the_opposite_lane_is_not_followed_into() -> None:
     )
     way = same_way_weights(in_lane, LANES)
     np.testing.assert_allclose(way, [1.0, 1.0, 1.0])
-    (r,) = rear_end_risks(in_lane, cfg, d=1.5, same_way=way)
+    (r,) = rear_end_risks(in_lane, cfg, d=1.5, path_map=LANES)
     assert r.p > 0.5
 
 
