@@ -32,7 +32,13 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["CameraClocks", "ClockConfig"]
+__all__ = ["TIME_SLACK_S", "CameraClocks", "ClockConfig"]
+
+# A capture time on an epoch clock (1.7e9 s) carries float rounding of ~2e-7 s, so the time
+# between two frames that a setting names exactly (max_missed_s 0.5: ten frames at 20 fps)
+# comes out a little over or under it at random. Comparisons of such a difference with a
+# setting allow this much: the same frames count on an epoch clock as from 0 (vtwin eval).
+TIME_SLACK_S = 1e-3
 
 
 @dataclass(frozen=True)

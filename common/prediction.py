@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import gaussian_filter1d
 
+from vtwin.common.clock import TIME_SLACK_S
 from vtwin.common.paths import Association, PathMap
 
 __all__ = ["AssociationHistory", "PredictionConfig", "Predictions", "Predictor", "travel"]
@@ -216,7 +217,7 @@ class PredictionConfig:
     def coasting(self, t: float, last_hit: ArrayLike) -> NDArray[np.bool_]:
         """Which tracks, last detected at ``last_hit`` (s), coast at ``t``: not detected within
         ``max_coast_s``, so not predicted."""
-        return np.asarray(t - np.asarray(last_hit) > self.max_coast_s + 1e-9)
+        return np.asarray(t - np.asarray(last_hit) > self.max_coast_s + TIME_SLACK_S)
 
     def future_times(self) -> FloatArray:
         """``(n_future,)`` seconds ahead of now."""
@@ -564,7 +565,7 @@ class Predictor:
             for j in range(3):
                 m[:, i, j] = (cols[i] * cols[j]).sum(axis=1)
         rhs = np.stack([(c * y).sum(axis=1) for c in cols], axis=1)
-        ok = (cnt >= max(3, n // 2)) & (-span >= 0.3)
+        ok = (cnt >= max(3, n // 2)) & (-span >= 0.3 - TIME_SLACK_S)
         accel, se = np.full(len(rows), np.nan), np.zeros(len(rows))
         sel = np.flatnonzero(ok)
         sel = sel[np.abs(np.linalg.det(m[sel])) > 1e-12]

@@ -24,11 +24,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
+from vtwin.common.clock import TIME_SLACK_S
+
 __all__ = ["Track", "Tracker", "TrackerConfig", "TrackSnapshot"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-_GAP_SLACK_S = 1e-3  # capture times on an epoch clock carry float rounding of ~1e-7 s
 _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 
 
@@ -208,7 +209,7 @@ class Tracker:
             # of the last few, so a gap does not stretch the next one's): a gap in the
             # frames, whose tracks ticks in it would have dropped.
             frame_s = float(np.median(self._intervals))
-            self._select(t - self._t_hit <= cfg.max_missed_s + frame_s + _GAP_SLACK_S)
+            self._select(t - self._t_hit <= cfg.max_missed_s + frame_s + TIME_SLACK_S)
         if dt > 0:
             self._intervals.append(dt)
         self._predict(dt)
@@ -229,7 +230,7 @@ class Tracker:
 
         # Tentative tracks die on their first miss; confirmed ones coast up to max_missed_s.
         confirmed = self._hits >= cfg.min_hits
-        keep = matched | (confirmed & (t - self._t_hit <= cfg.max_missed_s + 1e-9))
+        keep = matched | (confirmed & (t - self._t_hit <= cfg.max_missed_s + TIME_SLACK_S))
         keep &= ~self._duplicates(confirmed)
         self._select(keep)
         det_of = det_of[keep]

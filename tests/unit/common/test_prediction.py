@@ -194,6 +194,43 @@ def test_a_coasting_track_is_not_predicted_by_the_pipeline() -> None:
     assert len(tick.tracks) == 1 and len(tick.predictions) == 0
 
 
+@pytest.mark.parametrize("fps", [20.0, 10.0])
+def test_an_epoch_clock_predicts_the_same_ticks_as_one_from_zero(fps: float) -> None:
+    """Live capture times are seconds since 1970 (vtwin up stamps ``start + k / fps``), where
+    a time difference carries float rounding of ~2e-7 s; vtwin eval's times start at 0. A
+    vehicle missed for exactly ``max_coast_s`` or ``max_missed_s`` worth of frames must coast,
+    or be dropped, on the same ticks on both (it did not: on an epoch clock, three frames
+    missed at 20 fps were "more than 0.15 s" in 120 of 200 cases)."""
+    from vtwin.common.pipeline import SitePipeline
+    from vtwin.common.tracking import TrackerConfig
+
+    route = straight_path("r", [0, 0], [800, 0])
+    # Gaps of exactly max_coast_s (3 frames) and max_missed_s (10 frames) at many times.
+    seen = np.ones(600, dtype=bool)
+    for k0 in range(10, 300, 9):
+        seen[k0 : k0 + 3] = False
+    for k0 in range(300, 590, 16):
+        seen[k0 : k0 + 10] = False
+
+    def run(start: float) -> list[tuple[int, ...]]:
+        pipe = SitePipeline(
+            PathMap([route]),
+            TrackerConfig(min_hits=1, max_missed_s=10 / fps),
+            PredictionConfig(min_age=1, max_coast_s=3 / fps, history_l=5, history_k=1),
+        )
+        out = []
+        for k in range(len(seen)):
+            xy = [[5 + k * 10 / fps, 0]] if seen[k] else np.zeros((0, 2))
+            tick = pipe.step(start + k / fps, xy)
+            out.append((*tick.tracks.ids.tolist(), -1, *tick.predictions.owner.tolist()))
+        return out
+
+    from_zero = run(0.0)
+    assert any(len(o) == 1 for o in from_zero)  # ticks with a coasting track not predicted
+    for start in (1_766_570_000.0, 1_766_570_000.123, 1.7669e9):
+        assert run(start) == from_zero
+
+
 def test_a_track_seen_every_other_frame_keeps_its_history_through_the_gaps() -> None:
     """A vehicle detected every other frame (half-hidden, or a camera at half the rate) coasts
     between detections: it keeps its history, so it is predicted once its window is full, and
