@@ -49,6 +49,7 @@ import zenoh
 from vtwin.benchmarks import add_json_argument, print_result
 from vtwin.benchmarks.live import bench_suite, cpu_seconds
 from vtwin.benchmarks.netns import NamespaceUnavailable, veth_namespace
+from vtwin.common.detection import TWIN_CLASSES
 from vtwin.common.messages import DetectionsMessage, encode
 from vtwin.common.site import SiteConfig
 from vtwin.services.bus import Keys, ZenohOptions, instance_id, open_session, wait_for_services
@@ -107,19 +108,24 @@ def make_replay(
     cols = info.get("collisions") or []
     meet = cols[0]["t"] if cols else info.get("conflict", {}).get("planned_meeting_t", 0.0)
     first = int(np.clip(round((float(meet) + 0.5) * truth.fps) - n, 0, len(truth.frame_times) - n))
+    # Each box of its vehicle's class, named as the committed detector names them.
+    cls_of = np.array([v.cls for v in truth.vehicles], dtype=np.float64)
+    names = dict(enumerate(TWIN_CLASSES))
     payloads = []
     for j in range(n):
         k = first + j
         row = []
         for ci, cam in enumerate(site.cameras):
-            _, b = truth.boxes(k, ci % base)
-            b = b[b[:, 4] >= MIN_VISIBLE]
+            vidx, b = truth.boxes(k, ci % base)
+            keep = b[:, 4] >= MIN_VISIBLE
+            vidx, b = vidx[keep], b[keep]
             xy = b[:, :4] + rng.normal(0.0, NOISE_PX, (len(b), 4))
             xy[:, [0, 2]] = np.sort(xy[:, [0, 2]], axis=1)  # noise must not turn a box inside out
             xy[:, [1, 3]] = np.sort(xy[:, [1, 3]], axis=1)
-            boxes = np.column_stack([xy, np.full(len(b), 0.9), np.zeros(len(b))])
+            boxes = np.column_stack([xy, np.full(len(b), 0.9), cls_of[vidx]])
             w, h = cam.image_size
-            msg = DetectionsMessage(cam.id, j, start_at + j / truth.fps, (w, h), boxes)
+            t = start_at + j / truth.fps
+            msg = DetectionsMessage(cam.id, j, t, (w, h), boxes, classes=names)
             row.append(encode(msg))
         payloads.append(row)
     return Replay(site.site, [c.id for c in site.cameras], payloads, float(truth.fps))

@@ -8,7 +8,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.helpers import vtwin
@@ -40,3 +42,17 @@ def test_bench_scale_short() -> None:
     # Frames sent while the link was down could not cross (live data is not replayed).
     assert hosts["detections_received"] < hosts["detections_sent"], hosts
     print(json.dumps(out))
+
+
+def test_replayed_detections_name_their_classes_as_the_detector_does(bus_suite: Path) -> None:
+    """The scale bench's messages are a detector's: boxes of each vehicle's class, with the
+    model's class names (fusion places a bus by its class)."""
+    from vtwin.benchmarks.scale import make_replay
+    from vtwin.common.detection import TWIN_CLASSES
+    from vtwin.common.messages import decode_detections
+
+    replay = make_replay(bus_suite, bus_suite / "site.yaml", 1000.0, seconds=2.0)
+    msgs = [decode_detections(p) for row in replay.payloads for p in row]
+    assert all(m.classes == dict(enumerate(TWIN_CLASSES)) for m in msgs)
+    cls = np.concatenate([m.boxes[:, 5] for m in msgs])
+    assert len(cls) and set(np.unique(cls)) <= set(range(len(TWIN_CLASSES)))
