@@ -26,7 +26,6 @@ from vtwin.common.paths import PathMap
 from vtwin.common.peers import PeerTracker
 from vtwin.common.prediction import PredictionConfig, Predictions, Predictor
 from vtwin.common.risk import RiskModel
-from vtwin.common.rules import SiteRules
 from vtwin.common.site import SiteConfig
 from vtwin.common.tracking import Tracker, TrackerConfig, TrackSnapshot
 
@@ -290,18 +289,16 @@ class CollisionStage:
 
     @classmethod
     def for_site(
-        cls,
-        site: SiteConfig,
-        rules: SiteRules | None = None,
-        kinematic: bool = False,
-        path_map: PathMap | None = None,
+        cls, site: SiteConfig, path_map: PathMap | None = None, kinematic: bool = False
     ) -> CollisionStage:
         """The stage as the collision service runs it on ``site``: its thresholds and zones,
-        ``rules`` (usually its path map's) and ``path_map`` (which way each path drives), or
-        the kinematic test alone."""
+        the rules of the road along ``path_map`` (:meth:`vtwin.common.site.SiteConfig.rules`;
+        none without a path map) and which way each of its paths drives, or the kinematic
+        test alone."""
         thr = site.thresholds
         model = None
         if not kinematic:
+            rules = site.rules(path_map) if path_map is not None else None
             model = RiskModel(
                 thr.collision(), rules, thr.risk(), thr.alarm(site.fps), path_map=path_map
             )

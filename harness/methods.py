@@ -139,9 +139,7 @@ class WireChain:
         kinematic: bool = False,
     ):
         self.fusion = FusionStage(site, path_map, peer, previous=kinematic)
-        self.collision = CollisionStage.for_site(
-            site, site.rules(path_map), kinematic=kinematic, path_map=path_map
-        )
+        self.collision = CollisionStage.for_site(site, path_map, kinematic=kinematic)
 
     def step(
         self,

@@ -114,7 +114,7 @@ def replay_videos(
     same). ``fusion``: the stage to run (default: a new one of the site), for a caller that
     looks into it afterwards."""
     fusion = fusion or FusionStage(site, path_map)
-    collision = CollisionStage.for_site(site, site.rules(path_map), path_map=path_map)
+    collision = CollisionStage.for_site(site, path_map)
     truth = scenario_dir / "truth.msgpack"
     if truth.is_file():
         for sig in timeline(truth, start):

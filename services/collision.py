@@ -33,7 +33,6 @@ from vtwin.common.messages import (
 )
 from vtwin.common.paths import PathMap, PathMapError
 from vtwin.common.pipeline import CollisionStage
-from vtwin.common.rules import SiteRules
 from vtwin.common.site import SiteConfig
 from vtwin.services.bus import (
     BoundedQueue,
@@ -72,26 +71,17 @@ class CollisionOptions:
             raise ValueError(f"--cache must be at least 1 message per zone, got {self.cache}")
 
 
-def load_rules(site: SiteConfig, paths: Path | None = None) -> tuple[SiteRules, PathMap | None]:
-    """The rules of the road along the site's path map (``paths`` or the site's
-    ``paths_file``): the site file's ``junctions``, else the path map's own; none when there is
-    no path map (every conflict is then judged by the forecast alone). With the path map
-    itself (None without one)."""
+def load_path_map(site: SiteConfig, paths: Path | None = None) -> PathMap | None:
+    """The path map whose rules of the road the collision test follows (``paths`` or the
+    site's ``paths_file``; the rules are the site file's ``junctions``, else the map's own), or
+    None where there is none: every conflict is then judged by the forecast alone."""
     pfile = paths or site.paths_file
     if not Path(pfile).exists():
         if paths is not None:
             raise PathMapError(f"{paths}: paths file not found")
         log.info("no path map at %s: no rules of the road, the forecast alone", pfile)
-        return SiteRules(), None
-    path_map = PathMap.load(pfile)
-    rules = site.rules(path_map)
-    log.info(
-        "rules of the road from %s: %d conflicts, %d with a path that gives way",
-        site.where if site.junctions else pfile,
-        len(rules.conflicts),
-        sum(c.yields is not None for c in rules.conflicts),
-    )
-    return rules, path_map
+        return None
+    return PathMap.load(pfile)
 
 
 def collision_publisher(session: zenoh.Session, key: str, cache: int = CACHE_SAMPLES) -> Any:
@@ -112,8 +102,16 @@ def run_collision(opts: CollisionOptions, stop: StopFlag | None = None) -> int:
     stop = stop or StopFlag()
     site = SiteConfig.load(opts.site)
     keys = Keys(site.site)
-    rules, path_map = load_rules(site, opts.paths)
-    stage = CollisionStage.for_site(site, rules, path_map=path_map)
+    path_map = load_path_map(site, opts.paths)
+    stage = CollisionStage.for_site(site, path_map)
+    if path_map is not None and stage.model is not None:
+        rules = stage.model.rules
+        log.info(
+            "rules of the road from %s: %d conflicts, %d with a path that gives way",
+            site.where if site.junctions else (opts.paths or site.paths_file),
+            len(rules.conflicts),
+            sum(c.yields is not None for c in rules.conflicts),
+        )
     inbox: BoundedQueue[bytes] = BoundedQueue(opts.queue)
     rejected: Counter[str] = Counter()
     latency: deque[float] = deque(maxlen=1000)
