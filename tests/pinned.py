@@ -38,7 +38,7 @@ def pinned_behaviour(suite: Path) -> dict[str, Any]:
     for info in manifest["scenarios"]:
         truth = ScenarioTruth.load(suite / info["id"] / "truth.msgpack")
         fusion = FusionStage(site, path_map)
-        collision = CollisionStage.for_site(site)
+        collision = CollisionStage.for_site(site, path_map)
         out = messages.setdefault(info["id"], [])
         for obs in observations(site, path_map, info, truth, suite / info["id"], src):
             tracks, _ = fusion.step_points(obs.t, obs.pts, obs.seen_by)
