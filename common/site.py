@@ -91,7 +91,7 @@ class Thresholds:
         0,
         10,
     )
-    alarm_p: float = _f(0.65, "probability at which a risk is an alarm", 0, 1)
+    alarm_p: float = _f(0.85, "probability at which a risk is an alarm", 0, 1)
     alarm_hold_s: float = _f(
         0.0, "how long after its first tick a pair's p must stay >= alarm_p to alarm, s", 0, 60
     )

@@ -22,4 +22,4 @@ thresholds:
   dt: 0.3
   horizon_s: 3.0
   n_future: 30
-  alarm_p: 0.65
+  alarm_p: 0.85
