@@ -219,6 +219,7 @@ class FusionStage:
                 evidence_s=None,
                 turn_prior=False,
                 continue_paths=False,
+                arrival_m=None,
                 reverse_m=None,
             )
         self.pipeline = SitePipeline(

@@ -41,6 +41,8 @@ IntArray = NDArray[np.int64]
 CURVE_SMOOTH_M = 4.0  # heading smoothing for curve speeds, metres of arc
 CURVE_EDGE_M = 8.0  # path ends where curve speeds are not trusted, metres
 CONTINUES_M = 1.5  # a path passing this close to another's end continues it, metres
+TRAIL_STEP_M = 0.5  # arrival_m: a track's trail keeps positions this far apart, metres
+TRAIL_SLOTS = 80  # ... and this many of them (40 m of travel at least)
 
 
 @dataclass(frozen=True)
@@ -137,6 +139,17 @@ class PredictionConfig:
             our town, the vehicle crossing from one zone to the next had two of its five
             hypotheses on the ending paths: 40% of its weight on futures that could meet
             nothing at the junction ahead.)
+        arrival_m, arrival_tol_m: a path a track comes onto on its way (first associated
+            with it once the track has travelled ``arrival_m``) is one it came along only where,
+            ``arrival_m`` of travel before, the track was within ``arrival_tol_m`` of the path's
+            part behind that point. Otherwise the vehicle arrived from elsewhere and the path
+            is not one of its hypotheses for the rest of the track's life, unless it would
+            leave the track none: a car circulating on a roundabout passes each entry, whose
+            paths share the ring from there on, and held most of its weight on the entry's
+            routes (our town's roundabout, the seed 31 tuning video: two of its five
+            background false alarms at 0.85, docs/risk.md). A lane change keeps its new
+            lane's paths (the lane beside is within the tolerance), and so does a vehicle
+            merging from a side road that has its own path. None: off.
     """
 
     d_path: float = 2.5
@@ -167,6 +180,8 @@ class PredictionConfig:
     continue_paths: bool = True
     min_reach_m: float = 10.0
     continue_m: float = 10.0
+    arrival_m: float | None = 25.0
+    arrival_tol_m: float = 4.0
 
     def __post_init__(self) -> None:
         if not self.d_path > 0:
@@ -198,6 +213,10 @@ class PredictionConfig:
             raise ValueError(f"evidence_s must be > 0 or None, got {self.evidence_s!r}")
         if not 0.0 < self.finish_share <= 1.0:
             raise ValueError(f"finish_share must be in (0, 1], got {self.finish_share!r}")
+        if self.arrival_m is not None and not self.arrival_m > 0:
+            raise ValueError(f"arrival_m must be > 0 or None, got {self.arrival_m!r}")
+        if not self.arrival_tol_m > 0:
+            raise ValueError(f"arrival_tol_m must be > 0, got {self.arrival_tol_m!r}")
         if not (self.max_decel >= 0 and self.max_accel >= 0):
             raise ValueError(
                 f"max_decel and max_accel must be >= 0, got {self.max_decel!r}, {self.max_accel!r}"
@@ -340,7 +359,11 @@ class AssociationHistory:
     ``evidence[row, path]`` is the route log-likelihood summed over the track's whole life
     (:meth:`add_evidence`), NaN for paths the track was never associated with;
     ``travel[row, path]`` the track's net travel along the path (m), summed over consecutive
-    ticks it was associated with it.
+    ticks it was associated with it. Each track's trail (:meth:`position_back`) keeps its last
+    ``TRAIL_SLOTS`` positions at least ``TRAIL_STEP_M`` apart, with the distance travelled to
+    each; ``joined[row, path]`` marks the associations new this tick (not there the tick
+    before), and ``came_in[row, path]`` the paths a track arrived on from elsewhere
+    (:attr:`PredictionConfig.arrival_m`), kept for its life.
     """
 
     def __init__(self, n_paths: int, capacity: int) -> None:
@@ -357,11 +380,23 @@ class AssociationHistory:
         self.evidence = np.full((0, n_paths), np.nan)
         self.cue = np.full((0, n_paths), np.nan)  # smoothed speed-profile cue (cue_s)
         self.travel = np.zeros((0, n_paths))
+        self.joined = np.zeros((0, n_paths), dtype=bool)
+        self.came_in = np.zeros((0, n_paths), dtype=bool)
+        self.trail_xy = np.zeros((0, TRAIL_SLOTS, 2))
+        self.trail_s = np.full((0, TRAIL_SLOTS), np.nan)  # travel to each trail point, m
+        self.trail_head = np.zeros(0, dtype=np.int64)  # newest trail slot, -1: none yet
         self.head = -1  # slot of the newest tick
         self.ticks = 0
 
-    def record(self, t: float, track_ids: ArrayLike, assoc: Association) -> None:
-        """Store one tick: ``assoc.det`` indexes ``track_ids``; tracks not listed are dropped."""
+    def record(
+        self,
+        t: float,
+        track_ids: ArrayLike,
+        assoc: Association,
+        xy: ArrayLike | None = None,
+    ) -> None:
+        """Store one tick: ``assoc.det`` indexes ``track_ids``; tracks not listed are dropped.
+        ``xy``: the tracks' positions ``(V, 2)``, for their trails (None: trails unchanged)."""
         ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
         pos = {int(v): k for k, v in enumerate(self.ids)}
         rows = np.array([pos.get(int(v), -1) for v in ids], dtype=np.int64)
@@ -393,8 +428,60 @@ class AssociationHistory:
         evidence[old] = self.evidence[rows[old]]
         cue = np.full((len(ids), self.n_paths), np.nan)
         cue[old] = self.cue[rows[old]]
+        came_in = np.zeros((len(ids), self.n_paths), dtype=bool)
+        came_in[old] = self.came_in[rows[old]]
+        before = np.zeros((len(ids), self.n_paths), dtype=bool)
+        if last is not None:
+            before[old] = ~np.isnan(last)
+        self.joined = ~np.isnan(s[:, self.head, :]) & ~before
+        self._move_trails(rows, old, len(ids))
         self.s, self.index, self.dist, self.ids, self.age = s, index, dist, ids, age
-        self.evidence, self.cue, self.travel = evidence, cue, travel
+        self.evidence, self.cue, self.travel, self.came_in = evidence, cue, travel, came_in
+        if xy is not None:
+            self._extend_trails(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+
+    def _move_trails(self, rows: IntArray, old: NDArray[np.bool_], n: int) -> None:
+        """The trails in the new tick's row order (a new track's empty)."""
+        xy = np.zeros((n, TRAIL_SLOTS, 2))
+        s = np.full((n, TRAIL_SLOTS), np.nan)
+        head = np.full(n, -1, dtype=np.int64)
+        xy[old], s[old], head[old] = (
+            self.trail_xy[rows[old]],
+            self.trail_s[rows[old]],
+            self.trail_head[rows[old]],
+        )
+        self.trail_xy, self.trail_s, self.trail_head = xy, s, head
+
+    def _extend_trails(self, xy: FloatArray) -> None:
+        """Each track's position joins its trail where it is ``TRAIL_STEP_M`` or more from
+        the newest point (or the trail is empty); NaN rows (a coasting track's) do not."""
+        r = np.arange(len(xy))
+        h = self.trail_head
+        fresh = h < 0
+        last_xy = self.trail_xy[r, np.maximum(h, 0)]
+        last_s = np.where(fresh, 0.0, self.trail_s[r, np.maximum(h, 0)])
+        step = np.hypot(*(xy - last_xy).T)
+        seen = np.isfinite(xy).all(axis=1)
+        grow = seen & (fresh | (step >= TRAIL_STEP_M))
+        k = np.flatnonzero(grow)
+        slot = (np.maximum(h[k], -1) + 1) % TRAIL_SLOTS
+        self.trail_xy[k, slot] = xy[k]
+        self.trail_s[k, slot] = np.where(fresh[k], 0.0, last_s[k] + step[k])
+        self.trail_head[k] = slot
+
+    def position_back(self, rows: IntArray, distance: float) -> FloatArray:
+        """``(n, 2)``: where each track of ``rows`` was ``distance`` metres of travel ago (the
+        newest trail point at least that far back); NaN where its trail does not reach."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if not len(rows):
+            return np.zeros((0, 2))
+        s = self.trail_s[rows]
+        newest = s[np.arange(len(rows)), np.maximum(self.trail_head[rows], 0)]
+        far = np.where(np.isnan(s), np.inf, s) <= (newest - distance)[:, None]
+        k = np.argmax(np.where(far, s, -np.inf), axis=1)
+        out = self.trail_xy[rows, k].copy()
+        out[~far.any(axis=1)] = np.nan
+        return np.asarray(out, dtype=np.float64)
 
     def smooth_cue(
         self, rows: IntArray, paths: IntArray, cue: FloatArray, alpha: float
@@ -514,6 +601,26 @@ class Predictor:
             self._decided.pop(v, None)
         for v, p in zip(owner[settled].tolist(), path[settled].tolist(), strict=True):
             self._decided[v] = p
+
+    def _arrivals(self) -> None:
+        """Mark the paths a track arrived on from elsewhere (``arrival_m``): among this tick's
+        new associations, those where the track's position ``arrival_m`` of travel ago lies
+        further than ``arrival_tol_m`` from the path's part behind its arc length now."""
+        cfg, hist = self.config, self.history
+        if cfg.arrival_m is None:
+            return
+        rows, paths = np.nonzero(hist.joined & ~hist.came_in)
+        if not len(rows):
+            return
+        back = hist.position_back(rows, cfg.arrival_m)
+        arc = hist.s[rows, hist.head, paths]
+        for r, p, xy, s_now in zip(rows, paths, back, arc, strict=True):
+            if np.isnan(xy[0]):
+                continue  # not travelled that far: it may have come either way
+            path = self.path_map.paths[p]
+            behind = path.points[path.arc < s_now - cfg.arrival_tol_m]
+            if len(behind) and np.min(np.hypot(*(behind - xy).T)) > cfg.arrival_tol_m:
+                hist.came_in[r, p] = True
 
     def _route_evidence(self, dt: float, assoc: Association) -> None:
         """Whole-life route evidence (``evidence_s``); ``dt`` the time since the last tick."""
@@ -669,10 +776,11 @@ class Predictor:
             a = assoc
             assoc = Association(a.det[keep], a.path[keep], a.index[keep], a.dist[keep], a.arc[keep])
         hist = self.history
-        hist.record(t, ids, assoc)
+        hist.record(t, ids, assoc, np.where(gap[:, None], np.nan, pos))
         dt = 0.0 if self._last_t is None else max(t - self._last_t, 0.0)
         self._last_t = t
         self._route_evidence(dt, assoc)
+        self._arrivals()
         if not len(ids) or not len(self.path_map):
             self._count_finished(ids, ids[:0], ids[:0], np.zeros(0))
             return Predictions.empty(self._times, self.path_map.ids)
@@ -717,6 +825,12 @@ class Predictor:
             ok &= hist.travel[rows, paths] >= -cfg.reverse_m
         if cfg.continue_paths and len(rows):
             ok &= ~self._handed_on(rows, paths, s_now, np.maximum(speed, 0.0), ok)
+        if len(rows):
+            came = hist.came_in[rows, paths]
+            if came.any():
+                # A track keeps those only where it would have no hypothesis without them.
+                others = np.bincount(rows[ok & ~came], minlength=len(ids)) > 0
+                ok &= ~(came & others[rows])
         rows, paths, s_now, speed = rows[ok], paths[ok], s_now[ok], np.maximum(speed[ok], 0.0)
 
         accel, accel_se = np.full(len(rows), np.nan), np.zeros(len(rows))

@@ -554,3 +554,74 @@ def test_a_short_turn_is_not_handed_to_the_longer_straight_route_beside_it() -> 
     for k in range(60):  # 15 m/s: at 44 m, 28 m before the turn's end, reach 45 m
         p = pred.predict(k / FPS, [1], np.array([[15.0 * k / FPS, 0.0]]))
     assert {pm.ids[i] for i in p.path} == {"straight", "turn"}
+
+
+def _joining() -> PathMap:
+    """Two routes onto one road: ``through`` comes from the west along it, ``entry`` comes
+    down from the north and joins it at x = 60 m (a roundabout's entry onto its ring, a
+    side road onto a main one)."""
+    through = straight_path("through", [0, 0], [160, 0])
+    entry = RoutePath(
+        "entry",
+        resample_polyline(np.array([[60.0, 60.0], [60.0, 8.0], [68.0, 0.0], [160.0, 0.0]]), 0.25),
+    )
+    return PathMap([through, entry])
+
+
+def _kept(
+    pm: PathMap, cfg: PredictionConfig, start: float, xs: list[float]
+) -> dict[float, set[str]]:
+    """The hypotheses of a car driving east along y = 0 from ``start`` at 10 m/s, at ``xs``."""
+    pred, out = Predictor(pm, cfg), {}
+    for k in range(int((max(xs) - start) / 10.0 * FPS) + 1):
+        x = start + 10.0 * k / FPS
+        p = pred.predict(k / FPS, [1], np.array([[x, 0.0]]))
+        if any(abs(x - q) < 0.26 for q in xs):
+            out[min(xs, key=lambda q: abs(x - q))] = {pm.ids[i] for i in p.path}
+    return out
+
+
+def test_a_car_that_came_along_the_road_is_not_given_the_route_that_joined_it() -> None:
+    """The car on the through road passes the entry's junction: the entry's route, which it
+    never drove, is not one of its hypotheses (on the ring, a circulating car was given each
+    entry's turns); the previous release (arrival_m None) keeps it."""
+    pm = _joining()
+    now = _kept(pm, PredictionConfig(turn_lateral=None), 0.0, [40.0, 100.0, 140.0])
+    assert now[40.0] == {"through"}
+    assert now[100.0] == now[140.0] == {"through"}
+    before = _kept(pm, PredictionConfig(turn_lateral=None, arrival_m=None), 0.0, [100.0, 140.0])
+    assert before[100.0] == before[140.0] == {"through", "entry"}
+
+
+def test_a_car_first_seen_on_the_shared_road_keeps_both_routes() -> None:
+    """Seen only after the junction, a car may have come either way: both stay."""
+    pm = _joining()
+    kept = _kept(pm, PredictionConfig(turn_lateral=None), 75.0, [100.0, 140.0])
+    assert kept[100.0] == kept[140.0] == {"through", "entry"}
+
+
+def test_a_lane_change_keeps_the_new_lanes_route() -> None:
+    """A car moving over to the next lane (3.2 m) takes that lane's route with it."""
+    a, b = straight_path("a", [0, 0], [200, 0]), straight_path("b", [0, 3.2], [200, 3.2])
+    pm = PathMap([a, b])
+    pred, seen = Predictor(pm, PredictionConfig(turn_lateral=None)), {}
+    for k in range(220):  # 10 m/s; over to lane b between x = 50 and 70 m
+        x = 10.0 * k / FPS
+        y = float(np.clip((x - 50.0) / 20.0, 0.0, 1.0)) * 3.2
+        p = pred.predict(k / FPS, [1], np.array([[x, y]]))
+        seen[round(x)] = {pm.ids[i] for i in p.path}
+    assert seen[40] == {"a"}
+    assert "b" in seen[75] and seen[100] == {"b"}
+
+
+def test_a_tracks_trail_says_where_it_was_so_many_metres_back() -> None:
+    """Driven east at 10 m/s: 25 m of travel ago it was 25 m west (to the trail's 0.5 m
+    spacing); a track that has not gone that far, or is new, has no answer (NaN)."""
+    route = straight_path("r", [0, 0], [200, 0])
+    pred = Predictor(PathMap([route]), PredictionConfig())
+    for k in range(60):  # to x = 29.5 m
+        pred.predict(k / FPS, [1, 2], np.array([[0.5 * k, 0.0], [100.0 + 0.1 * k, 0.0]]))
+    hist = pred.history
+    back = hist.position_back(np.array([0, 1]), 25.0)
+    assert back[0] == pytest.approx([29.5 - 25.0, 0.0], abs=0.6)
+    assert np.isnan(back[1]).all()  # track 2 went 5.9 m
