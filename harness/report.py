@@ -288,6 +288,11 @@ def write_report(
             f"(a route ending mid-network) | | {_fmt(causes['false_alarm_background_vanished'])} "
             "| |"
         )
+        lines.append(
+            "| the scenario's own near miss warned before its offender began to brake (no "
+            "method tells it from its crash twin before that) | | "
+            f"{_fmt(causes.get('false_alarm_scripted_before_braking'))} | |"
+        )
     if "det_map50" in first:
         lines.append(
             f"| detection mAP@0.5 / recall | | {_fmt(first['det_map50'], 3)} / "

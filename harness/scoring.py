@@ -65,6 +65,13 @@ GHOST_M = 6.0
 # the edge into the next junction), from this long before the first warning to VANISH_S after.
 VANISH_S = 4.0
 VANISH_BEFORE_S = 0.5
+# A scripted near miss shows itself when its offender brakes harder than this (m/s^2, its true
+# speed's slope over three frames), from BRAKE_FROM_S before the planned meeting on: until then
+# it holds the same course as the crash it was made beside, and a warning of it is one no
+# method could hold back without holding back the crash's (docs/risk.md, "Where the false
+# alarms come from").
+REVEAL_DECEL = 2.0
+BRAKE_FROM_S = 5.0
 # What a track of no true vehicle was, when first warned (see ScenarioRun.ghost_kind).
 GHOST_KINDS = ("twin", "off", "unseen", "phantom")
 
@@ -282,6 +289,24 @@ class ScenarioRun:
         seen = self.last_seen.get(i)
         return end if seen is not None and seen >= end - 1.5 / fps else None
 
+    def offender_brakes(self) -> float | None:
+        """When the scenario's scripted offender first braked harder than ``REVEAL_DECEL``
+        (its true speed), from ``BRAKE_FROM_S`` before the planned meeting on; None where it
+        never did (a near miss by timing alone) or the scenario has no scripted conflict."""
+        conflict = self.info.get("conflict") or {}
+        index = {v.vid: k for k, v in enumerate(self.truth.vehicles)}
+        offender = index.get(conflict.get("offender", ""))
+        meeting = conflict.get("planned_meeting_t")
+        if offender is None or meeting is None:
+            return None
+        times, pose = self._course(offender)
+        if len(times) < 3:
+            return None
+        slope = np.gradient(pose[:, 3], times)
+        decel = -np.convolve(slope, np.ones(3) / 3, mode="same")
+        hard = (times >= float(meeting) - BRAKE_FROM_S) & (decel > REVEAL_DECEL)
+        return float(times[np.flatnonzero(hard)[0]]) if hard.any() else None
+
     def _vanished(self, pair: tuple[int, int], warned: float) -> list[str]:
         """The pair's true vehicles removed in view from ``VANISH_BEFORE_S`` before the
         first warning to ``VANISH_S`` after it."""
@@ -299,6 +324,8 @@ class ScenarioRun:
         met = pet is not None and (
             pet < CONFLICT_PET_S or (ttc is not None and ttc < CONFLICT_TTC_S)
         )
+        scripted = cause in ("near-miss", "near-collision")
+        brakes = self.offender_brakes() if scripted else None
         return {
             "ids": [self._vid(pair[0]), self._vid(pair[1])],
             "t": out.first_warning[pair],
@@ -314,6 +341,12 @@ class ScenarioRun:
             "ghosts": self.ghosts.get(pair, []),
             # Its true vehicles that the twin removed in view around the warning.
             "vanished": self._vanished(pair, out.first_warning[pair]),
+            # The scenario's own near miss: when its offender began to brake (None: never),
+            # and whether the first warning came before that.
+            "offender_brakes_t": brakes,
+            "before_braking": (
+                None if not scripted else brakes is None or out.first_warning[pair] < brakes
+            ),
         }
 
     def report(self) -> dict[str, Any]:
@@ -404,11 +437,12 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
     several; ``background`` also split into pairs whose true courses never met, ``apart``,
     and those that did, ``crossed``, and into those where the twin removed one of the two in
     a camera's view around the warning, ``vanished``; ``spurious`` by what the track of no
-    vehicle was, :data:`GHOST_KINDS`), the false-alarm rate without near collisions (the
-    scenario's own pair with a true PET under 1 s), and without any pair that was a serious
-    conflict (``conflict``: courses met, true PET under ``CONFLICT_PET_S`` or smallest time to
-    collision under ``CONFLICT_TTC_S``; or a near collision). A warning there is defensible;
-    the targets count them all."""
+    vehicle was, :data:`GHOST_KINDS`; the scenario's own near miss, either cause, warned
+    before its offender began to brake, ``scripted_before_braking``), the false-alarm rate
+    without near collisions (the scenario's own pair with a true PET under 1 s), and without
+    any pair that was a serious conflict (``conflict``: courses met, true PET under
+    ``CONFLICT_PET_S`` or smallest time to collision under ``CONFLICT_TTC_S``; or a near
+    collision). A warning there is defensible; the targets count them all."""
     safe = [s for s in per_scenario if s["label"] == "safe"]
     keys = [
         *(f"false_alarm_{c.replace('-', '_')}" for c in FALSE_CAUSES),
@@ -416,6 +450,7 @@ def false_alarm_causes(per_scenario: list[dict[str, Any]]) -> dict[str, float]:
         "false_alarm_background_apart",
         "false_alarm_background_crossed",
         "false_alarm_background_vanished",
+        "false_alarm_scripted_before_braking",
         "false_alarm_rate_without_near_collisions",
         "false_alarm_rate_without_conflicts",
     ]
@@ -441,6 +476,9 @@ def _false_pair_keys(f: dict[str, Any]) -> set[str]:
         if f.get("vanished"):
             # One of the two was removed by the twin in view (a route ending mid-network).
             keys.add("false_alarm_background_vanished")
+    if f.get("before_braking"):
+        # Warned while the offender still held its crash twin's course.
+        keys.add("false_alarm_scripted_before_braking")
     if cause != "near-collision":
         keys.add("false_alarm_rate_without_near_collisions")
     if not f.get("conflict"):

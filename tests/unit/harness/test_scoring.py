@@ -161,3 +161,48 @@ def test_a_vehicle_vanishes_in_view_only_if_a_camera_saw_it_at_its_last_pose() -
     assert run.vanished_in_view(0) == pytest.approx(0.5)
     assert run.vanished_in_view(1) is None
     assert run.vanished_in_view(2) is None
+
+
+def _braking_run(speeds: np.ndarray, meeting: float) -> ScenarioRun:
+    """A scoring state whose scripted offender (vehicle 0, at 20 fps) drives at ``speeds``."""
+    from types import SimpleNamespace
+
+    run = ScenarioRun.__new__(ScenarioRun)  # the scoring state alone, no pipeline
+    n = len(speeds)
+    pose = np.zeros((n, 4))
+    pose[:, 3] = speeds
+    run.truth = SimpleNamespace(  # type: ignore[assignment]
+        pose_frame=np.arange(n),
+        pose_vehicle=np.zeros(n, dtype=int),
+        pose=pose,
+        fps=20.0,
+        vehicles=[SimpleNamespace(vid="s0")],
+    )
+    run.info = {"conflict": {"offender": "s0", "planned_meeting_t": meeting}}
+    return run
+
+
+def test_a_scripted_offender_brakes_when_its_speed_first_falls_faster_than_2_m_s2() -> None:
+    """10 m/s to 6 s, then 4 m/s^2 of braking: it shows itself at 6 s. One holding its
+    speed never does (a near miss by timing), and neither does one that only braked gently."""
+    t = np.arange(200) / 20.0
+    braking = np.where(t < 6.0, 10.0, np.maximum(10.0 - 4.0 * (t - 6.0), 0.0))
+    assert _braking_run(braking, 7.0).offender_brakes() == pytest.approx(6.0, abs=0.1)
+    assert _braking_run(np.full(200, 10.0), 7.0).offender_brakes() is None
+    gentle = np.where(t < 6.0, 10.0, np.maximum(10.0 - 1.0 * (t - 6.0), 0.0))
+    assert _braking_run(gentle, 7.0).offender_brakes() is None
+    # Braking long before the planned meeting (a stop at a light) does not count.
+    early = np.where(t < 1.0, 10.0, np.maximum(10.0 - 4.0 * (t - 1.0), 0.0))
+    assert _braking_run(early, 9.0).offender_brakes() is None
+
+
+def test_near_misses_warned_before_their_offender_braked_are_counted_apart() -> None:
+    per = [
+        {"label": "safe", "false_pairs": [{**_fp("near-miss", 1.2), "before_braking": True}]},
+        {"label": "safe", "false_pairs": [{**_fp("near-miss", 1.2), "before_braking": False}]},
+        {"label": "safe", "false_pairs": [{**_fp("near-collision", 0.6), "before_braking": True}]},
+        {"label": "safe", "false_pairs": [_fp("background", None)]},
+    ]
+    got = false_alarm_causes(per)
+    assert got["false_alarm_scripted_before_braking"] == pytest.approx(2 / 4)
+    assert got["false_alarm_near_miss"] == pytest.approx(2 / 4)
