@@ -68,8 +68,8 @@ VANISH_BEFORE_S = 0.5
 # A scripted near miss shows itself when its offender brakes harder than this (m/s^2, its true
 # speed's slope over three frames), from BRAKE_FROM_S before the planned meeting on: until then
 # it holds the same course as the crash it was made beside, and a warning of it is one no
-# method could hold back without holding back the crash's (docs/risk.md, "Where the false
-# alarms come from").
+# method could hold back without holding back the crash's (docs/risk.md, "When the near miss
+# shows itself").
 REVEAL_DECEL = 2.0
 BRAKE_FROM_S = 5.0
 # What a track of no true vehicle was, when first warned (see ScenarioRun.ghost_kind).
