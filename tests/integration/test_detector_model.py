@@ -95,9 +95,13 @@ def test_bench_detector_prints_the_documented_json() -> None:
         assert out[key]["model"] == name and out[key]["fps_1thread"] > 0
         assert out[key]["input"] == [256, 416]
         assert out[key]["map50_loss"] == round(out["map50"] - out[key]["map50"], 4)
-        # The ratio of the unrounded rates: from the printed (rounded) ones within a percent.
-        speedup = out[key]["fps_1thread"] / out["fps_1thread"]
-        assert out[key]["speedup_vs_float"] == pytest.approx(speedup, rel=0.01, abs=0.01)
+        # The ratio of the unrounded rates, rounded to 0.01: from the printed rates (each
+        # rounded to 0.1 fps) within that rounding, which at a slow hour's 10 fps is itself
+        # about 0.01 of the ratio.
+        fast, base = out[key]["fps_1thread"], out["fps_1thread"]
+        speedup = fast / base
+        slack = 0.005 + 1.1 * speedup * (0.05 / fast + 0.05 / base)
+        assert abs(out[key]["speedup_vs_float"] - speedup) <= slack
 
 
 def test_the_int8_model_card_holds_the_measured_figures() -> None:
