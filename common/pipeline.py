@@ -202,9 +202,9 @@ class FusionStage:
         peer: PeerTracker | None = None,
         previous: bool = False,
     ) -> None:
-        """``previous``: the route weights of the previous release (no speed-profile cue, no
-        weight floor, no memory of the way a stopped vehicle came), for ``vtwin eval --method
-        kinematic``."""
+        """``previous``: the route weights of the previous release (no speed-profile or heading
+        cue, no weight floor, no memory of the way a stopped vehicle came), for ``vtwin eval
+        --method kinematic``."""
         thr = site.thresholds
         self.site = site
         self.views = camera_views(site)
@@ -220,6 +220,7 @@ class FusionStage:
                 turn_prior=False,
                 continue_paths=False,
                 arrival_m=None,
+                heading_m=None,
                 reverse_m=None,
             )
         self.pipeline = SitePipeline(

@@ -41,8 +41,9 @@ IntArray = NDArray[np.int64]
 CURVE_SMOOTH_M = 4.0  # heading smoothing for curve speeds, metres of arc
 CURVE_EDGE_M = 8.0  # path ends where curve speeds are not trusted, metres
 CONTINUES_M = 1.5  # a path passing this close to another's end continues it, metres
-TRAIL_STEP_M = 0.5  # arrival_m: a track's trail keeps positions this far apart, metres
+TRAIL_STEP_M = 0.5  # a track's trail (arrival_m, heading_m) keeps positions this far apart, m
 TRAIL_SLOTS = 80  # ... and this many of them (40 m of travel at least)
+TRAIL_REACH_M = (TRAIL_SLOTS - 1) * TRAIL_STEP_M  # the longest way back a trail surely reaches
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,16 @@ class PredictionConfig:
             fitted acceleration's standard error times ``cue_se`` is added in quadrature to
             ``turn_sigma`` and ``brake_sigma``, so a braking estimate the samples barely show
             moves the weights less than one they show clearly. None: every estimate alike.
+        heading_m, heading_sigma, heading_tol: the heading cue of the route posterior. The
+            way the track has driven over its last ``heading_m`` metres of travel (the chord of
+            its trail) against each path's way over the same length up to the track's arc
+            length on it: a difference beyond ``heading_tol`` radians multiplies the weight
+            by ``exp(-((difference - heading_tol) / heading_sigma)^2 / 2)``. Where two paths
+            part, the way the vehicle turns tells them apart before its offset from the one
+            it leaves does (2.5 m onto a path that bears off at 0.2 rad, a car is 0.5 m off the
+            other, a built path's own error, and its way over the last 5 m is 0.1 rad from
+            it). Where the paths share the road it is alike for all of them and cancels. A
+            track whose trail is shorter than ``heading_m`` gets no heading cue. None: off.
         weight_floor: no hypothesis weighs less than this share of its best one before
             normalising (a rare manoeuvre keeps some weight).
         evidence_s: the route posterior's memory. Not None: each hypothesis's lateral-offset
@@ -172,6 +183,9 @@ class PredictionConfig:
     brake_sigma: float = 1.0
     cue_s: float | None = None
     cue_se: float | None = 2.0
+    heading_m: float | None = 5.0
+    heading_sigma: float = 0.15
+    heading_tol: float = 0.05
     weight_floor: float = 0.05
     evidence_s: float | None = None
     evidence_tol: float = 0.5
@@ -209,6 +223,15 @@ class PredictionConfig:
             raise ValueError(f"cue_s must be > 0 or None, got {self.cue_s!r}")
         if self.cue_se is not None and not self.cue_se >= 0:
             raise ValueError(f"cue_se must be >= 0 or None, got {self.cue_se!r}")
+        if self.heading_m is not None and not 0 < self.heading_m <= TRAIL_REACH_M:
+            raise ValueError(
+                f"heading_m must be None or in (0, {TRAIL_REACH_M}], got {self.heading_m!r}"
+            )
+        if not self.heading_sigma > 0 or not self.heading_tol >= 0:
+            raise ValueError(
+                "heading_sigma must be > 0 and heading_tol >= 0, got "
+                f"{self.heading_sigma!r}, {self.heading_tol!r}"
+            )
         if self.evidence_s is not None and not self.evidence_s > 0:
             raise ValueError(f"evidence_s must be > 0 or None, got {self.evidence_s!r}")
         if not 0.0 < self.finish_share <= 1.0:
@@ -636,6 +659,28 @@ class Predictor:
         cap = -(max(cfg.d_path - cfg.evidence_tol, 0.0) ** 2) / two_s2
         hist.add_evidence(loglik, cap, min(dt, 1.0) / cfg.evidence_s)
 
+    def _heading_cue(
+        self, rows: IntArray, paths: IntArray, s_now: FloatArray, pos: FloatArray
+    ) -> FloatArray:
+        """Log factor per hypothesis of the heading cue (``heading_m``): the chord of the
+        track's trail from ``heading_m`` of travel back to ``pos`` now, against the chord of
+        the same length along the path up to ``s_now``; 0 where the trail is shorter."""
+        cfg = self.config
+        assert cfg.heading_m is not None
+        back = self.history.position_back(rows, cfg.heading_m)
+        out = np.zeros(len(rows))
+        ok = ~np.isnan(back[:, 0])
+        if not ok.any():
+            return out
+        way = pos[rows[ok]] - back[ok]
+        s = s_now[ok]
+        ends = self.path_map.positions(paths[ok], np.stack([s - np.hypot(*way.T), s], axis=1))
+        along = ends[:, 1] - ends[:, 0]
+        turn = np.arctan2(way[:, 1], way[:, 0]) - np.arctan2(along[:, 1], along[:, 0])
+        off = np.abs((turn + np.pi) % (2 * np.pi) - np.pi)
+        out[ok] = -0.5 * (np.maximum(off - cfg.heading_tol, 0.0) / cfg.heading_sigma) ** 2
+        return out
+
     def _prior(self, paths: IntArray) -> FloatArray:
         """Log turn-ratio prior per hypothesis (0 where the site has no counts)."""
         cfg, counts = self.config, self.turn_counts
@@ -868,6 +913,8 @@ class Predictor:
             if cfg.cue_s is not None:
                 cue = self.history.smooth_cue(rows, paths, cue, min(dt, cfg.cue_s) / cfg.cue_s)
             weight = np.maximum(weight * np.exp(cue), 1e-12)
+        if cfg.heading_m is not None and len(rows):
+            weight = np.maximum(weight * np.exp(self._heading_cue(rows, paths, s_now, pos)), 1e-12)
         # What the track showed, without the prior, decides what a finished track counts for
         # (with it, the counts would feed themselves).
         shown = weight / np.bincount(rows, weights=weight, minlength=len(ids))[rows]

@@ -147,6 +147,10 @@ def test_default_matches_the_reference_where_the_papers_assumptions_hold() -> No
         ({"cue_s": 0.0}, "cue_s"),
         ({"cue_se": -1.0}, "cue_se"),
         ({"reverse_m": -1.0}, "reverse_m"),
+        ({"heading_m": 0.0}, "heading_m"),
+        ({"heading_m": 50.0}, "heading_m"),
+        ({"heading_sigma": 0.0}, "heading_sigma"),
+        ({"heading_tol": -0.1}, "heading_tol"),
     ],
 )
 def test_bad_prediction_config_names_the_argument(kwargs: dict, name: str) -> None:
@@ -467,6 +471,47 @@ def test_where_two_routes_part_the_one_driven_takes_the_weight_within_a_second()
     assert shares[60] == pytest.approx(0.5, abs=0.02)  # 45 m: on the shared approach
     # The routes are 1.5 m apart 52.5 m along, 0.17 s after the fork at 15 m/s.
     assert shares[90] > 0.95  # 67.5 m: 0.8 s after the fork
+
+
+@pytest.mark.parametrize("spread", [10.0, 20.0])
+def test_the_way_a_car_turns_tells_the_routes_apart_before_its_offset_does(spread: float) -> None:
+    """Where a route bears off gently (10 or 20 m over 50), a car on it a few metres past the
+    split is still close to the straight route, but its way already follows the route it
+    drives: the heading cue gives that route the weight sooner than the lateral offsets alone,
+    and on the shared approach it changes nothing."""
+    pm = _fork(spread)
+    off = pm.paths[pm.ids.index("off")]
+    shares: dict[str, dict[int, float]] = {}
+    for name, heading_m in {"heading": 5.0, "offsets alone": None}.items():
+        pred = Predictor(pm, PredictionConfig(turn_lateral=None, heading_m=heading_m))
+        shares[name] = {}
+        for k in range(80):
+            t = k / FPS
+            p = pred.predict(t, [1], off.at(15.0 * t)[None, :])
+            shares[name][k] = _share(p, pm, "off") if len(p) else float("nan")
+    assert shares["heading"][60] == pytest.approx(0.5, abs=0.02)  # 45 m: the shared approach
+    assert shares["heading"][60] == pytest.approx(shares["offsets alone"][60], abs=1e-9)
+    # 55.5 m along: 5.5 m past the split, 1.1 m (10 m spread) or 2.2 m off the straight route.
+    k = 74
+    assert shares["heading"][k] > shares["offsets alone"][k] + 0.1
+    assert shares["heading"][k] > 0.65
+
+
+def test_a_track_driving_its_paths_way_gets_no_heading_penalty() -> None:
+    """On a straight path, a track driving along it and one driving across it: the first's
+    cue is 0 (log factor), the second's the set penalty for its 90 degrees."""
+    pm = PathMap([straight_path("a", [0, 0], [200, 0])])
+    cfg = PredictionConfig(heading_m=5.0, heading_sigma=0.2, heading_tol=0.05)
+    pred = Predictor(pm, cfg)
+    for k in range(40):  # trails of 19.5 m along the path and 7.8 m across it
+        pred.predict(k / FPS, [1, 2], [[10.0 + 0.5 * k, 0.0], [60.0, -4.0 + 0.2 * k]])
+    rows = np.array([0, 1])
+    paths = np.zeros(2, dtype=np.int64)
+    s_now = np.array([10.0 + 0.5 * 39, 60.0])
+    pos = np.array([[10.0 + 0.5 * 39, 0.0], [60.0, -4.0 + 0.2 * 39]])
+    cue = pred._heading_cue(rows, paths, s_now, pos)
+    assert cue[0] == pytest.approx(0.0, abs=1e-9)
+    assert cue[1] == pytest.approx(-0.5 * ((np.pi / 2 - 0.05) / 0.2) ** 2, rel=1e-6)
 
 
 def test_turn_counts_weigh_routes_before_they_part_and_a_rare_one_keeps_its_floor() -> None:
